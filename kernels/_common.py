@@ -1,0 +1,130 @@
+"""Shared plumbing of the kernel wrappers: device choice, array conversion, shape checks.
+
+Every public kernel wrapper follows the same contract:
+
+* inputs may be NumPy arrays (any float dtype is cast to float32) or Warp arrays already on the
+  target device with the kernel's dtype (``float32``, ``wp.vec3``, ``wp.mat33``, ``wp.mat44``) or the
+  equivalent float32 layout with trailing ``(3,)``, ``(3, 3)`` or ``(4, 4)`` dimensions;
+* outputs are NumPy arrays when every array input was NumPy, and Warp arrays on the device
+  otherwise (so a pipeline can chain launches without host round trips);
+* ``device=None`` picks the first CUDA device when one is available, else the CPU.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import warp as wp
+
+# Warp prints a line per module load; a library inside a server should not write to stdout.
+wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+
+# Shape placeholder: any non-negative size, bound by name across the arguments of one call.
+Dim = str | int | None
+
+
+def resolve_device(device: Any = None) -> wp.context.Device:
+    """Return the Warp device that a call runs on.
+
+    Args:
+        device: ``None`` (first CUDA device if any, else CPU), a device name such as ``"cpu"`` or
+            ``"cuda:1"``, or a ``warp.context.Device``.
+    """
+    if device is None:
+        return wp.get_device("cuda:0") if wp.is_cuda_available() else wp.get_device("cpu")
+    if isinstance(device, str) and device == "cuda":
+        device = "cuda:0"
+    return wp.get_device(device)
+
+
+def call_device(device: Any, *arrays: Any) -> wp.context.Device:
+    """Device of a call: the explicit ``device``, else that of the first Warp input, else the default."""
+    if device is None:
+        for a in arrays:
+            if isinstance(a, wp.array):
+                return a.device
+    return resolve_device(device)
+
+
+def is_warp(a: Any) -> bool:
+    return isinstance(a, wp.array)
+
+
+def any_warp(*arrays: Any) -> bool:
+    return any(is_warp(a) for a in arrays if a is not None)
+
+
+def array_shape(a: Any) -> tuple[int, ...]:
+    """Shape of a NumPy or Warp array with vector/matrix dtypes expanded into trailing dims."""
+    if is_warp(a):
+        dtype_shape = getattr(a.dtype, "_shape_", ())
+        return tuple(a.shape) + tuple(dtype_shape)
+    return tuple(np.shape(a))
+
+
+def check_shape(name: str, a: Any, expected: Sequence[Dim], dims: dict[str, int]) -> tuple[int, ...]:
+    """Check ``a``'s shape against ``expected`` and bind named dims.
+
+    ``expected`` holds ints (exact size), names (bound on first use, then compared) or ``None``
+    (anything). Raises ``ValueError`` naming the argument, the expected and the actual shape.
+    """
+    shape = array_shape(a)
+    if len(shape) != len(expected):
+        raise ValueError(f"{name}: expected {len(expected)} dims {_fmt(expected)}, got shape {shape}")
+    for size, want in zip(shape, expected):
+        if want is None:
+            continue
+        if isinstance(want, int):
+            if size != want:
+                raise ValueError(f"{name}: expected shape {_fmt(expected)}, got {shape}")
+        else:
+            bound = dims.setdefault(want, size)
+            if bound != size:
+                raise ValueError(
+                    f"{name}: dimension {want}={size} does not match {want}={bound} of an earlier argument"
+                )
+    return shape
+
+
+def _fmt(expected: Sequence[Dim]) -> str:
+    return "[" + ", ".join("*" if e is None else str(e) for e in expected) + "]"
+
+
+def to_warp(a: Any, dtype: Any, device: wp.context.Device, name: str) -> wp.array:
+    """Convert ``a`` to a Warp array of ``dtype`` on ``device`` without copying when possible.
+
+    NumPy input is made contiguous and cast to the scalar type of ``dtype``; a Warp input must
+    already live on ``device`` (we never move data between devices implicitly, because a hidden
+    transfer on the hot path is the bug we most want to see).
+    """
+    dtype_shape = tuple(getattr(dtype, "_shape_", ()))
+    scalar = getattr(dtype, "_wp_scalar_type_", dtype)
+    if is_warp(a):
+        if a.device != device:
+            raise ValueError(f"{name}: Warp array is on {a.device}, the call runs on {device}")
+        if a.dtype == dtype:
+            return a
+        if a.dtype == scalar and dtype_shape and tuple(a.shape[-len(dtype_shape):]) == dtype_shape:
+            if not a.is_contiguous:
+                a = a.contiguous()
+            return a.view(dtype)
+        raise ValueError(f"{name}: Warp array dtype {a.dtype.__name__} does not fit {dtype.__name__}")
+    np_scalar = wp.dtype_to_numpy(scalar)
+    arr = np.ascontiguousarray(a, dtype=np_scalar)
+    if dtype_shape:
+        if tuple(arr.shape[-len(dtype_shape):]) != dtype_shape:
+            raise ValueError(f"{name}: trailing shape {arr.shape} does not fit {dtype.__name__}")
+        return wp.array(arr, dtype=dtype, device=device)
+    return wp.array(arr, dtype=dtype, device=device)
+
+
+def to_output(a: wp.array, as_warp: bool) -> Any:
+    """Return ``a`` unchanged for Warp callers, or as a NumPy array (one device-to-host copy)."""
+    return a if as_warp else a.numpy()
+
+
+def check_finite(name: str, a: Any) -> None:
+    """Reject NaN/inf in small parameter arrays (intrinsics, poses) given as NumPy."""
+    if not is_warp(a) and not np.all(np.isfinite(np.asarray(a))):
+        raise ValueError(f"{name}: contains NaN or inf")

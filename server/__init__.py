@@ -1,0 +1,1 @@
+"""The FastAPI augmentation service."""
