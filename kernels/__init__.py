@@ -1,12 +1,33 @@
 """Warp kernels of puzzles-warp: batched, array in, array out, no I/O and no policy.
 
 Each public function runs on CPU or CUDA (``device=None``: first CUDA device, else CPU), takes
-NumPy or Warp arrays and has a NumPy twin in :mod:`puzzles_warp.kernels.reference` that defines
-its meaning. Conventions (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v)``
-centred at ``(u, v)``, ``K`` 3x3 intrinsics, ``camera_pose`` 4x4 camera-to-world, depth is z in
-metres with 0 = invalid.
+NumPy or Warp arrays (NumPy callers get NumPy back, Warp callers Warp arrays on the device) and
+has a plain NumPy twin that defines its meaning, collected in :mod:`puzzles_warp.kernels.reference`.
+
+Convention (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v)`` centred at
+``(u, v)``, ``K`` 3x3 intrinsics, ``camera_pose`` 4x4 camera-to-world, depth is z with 0 = invalid.
 """
 
 from ._common import resolve_device
+from .agreement import agreement
+from .coverage import coverage
+from .normals import normals
+from .overlap import overlap_matrix
+from .resample import resample
+from .splat import splat
+from .surface import count_per_view, mask_disagreeing, resolve_surface
+from .unproject import unproject
 
-__all__ = ["resolve_device"]
+__all__ = [
+    "agreement",
+    "count_per_view",
+    "coverage",
+    "mask_disagreeing",
+    "normals",
+    "overlap_matrix",
+    "resample",
+    "resolve_device",
+    "resolve_surface",
+    "splat",
+    "unproject",
+]

@@ -1,5 +1,17 @@
-"""puzzles-warp: Puzzles augmentation (Image-to-Clips, Clips-to-Clips) on NVIDIA Warp."""
+"""puzzles-warp: Puzzles augmentation (Image-to-Clips, Clips-to-Clips) on NVIDIA Warp.
+
+Public API::
+
+    from puzzles_warp import Frame, ClipParams, Augmentor, Clip
+    aug = Augmentor()                       # first CUDA device, else CPU
+    clip = aug.image_to_clip(frame, ClipParams(num_views=8, resolution=(224, 224)), seed=0)
+"""
 
 from ._version import __version__
+from .errors import InputError
+from .params import ClipParams
+from .pipeline import Augmentor
+from .scene import Scene
+from .types import Clip, Frame, View
 
-__all__ = ["__version__"]
+__all__ = ["Augmentor", "Clip", "ClipParams", "Frame", "InputError", "Scene", "View", "__version__"]

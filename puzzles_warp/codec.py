@@ -1,0 +1,219 @@
+"""Wire format shared by client and server: safetensors bodies with JSON metadata in the header.
+
+Clip body (``application/vnd.puzzles-warp.clip+safetensors``): tensors stacked over the M views
+
+* ``rgb`` ``[M, H, W, 3]`` uint8;
+* ``depth`` ``[M, H, W]`` float32, or float16 on request (about 1e-3 relative precision: enough
+  for training losses, not for the 1e-4 consistency checks);
+* ``K`` ``[M, 3, 3]`` and ``camera_pose`` ``[M, 4, 4]`` float32 (camera-to-world);
+* ``valid`` ``[M, H, W]`` bool only on request: by default it is implied by ``depth > 0`` (the
+  views guarantee ``valid == depth > 0``), which saves an eighth of the body;
+* ``pts3d`` ``[M, H, W, 3]`` float32 only on request (the client derives it from depth, K, pose);
+
+and header metadata ``format``, ``version``, ``clip`` (JSON of the clip's meta), ``views`` (JSON list
+of the views' meta).
+
+Frames body (``application/vnd.puzzles-warp.frames+safetensors``, scene upload): ``rgb``
+``[N, H, W, 3]`` uint8, ``depth`` ``[N, H, W]`` (float32/float16 in depth units, or uint16 raw with
+metadata ``depth_scale``: value / scale = depth), ``K`` ``[N, 3, 3]`` (or ``[3, 3]`` shared),
+optional ``camera_pose`` ``[N, 4, 4]`` (required when N > 1). Never pickle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from typing import Any, Sequence
+
+import numpy as np
+import safetensors.numpy as stn
+from safetensors import SafetensorError
+
+from .errors import InputError
+from .types import Clip, Frame, View
+
+CLIP_MEDIA_TYPE = "application/vnd.puzzles-warp.clip+safetensors"
+FRAMES_MEDIA_TYPE = "application/vnd.puzzles-warp.frames+safetensors"
+WIRE_VERSION = "1"
+DEPTH_DTYPES = {"float32": np.float32, "float16": np.float16}
+
+
+def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> bytes:
+    """Serialise a clip (see module docstring)."""
+    if depth_dtype not in DEPTH_DTYPES:
+        raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
+    arrays = clip.stacked()
+    tensors = {
+        "rgb": arrays["rgb"],
+        "depth": arrays["depth"].astype(DEPTH_DTYPES[depth_dtype], copy=False),
+        "K": arrays["K"].astype(np.float32, copy=False),
+        "camera_pose": arrays["camera_pose"].astype(np.float32, copy=False),
+    }
+    if include_valid:
+        tensors["valid"] = arrays["valid"]
+    if include_pts3d:
+        tensors["pts3d"] = np.stack([v.pts3d for v in clip.views]).astype(np.float32, copy=False)
+    metadata = {
+        "format": "puzzles-warp.clip",
+        "version": WIRE_VERSION,
+        "clip": json.dumps(clip.meta, separators=(",", ":")),
+        "views": json.dumps([v.meta for v in clip.views], separators=(",", ":")),
+    }
+    return stn.save(tensors, metadata=metadata)
+
+
+def decode_clip(data: bytes) -> Clip:
+    """Parse a clip body back into a :class:`Clip` (depth as float32, valid = depth > 0 unless sent)."""
+    tensors, meta = _load(data, "clip")
+    for name in ("rgb", "depth", "K", "camera_pose"):
+        if name not in tensors:
+            raise InputError(f"clip body lacks tensor {name!r}", name)
+    depth = tensors["depth"].astype(np.float32)
+    valid = tensors["valid"].astype(bool) if "valid" in tensors else depth > 0
+    clip_meta = json.loads(meta.get("clip", "{}"))
+    views_meta = json.loads(meta.get("views", "[]"))
+    M = depth.shape[0]
+    if len(views_meta) != M:
+        views_meta = [{} for _ in range(M)]
+    views = []
+    for i in range(M):
+        v = View(
+            rgb=tensors["rgb"][i],
+            depth=depth[i],
+            valid=valid[i],
+            K=tensors["K"][i].astype(np.float32),
+            camera_pose=tensors["camera_pose"][i].astype(np.float32),
+            meta=views_meta[i],
+        )
+        if "pts3d" in tensors:
+            v._pts3d = tensors["pts3d"][i].astype(np.float32)
+        views.append(v)
+    return Clip(views=views, meta=clip_meta)
+
+
+def encode_frames(frames: Sequence[Frame], *, depth_dtype: str = "float32") -> bytes:
+    """Serialise frames for upload (``camera_pose`` included when every frame has one)."""
+    frames = list(frames)
+    if not frames:
+        raise InputError("at least one frame is required", "frames")
+    tensors = {
+        "rgb": np.stack([f.rgb for f in frames]),
+        "depth": np.stack([f.depth for f in frames]).astype(DEPTH_DTYPES[depth_dtype]),
+        "K": np.stack([f.K for f in frames]).astype(np.float32),
+    }
+    if all(f.camera_pose is not None for f in frames):
+        tensors["camera_pose"] = np.stack([f.camera_pose for f in frames]).astype(np.float32)
+    elif len(frames) > 1:
+        raise InputError("several frames need a camera_pose each", "frames")
+    return stn.save(tensors, metadata={"format": "puzzles-warp.frames", "version": WIRE_VERSION})
+
+
+def decode_frames(data: bytes, *, max_frames: int = 256, max_pixels: int = 4096 * 4096) -> list[Frame]:
+    """Parse and validate an uploaded frames body; every problem is an :class:`InputError`.
+
+    Args:
+        data: the request body.
+        max_frames: largest N accepted.
+        max_pixels: largest H * W accepted per frame.
+    """
+    _, meta_peek = _header(data)
+    shapes = {k: v.get("shape") for k, v in meta_peek.items() if k != "__metadata__" and isinstance(v, dict)}
+    # Check declared shapes before allocating anything: a small body may declare huge tensors.
+    for name, shape in shapes.items():
+        if not isinstance(shape, list) or any(not isinstance(s, int) or s < 0 for s in shape):
+            raise InputError(f"tensor {name!r} has an invalid shape", name)
+    if "rgb" in shapes and len(shapes["rgb"]) == 4:
+        n, h, w, _ = shapes["rgb"]
+        if n > max_frames:
+            raise InputError(f"{n} frames exceed the limit of {max_frames}", "rgb")
+        if h * w > max_pixels:
+            raise InputError(f"frame size {h}x{w} exceeds the limit of {max_pixels} pixels", "rgb")
+    tensors, meta = _load(data, "frames")
+    for name in ("rgb", "depth", "K"):
+        if name not in tensors:
+            raise InputError(f"frames body lacks tensor {name!r}", name)
+    extra = set(tensors) - {"rgb", "depth", "K", "camera_pose"}
+    if extra:
+        raise InputError(f"unexpected tensors {sorted(extra)}", sorted(extra)[0])
+    rgb = tensors["rgb"]
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise InputError(f"rgb must be uint8 [N, H, W, 3], got {rgb.dtype} {list(rgb.shape)}", "rgb")
+    N = rgb.shape[0]
+    if N == 0:
+        raise InputError("at least one frame is required", "rgb")
+    depth = tensors["depth"]
+    if depth.shape != rgb.shape[:3]:
+        raise InputError(f"depth shape {list(depth.shape)} does not match rgb {list(rgb.shape[:3])}", "depth")
+    if depth.dtype == np.uint16:
+        scale = meta.get("depth_scale")
+        try:
+            scale = float(scale)
+        except (TypeError, ValueError):
+            raise InputError("uint16 depth needs a numeric metadata entry 'depth_scale'", "depth_scale") from None
+        if not np.isfinite(scale) or scale <= 0:
+            raise InputError("depth_scale must be a positive number", "depth_scale")
+        depth = depth.astype(np.float32) / np.float32(scale)
+    elif depth.dtype not in (np.float32, np.float16, np.float64):
+        raise InputError(f"depth must be float32, float16 or uint16 with depth_scale, got {depth.dtype}", "depth")
+    K = tensors["K"]
+    if K.shape == (3, 3):
+        K = np.broadcast_to(K, (N, 3, 3))
+    if K.shape != (N, 3, 3):
+        raise InputError(f"K must be [N, 3, 3] or [3, 3], got {list(K.shape)}", "K")
+    pose = tensors.get("camera_pose")
+    if pose is None and N > 1:
+        raise InputError("camera_pose [N, 4, 4] is required for several frames", "camera_pose")
+    if pose is not None and pose.shape != (N, 4, 4):
+        raise InputError(f"camera_pose must be [N, 4, 4], got {list(pose.shape)}", "camera_pose")
+    frames = []
+    for i in range(N):
+        try:
+            frames.append(Frame(rgb=rgb[i], depth=depth[i], K=K[i], camera_pose=None if pose is None else pose[i]))
+        except InputError as e:
+            raise e.prefixed(f"frames[{i}]") from None
+    return frames
+
+
+def scene_id(frames: Sequence[Frame]) -> str:
+    """Content address of frames: SHA-256 over their validated arrays (same frames, same id)."""
+    h = hashlib.sha256(b"puzzles-warp.scene.v1")
+    for f in frames:
+        h.update(struct.pack("<II", f.height, f.width))
+        h.update(np.ascontiguousarray(f.rgb).tobytes())
+        h.update(np.ascontiguousarray(f.depth, dtype=np.float32).tobytes())
+        h.update(np.ascontiguousarray(f.K, dtype=np.float32).tobytes())
+        h.update(np.ascontiguousarray(f.pose, dtype=np.float32).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _header(data: bytes) -> tuple[int, dict]:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InputError("body must be bytes", "body")
+    if len(data) < 8:
+        raise InputError("body is not safetensors: shorter than its 8-byte header length", "body")
+    (n,) = struct.unpack("<Q", bytes(data[:8]))
+    if n > len(data) - 8 or n > 100_000_000:
+        raise InputError("body is not safetensors: header length beyond the body", "body")
+    try:
+        header = json.loads(bytes(data[8:8 + n]))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise InputError("body is not safetensors: header is not JSON", "body") from None
+    if not isinstance(header, dict):
+        raise InputError("body is not safetensors: header is not an object", "body")
+    return n, header
+
+
+def _load(data: bytes, kind: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    _, header = _header(data)
+    meta = header.get("__metadata__") or {}
+    if not isinstance(meta, dict):
+        raise InputError("safetensors metadata must be an object of strings", "body")
+    fmt = meta.get("format")
+    if fmt is not None and fmt != f"puzzles-warp.{kind}":
+        raise InputError(f"body holds {fmt!r}, expected puzzles-warp.{kind}", "body")
+    try:
+        tensors = stn.load(bytes(data))
+    except SafetensorError as e:
+        raise InputError(f"body is not valid safetensors: {e}", "body") from None
+    return tensors, meta

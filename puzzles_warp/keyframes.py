@@ -1,0 +1,115 @@
+"""Keyframe selection from an overlap matrix (paper 3.2, three steps), then a connected order.
+
+Steps, with ``O[i, j]`` the fraction of frame i's valid pixels seen by frame j (diagonal 1):
+
+1. Validity: ``V = {i : max_{j != i} O[i, j] > eta}``.
+2. Longest cover set: the seed ``S = argmax_{i in V} |{j in V : O[i, j] >= tau}|`` and its cover set
+   ``C = {j in V : O[S, j] >= tau}`` (S included, since ``O[S, S] = 1``).
+3. Redundancy pruning in frame order: walk ``C`` by increasing index and keep ``j`` only when
+   ``max(O[j, k], O[k, j]) < rho`` for every already kept ``k``.
+
+Documented behaviour where the paper is silent (the reference crashes on some of these):
+
+* one frame: ``[0]``;
+* no valid frame (all isolated, or N >= 2 with nothing above eta): the single frame with the largest
+  overlap with any other frame (ties: lowest index), i.e. ``[0]`` when all overlaps are 0;
+* seed ties: the candidate with the largest summed overlap over its cover set, then the lowest index;
+* all frames redundant: only the lowest-index frame of the cover set survives pruning;
+* order: frame order when every consecutive pair of kept frames overlaps (``max(O_ij, O_ji) > eta``),
+  else a greedy chain from the lowest-index keyframe, each step to the unvisited keyframe with the
+  largest symmetric overlap (ties: lowest index).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+
+def _check(O: np.ndarray) -> np.ndarray:
+    O = np.asarray(O, dtype=np.float64)
+    if O.ndim != 2 or O.shape[0] != O.shape[1]:
+        raise InputError(f"overlap matrix must be square [N, N], got shape {O.shape}", "overlap")
+    if O.shape[0] == 0:
+        raise InputError("overlap matrix is empty: at least one frame is needed", "overlap")
+    if not np.all(np.isfinite(O)) or np.any(O < 0) or np.any(O > 1 + 1e-6):
+        raise InputError("overlap matrix entries must be finite and within [0, 1]", "overlap")
+    return O
+
+
+def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: float = 0.7) -> list[int]:
+    """Keyframes of a clip, ordered so that consecutive keyframes overlap (see module docstring).
+
+    Args:
+        O: ``[N, N]`` overlap matrix (``O[i, j]``: fraction of frame i seen by frame j).
+        eta: validity threshold (paper: 0.1).
+        tau: cover-set threshold (paper: 0.2).
+        rho: redundancy threshold (paper: 0.7).
+
+    Returns:
+        Ordered frame indices, never empty.
+    """
+    O = _check(O)
+    N = O.shape[0]
+    if N == 1:
+        return [0]
+    off = O.copy()
+    np.fill_diagonal(off, -np.inf)
+    best_other = off.max(axis=1)
+    valid = np.flatnonzero(best_other > eta)
+    if len(valid) == 0:
+        return [int(np.argmax(best_other))]
+    sub = O[np.ix_(valid, valid)]
+    cover = sub >= tau
+    counts = cover.sum(axis=1)
+    sums = np.where(cover, sub, 0.0).sum(axis=1)
+    # Lexicographic argmax over (count, summed overlap, -index): np.lexsort sorts ascending by the
+    # last key first, so the winner is the last element.
+    order = np.lexsort((-valid, sums, counts))
+    seed_pos = order[-1]
+    members = valid[cover[seed_pos]]
+    kept: list[int] = []
+    for j in sorted(int(m) for m in members):
+        if all(max(O[j, k], O[k, j]) < rho for k in kept):
+            kept.append(j)
+    return order_keyframes(O, kept, eta)
+
+
+def order_keyframes(O: np.ndarray, keys: list[int], eta: float = 0.1) -> list[int]:
+    """Order keyframes so that consecutive ones overlap (frame order when it already does)."""
+    if len(keys) <= 1:
+        return list(keys)
+    sym = np.maximum(O, O.T)
+    keys = sorted(keys)
+    if all(sym[a, b] > eta for a, b in zip(keys[:-1], keys[1:])):
+        return keys
+    chain = [keys[0]]
+    rest = keys[1:]
+    while rest:
+        last = chain[-1]
+        scores = np.array([sym[last, k] for k in rest])
+        nxt = rest[int(np.argmax(scores))]  # argmax returns the first max: lowest index on ties
+        chain.append(nxt)
+        rest.remove(nxt)
+    return chain
+
+
+def split_views(num_views: int, num_keys: int, u: np.ndarray) -> list[int]:
+    """Views per keyframe group: each >= 1, sizes differing by at most one, extra views placed by
+    the uniform draws ``u [num_keys]`` (seeded). Requires ``num_views >= num_keys``."""
+    base, extra = divmod(num_views, num_keys)
+    sizes = [base] * num_keys
+    for k in np.argsort(u, kind="stable")[:extra]:
+        sizes[int(k)] += 1
+    return sizes
+
+
+def subsample_keys(keys: list[int], num_views: int) -> list[int]:
+    """At most ``num_views`` keyframes, evenly spaced along the order (first and last kept)."""
+    if len(keys) <= num_views:
+        return list(keys)
+    if num_views == 1:
+        return [keys[0]]
+    pos = np.round(np.linspace(0, len(keys) - 1, num_views)).astype(int)
+    return [keys[p] for p in pos]

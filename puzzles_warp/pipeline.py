@@ -1,0 +1,580 @@
+"""The Augmentor: Image-to-Clips and Clips-to-Clips on a Warp device.
+
+Every clip is planned on the host with vectorised NumPy over all views of all clips of a call
+(boxes, calibration, rotation candidates, 2D augmentation), then rendered with a fixed number of
+batched kernel launches for the whole call: one coverage launch scores every rotation candidate,
+one resample launch makes every view that shares its source's camera centre (exact), one splat
+launch (plus surface resolution and agreement) renders every view from another centre.
+
+Convention:
+    OpenCV pinhole; pixel ``(u, v)`` centred at ``(u, v)``; poses camera-to-world; depth z, 0 =
+    invalid. Every returned view is consistent with its source (DESIGN.md section 1) and its
+    metadata carries the measured agreement.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import augment2d, calibration, kernels, motion, rng
+from ._version import __version__
+from .camera import crop_intrinsics, homography, invert_pose, pixel_rays
+from .errors import InputError
+from .keyframes import select_keyframes, split_views, subsample_keys
+from .params import ClipParams
+from .patches import sample_boxes
+from .scene import Scene
+from .types import Clip, Frame, View
+
+EXACT_TOL = 1e-4
+"""Relative depth agreement required of crops and homographies (DESIGN.md section 1)."""
+
+MAX_TAPS = 4
+MAX_AUTO_RADIUS = 4
+
+
+@dataclass
+class _Spec:
+    """One clip to make: its seed, its groups of views (frame, count), and the cloud it renders."""
+
+    seed: int
+    groups: list[tuple[int, int]]
+    union: bool
+    meta: dict = field(default_factory=dict)
+
+
+class Augmentor:
+    """Makes clips from RGB-D frames on one Warp device.
+
+    Args:
+        device: ``None`` (first CUDA device if any, else CPU), ``"cpu"``, ``"cuda:N"``.
+    """
+
+    def __init__(self, device: Any = None):
+        self.device = kernels.resolve_device(device)
+
+    # --- public API ---------------------------------------------------------------------------
+    def scene(self, frames: Sequence[Frame] | Frame) -> Scene:
+        """Prepare frames once on the device for many clips (see :class:`Scene`)."""
+        if isinstance(frames, Frame):
+            frames = [frames]
+        return Scene(frames, self.device)
+
+    def image_to_clip(self, frame: Frame | Scene, params: ClipParams | dict | None = None, seed: int = 0) -> Clip:
+        """One clip of ``params.num_views`` views from one RGB-D frame (paper 3.1)."""
+        return self.image_to_clips([frame], params, [seed])[0]
+
+    def image_to_clips(
+        self, frames: Sequence[Frame | Scene] | Scene, params: ClipParams | dict | None = None, seeds: Sequence[int] = (0,)
+    ) -> list[Clip]:
+        """Many Image-to-Clips clips in one set of launches.
+
+        Args:
+            frames: one frame per clip (``len(frames) == len(seeds)``; frames may repeat), or a
+                single-frame ``Scene`` / a one-element list used for every seed.
+            params: shared clip parameters.
+            seeds: one seed per clip.
+        """
+        params = ClipParams.parse(params)
+        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        if isinstance(frames, Scene):
+            frames = [frames]
+        frames = list(frames)
+        if len(frames) == 1 and len(seeds) != 1:
+            frames = frames * len(seeds)
+        if len(frames) != len(seeds):
+            raise InputError(f"got {len(frames)} frames for {len(seeds)} seeds", "seeds")
+        if not seeds:
+            return []
+        if all(isinstance(f, Scene) for f in frames) and len({id(f) for f in frames}) == 1 and frames[0].num_frames == 1:
+            scene = frames[0]
+            index = [0] * len(seeds)
+        else:
+            scene, index = self._scene_of(frames)
+        specs = [_Spec(seed=s, groups=[(i, params.num_views)], union=False) for s, i in zip(seeds, index)]
+        clips = self._synthesize(scene, params, specs)
+        for c in clips:
+            c.meta["mode"] = "image_to_clips"
+        return clips
+
+    def clips_to_clips(self, frames: Sequence[Frame] | Scene, params: ClipParams | dict | None = None, seed: int = 0) -> Clip:
+        """One clip from N posed frames (paper 3.2): overlap matrix, keyframes, Image-to-Clips on
+        the keyframes, rotated and fixed-intrinsics views rendered from the union point cloud."""
+        return self.clips_to_clips_many(frames, params, [seed])[0]
+
+    def clips_to_clips_many(self, frames: Sequence[Frame] | Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> list[Clip]:
+        """Several Clips-to-Clips clips of one scene (different seeds) in one set of launches."""
+        params = ClipParams.parse(params)
+        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
+        O = scene.overlap_matrix(params.overlap_depth_threshold, params.overlap_stride)
+        keys_all = select_keyframes(O, params.eta, params.tau, params.rho)
+        keys = subsample_keys(keys_all, params.num_views)
+        specs = []
+        for s in seeds:
+            u = rng.uniform(rng.clip_keys([s]), rng.GROUP_SPLIT, len(keys))[0]
+            sizes = split_views(params.num_views, len(keys), u)
+            specs.append(
+                _Spec(
+                    seed=s,
+                    groups=list(zip(keys, sizes)),
+                    union=scene.num_frames > 1,
+                    meta={"keyframes": [int(k) for k in keys], "keyframes_selected": [int(k) for k in keys_all],
+                          "overlap_matrix": np.round(O.astype(np.float64), 6).tolist()},
+                )
+            )
+        clips = self._synthesize(scene, params, specs)
+        for c in clips:
+            c.meta["mode"] = "clips_to_clips"
+        return clips
+
+    def augment(self, frames: Sequence[Frame] | Frame | Scene, params: ClipParams | dict | None = None, seed: int = 0) -> Clip:
+        """Image-to-Clips for one frame, Clips-to-Clips for several."""
+        if isinstance(frames, Frame):
+            frames = [frames]
+        n = frames.num_frames if isinstance(frames, Scene) else len(frames)
+        if n == 0:
+            raise InputError("at least one frame is required", "frames")
+        if n == 1:
+            return self.image_to_clip(frames if isinstance(frames, Scene) else frames[0], params, seed)
+        return self.clips_to_clips(frames, params, seed)
+
+    def scene_clips(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> list[Clip]:
+        """Clips of a prepared scene, one per seed, batched: Image-to-Clips for a single-frame
+        scene, Clips-to-Clips otherwise (what the service calls on its hot path)."""
+        if scene.num_frames == 1:
+            return self.image_to_clips(scene, params, seeds)
+        return self.clips_to_clips_many(scene, params, seeds)
+
+    def overlap_matrix(self, frames: Sequence[Frame] | Scene, depth_threshold: float | None = None, stride: int = 1) -> np.ndarray:
+        """Overlap matrix (paper eq. 9) of posed frames: float32 ``[N, N]``, diagonal 1."""
+        scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
+        return scene.overlap_matrix(depth_threshold, stride).copy()
+
+    @staticmethod
+    def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: float = 0.7) -> list[int]:
+        """Keyframes of an overlap matrix, ordered (see :mod:`puzzles_warp.keyframes`)."""
+        return select_keyframes(O, eta, tau, rho)
+
+    # --- internals ----------------------------------------------------------------------------
+    def _scene_of(self, frames: list) -> tuple[Scene, list[int]]:
+        """One scene holding the distinct frames of an Image-to-Clips call, and each clip's index."""
+        distinct: list[Frame] = []
+        where: dict[int, int] = {}
+        index = []
+        for i, f in enumerate(frames):
+            if isinstance(f, Scene):
+                if f.num_frames != 1:
+                    raise InputError("image_to_clips takes single-frame scenes", f"frames[{i}]")
+                f = f.frames[0]
+            if not isinstance(f, Frame):
+                raise InputError(f"frames[{i}] must be a Frame, got {type(f).__name__}", f"frames[{i}]")
+            if id(f) not in where:
+                where[id(f)] = len(distinct)
+                distinct.append(f)
+            index.append(where[id(f)])
+        return Scene(distinct, self.device), index
+
+    def _synthesize(self, scene: Scene, params: ClipParams, specs: list[_Spec]) -> list[Clip]:
+        plan = _Plan.build(scene, params, specs)
+        out = plan.render_all(self.device)
+        return plan.clips(out)
+
+
+def _check_seed(seed: Any, field_name: str) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise InputError(f"seed must be an integer, got {type(seed).__name__}", field_name)
+    seed = int(seed)
+    if not 0 <= seed <= rng.SEED_MAX:
+        raise InputError(f"seed must be within [0, {rng.SEED_MAX}], got {seed}", field_name)
+    return seed
+
+
+class _Plan:
+    """Host-side plan of every view of a call: boxes, cameras, render mode; then its rendering."""
+
+    @classmethod
+    def build(cls, scene: Scene, params: ClipParams, specs: list[_Spec]) -> "_Plan":
+        self = cls()
+        self.scene, self.params, self.specs = scene, params, specs
+        Hout, Wout = params.resolution
+        self.res = (Hout, Wout)
+
+        # Views of all clips, flattened; keys depend only on (seed, view index in its clip).
+        clip_of, m_of, frame_of, keys, group_slices = [], [], [], [], []
+        offset = 0
+        for c, spec in enumerate(specs):
+            M = sum(n for _, n in spec.groups)
+            vk = rng.view_keys(rng.clip_keys([spec.seed]), M)[0]
+            m = 0
+            for f, n in spec.groups:
+                group_slices.append((offset, n, f))
+                clip_of += [c] * n
+                m_of += list(range(m, m + n))
+                frame_of += [f] * n
+                keys.append(vk[m:m + n])
+                m += n
+                offset += n
+        V = offset
+        self.V = V
+        self.clip_of = np.array(clip_of, dtype=np.int64)
+        self.m_of = np.array(m_of, dtype=np.int64)
+        self.frame_of = np.array(frame_of, dtype=np.int64)
+        self.keys = np.concatenate(keys).astype(np.uint64)
+        self.union = np.array([specs[c].union for c in clip_of], dtype=bool)
+
+        # 1. Ordered overlapping boxes, one schedule per group (an Image-to-Clips run each).
+        self.boxes = np.zeros((V, 4))
+        self.iou = np.ones(V)
+        self.iou_ref = np.full(V, -1)
+        self.iou_ok = np.ones(V, dtype=bool)
+        self.iou_range = np.ones((V, 2))
+        self.valid_fraction = np.zeros(V)
+        by_size: dict[int, list[tuple[int, int]]] = {}
+        for start, n, f in group_slices:
+            by_size.setdefault(n, []).append((start, f))
+        hw = np.array([scene.height, scene.width])
+        for n, members in by_size.items():
+            starts = np.array([s for s, _ in members])
+            idx = starts[:, None] + np.arange(n)[None, :]
+            bx = sample_boxes(
+                self.keys[idx], np.tile(hw, (len(members), 1)), scene.sats, np.array([f for _, f in members]), params
+            )
+            self.boxes[idx] = bx.boxes
+            self.iou[idx] = bx.iou
+            self.iou_ref[idx] = np.where(bx.ref >= 0, self.m_of[starts][:, None] + bx.ref, -1)
+            self.iou_ok[idx] = bx.iou_ok
+            self.iou_range[idx] = bx.iou_range[None, :, :]
+            self.valid_fraction[idx] = bx.valid_fraction
+
+        # 2. Patch samples: a G x G grid of source pixels inside each box.
+        G = params.coverage_samples
+        g = (np.arange(G) + 0.5) / G
+        bw = self.boxes[:, 2] - self.boxes[:, 0]
+        bh = self.boxes[:, 3] - self.boxes[:, 1]
+        su = self.boxes[:, 0:1, None] + g[None, None, :] * bw[:, None, None]  # [V, 1, G]
+        sv = self.boxes[:, 1:2, None] + g[None, :, None] * bh[:, None, None]  # [V, G, 1]
+        qx = np.clip(np.floor(su + 0.5), 0, scene.width - 1).astype(np.int64)
+        qy = np.clip(np.floor(sv + 0.5), 0, scene.height - 1).astype(np.int64)
+        qx, qy = np.broadcast_arrays(qx, qy)
+        qx = qx.reshape(V, -1)
+        qy = qy.reshape(V, -1)
+        fi = self.frame_of[:, None]
+        self.s_pts = scene.pts3d[fi, qy, qx].astype(np.float64)  # [V, G*G, 3]
+        self.s_nrm = scene.normals[fi, qy, qx]
+        self.s_depth = scene.depth[fi, qy, qx].astype(np.float64)
+        self.s_valid = self.s_depth > 0
+        self.s_q = np.stack([qx, qy], -1).astype(np.float64)
+        n_valid = self.s_valid.sum(axis=1)
+
+        # 3. Calibration.
+        K_src = scene.K[self.frame_of].astype(np.float64)
+        pose_src = scene.pose[self.frame_of].astype(np.float64)
+        self.K_src, self.pose_src = K_src, pose_src
+        self.K_crop = crop_intrinsics(K_src, self.boxes, self.res)
+        want_fixed = rng.uniform(self.keys, rng.CALIB_MODE) < params.fixed_intrinsics_prob
+        self.fixed = want_fixed & (n_valid >= calibration.MIN_POSE_POINTS)
+        self.calib_note = np.where(want_fixed & ~self.fixed, "too few valid points for the pose solve", None).astype(object)
+        self.dolly = np.zeros(V)
+        K_base = self.K_crop.copy()
+        pose_base = pose_src.copy()
+        fx_idx = np.flatnonzero(self.fixed)
+        if len(fx_idx):
+            # The focal is fixed per clip, by the width of the clip's first box.
+            first = np.zeros(len(specs), dtype=np.int64)
+            first[self.clip_of[::-1]] = np.arange(V)[::-1]
+            ref_w = self.boxes[first[self.clip_of[fx_idx]], 2] - self.boxes[first[self.clip_of[fx_idx]], 0]
+            kappa = calibration.focal_scale(params, ref_w)
+            K_fix = calibration.fixed_intrinsics(K_src[fx_idx], kappa, self.res)
+            rays = pixel_rays(K_src[fx_idx][:, None], self.s_q[fx_idx, :, 0], self.s_q[fx_idx, :, 1])
+            pose_fix, dolly = calibration.fixed_pose(
+                K_src[fx_idx], pose_src[fx_idx], self.boxes[fx_idx], K_fix, rays,
+                self.s_depth[fx_idx], self.s_valid[fx_idx], self.res,
+            )
+            K_base[fx_idx] = K_fix
+            pose_base[fx_idx] = pose_fix
+            self.dolly[fx_idx] = dolly
+        self.K_base, self.pose_base = K_base, pose_base
+
+        # 4. Centroid rotations: all candidates of all gated views scored by one coverage launch.
+        gate = (self.m_of > 0) & (rng.uniform(self.keys, rng.ROT_GATE) < params.rotation_prob)
+        self.rot_status = np.where(self.m_of == 0, "first_view", np.where(gate, "pending", "not_sampled")).astype(object)
+        enough = n_valid >= calibration.MIN_POSE_POINTS
+        self.rot_status[gate & ~enough] = "too_few_points"
+        self.rotated = np.zeros(V, dtype=bool)
+        self.rot_angle = np.full(V, np.nan)
+        self.rot_axis = np.zeros((V, 3))
+        self.centroid = np.zeros((V, 3))
+        self.front_cov = np.full(V, np.nan)
+        self.img_cov = np.full(V, np.nan)
+        self.pose_rot = pose_base.copy()
+        r_idx = np.flatnonzero(gate & enough)
+        if len(r_idx):
+            self._rotate(r_idx)
+
+        # 5. 2D augmentation as camera changes, then the render mode of each view.
+        self.aug = augment2d.sample(self.keys, params, K_base)
+        self.splat = self._needs_render()
+        self.K_final = np.zeros((V, 3, 3), np.float32)
+        self.pose_final = np.zeros((V, 4, 4), np.float32)
+        self.aug_outside = np.zeros(V)
+        self._finalize(np.arange(V), K_base, self.pose_rot)
+        self.hole_fraction = np.full(V, np.nan)
+        return self
+
+    def _needs_render(self) -> np.ndarray:
+        """Views from another centre than their source's (rotated, or dollied) are rendered; the
+        others are exact homographies of the source."""
+        return self.rotated | (self.fixed & (np.abs(self.dolly) > 1e-6 * self.s_depth.max(axis=1, initial=1.0)))
+
+    def _rotate(self, r_idx: np.ndarray) -> None:
+        params = self.params
+        C = params.rotation_candidates
+        axes, angles = motion.sample_rotations(self.keys[r_idx], params)
+        valid = self.s_valid[r_idx]
+        cnt = valid.sum(axis=1)
+        centroid = np.einsum("rn,rni->ri", valid, self.s_pts[r_idx]) / cnt[:, None]
+        cand = motion.centroid_rotation(self.pose_base[r_idx], centroid, axes, angles)  # [R, C, 4, 4]
+        pts = self.s_pts[r_idx][valid].astype(np.float32)
+        nrm = self.s_nrm[r_idx][valid].astype(np.float32)
+        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        ranges = np.repeat(np.stack([starts, starts + cnt], -1), C, axis=0).astype(np.int32)
+        Kc = np.repeat(self.K_base[r_idx], C, axis=0).astype(np.float32)
+        Pc = cand.reshape(-1, 4, 4).astype(np.float32)
+        front, img = kernels.coverage(
+            pts, nrm, Kc, Pc, self.res[0], self.res[1], params.theta_valid_deg, point_ranges=ranges, device=self.scene.device
+        )
+        front = np.asarray(front).reshape(len(r_idx), C)
+        img = np.asarray(img).reshape(len(r_idx), C)
+        best, passes = motion.choose_candidate(front, img, params)
+        # Report the chosen candidate's scores, or the best-scoring failure's when none passes.
+        report = np.where(best >= 0, best, np.argmax(np.minimum(front, img), axis=-1))
+        rows = np.arange(len(r_idx))
+        self.front_cov[r_idx] = front[rows, report]
+        self.img_cov[r_idx] = img[rows, report]
+        self.centroid[r_idx] = centroid
+        ok = best >= 0
+        self.rot_status[r_idx] = np.where(ok, "applied", "no_valid_candidate")
+        hit = r_idx[ok]
+        self.rotated[hit] = True
+        self.rot_angle[hit] = np.degrees(angles[rows[ok], best[ok]])
+        self.rot_axis[hit] = axes[rows[ok], best[ok]]
+        self.pose_rot[hit] = cand[rows[ok], best[ok]]
+
+    def _finalize(self, idx: np.ndarray, K: np.ndarray, pose: np.ndarray) -> None:
+        """Apply the views' 2D augmentation to cameras ``(K, pose)`` of views ``idx`` (float32 out),
+        and measure the part of each view that the augmentation moves outside the un-augmented
+        view (the corners a roll uncovers): those pixels are empty by design, not holes of the
+        camera motion, and do not count against ``max_hole_fraction``."""
+        sub = augment2d.Aug2D(**{k: getattr(self.aug, k)[idx] for k in vars(self.aug)})
+        Kf, Pf = augment2d.apply(K[idx], pose[idx], sub, self.res)
+        self.K_final[idx] = Kf.astype(np.float32)
+        self.pose_final[idx] = Pf.astype(np.float32)
+        Hout, Wout = self.res
+        n = 24
+        gu, gv = np.meshgrid((np.arange(n) + 0.5) / n * Wout - 0.5, (np.arange(n) + 0.5) / n * Hout - 0.5)
+        grid = np.stack([gu.ravel(), gv.ravel(), np.ones(n * n)])
+        Hm = homography(K[idx], pose[idx, :3, :3], Kf, Pf[:, :3, :3])
+        h = Hm @ grid
+        with np.errstate(all="ignore"):
+            x, y = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
+        inside = (h[:, 2] > 0) & (x >= -0.5) & (x < Wout - 0.5) & (y >= -0.5) & (y < Hout - 0.5)
+        self.aug_outside[idx] = 1.0 - inside.mean(axis=1)
+
+    # --- rendering ------------------------------------------------------------------------------
+    def render_all(self, device) -> dict[str, np.ndarray]:
+        V = self.V
+        Hout, Wout = self.res
+        out = {
+            "rgb": np.zeros((V, Hout, Wout, 3), np.uint8),
+            "depth": np.zeros((V, Hout, Wout), np.float32),
+            "valid": np.zeros((V, Hout, Wout), bool),
+            "stats": np.zeros((V, 3), np.float64),
+            "masked": np.zeros(V, np.int64),
+        }
+        todo = np.arange(V)
+        for _ in range(3):
+            if len(todo) == 0:
+                break
+            self._render(todo, out, device)
+            motion_holes = self.hole_fraction[todo] - self.aug_outside[todo]
+            over = todo[self.splat[todo] & (motion_holes > self.params.max_hole_fraction)]
+            if len(over) == 0:
+                break
+            # Too many holes: a rotated view drops its rotation; an unrotated fixed-intrinsics view
+            # falls back to the exact crop (varying intrinsics).
+            drop = over[self.rotated[over]]
+            self.rotated[drop] = False
+            self.rot_status[drop] = "too_many_holes"
+            self.pose_rot[drop] = self.pose_base[drop]
+            back = over[~np.isin(over, drop)]
+            self.fixed[back] = False
+            self.calib_note[back] = "too many holes in the rendered fixed-intrinsics view"
+            self.K_base[back] = self.K_crop[back]
+            self.pose_base[back] = self.pose_src[back]
+            self.pose_rot[back] = self.pose_src[back]
+            self.dolly[back] = 0.0
+            self.splat = self._needs_render()
+            self._finalize(over, self.K_base, self.pose_rot)
+            self.hole_fraction[back] = np.nan
+            todo = over
+        return out
+
+    def _render(self, idx: np.ndarray, out: dict, device) -> None:
+        scene = self.scene
+        Hout, Wout = self.res
+        hs = idx[~self.splat[idx]]
+        ss = idx[self.splat[idx]]
+        K32 = self.K_final
+        P32 = self.pose_final
+        if len(hs):
+            f = self.frame_of[hs]
+            Hm = homography(scene.K[f], scene.pose[f, :3, :3], K32[hs], P32[hs, :3, :3]).astype(np.float32)
+            ratio = scene.K[f, 0, 0].astype(np.float64) / K32[hs, 0, 0]
+            taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
+            rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, Hm, f.astype(np.int32), Hout, Wout, taps=taps, device=device)
+            _, _, stats = kernels.agreement(
+                depth, K32[hs], P32[hs], f.astype(np.int32), scene.d_depth, scene.d_K, scene.d_pose,
+                rel_tol=EXACT_TOL, neighbourhood=False, device=device,
+            )
+            out["rgb"][hs] = _np(rgb)
+            out["depth"][hs] = _np(depth)
+            out["valid"][hs] = _np(valid)
+            out["stats"][hs] = _np(stats)
+            out["masked"][hs] = 0
+        if len(ss):
+            f = self.frame_of[ss]
+            if self.union[ss].all():
+                ranges = np.tile([0, scene.num_points], (len(ss), 1))
+            else:
+                ranges = np.where(self.union[ss][:, None], [0, scene.num_points], scene.point_range[f])
+            radius = self._radius(ss)
+            _, splat_depth, _, index = kernels.splat(
+                scene.d_points, scene.d_colors, K32[ss], P32[ss], Hout, Wout, radius=radius,
+                point_ranges=ranges.astype(np.int32), return_index=True, device=device,
+            )
+            depth, rgb, valid, source = kernels.resolve_surface(
+                index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
+                scene.d_pts3d, scene.d_depth, scene.d_rgb, scene.d_K, scene.d_pose, K32[ss], P32[ss], device=device,
+            )
+            # Holes: pixels that no point covered and no neighbour's surface filled.
+            covered = _np(kernels.count_per_view(source, device=device))
+            self.hole_fraction[ss] = 1.0 - covered / float(Hout * Wout)
+            agree, _, pre = kernels.agreement(
+                depth, K32[ss], P32[ss], source, scene.d_depth, scene.d_K, scene.d_pose,
+                rel_tol=EXACT_TOL, neighbourhood=True, device=device,
+            )
+            kernels.mask_disagreeing(agree, depth, valid, device=device)
+            _, _, post = kernels.agreement(
+                depth, K32[ss], P32[ss], source, scene.d_depth, scene.d_K, scene.d_pose,
+                rel_tol=EXACT_TOL, neighbourhood=True, device=device,
+            )
+            pre = _np(pre)
+            post = _np(post)
+            out["rgb"][ss] = _np(rgb)
+            out["depth"][ss] = _np(depth)
+            out["valid"][ss] = _np(valid)
+            out["stats"][ss] = post
+            out["masked"][ss] = (pre[:, 0] - post[:, 0]).astype(np.int64)
+
+    def _radius(self, ss: np.ndarray) -> np.ndarray:
+        """Per-view splat radius: enough for the view's magnification of the source's points."""
+        if self.params.splat_radius is not None:
+            return np.full(len(ss), self.params.splat_radius, np.int32)
+        P = self.pose_final[ss].astype(np.float64)
+        Tinv = invert_pose(P)
+        Xc = np.einsum("vij,vnj->vni", Tinv[:, :3, :3], self.s_pts[ss]) + Tinv[:, None, :3, 3]
+        z_view = Xc[..., 2]
+        ok = self.s_valid[ss] & (z_view > 1e-6)
+        f_view = self.K_final[ss, 0, 0].astype(np.float64)[:, None]
+        f_src = self.K_src[ss, 0, 0][:, None]
+        mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth[ss], 1.0))
+        med = _masked_median(mag, ok)
+        med = np.where(np.isfinite(med), med, 1.0)
+        return np.clip(np.ceil(np.maximum(med - 1.0, 0.0) / 2.0), 0, MAX_AUTO_RADIUS).astype(np.int32)
+
+    # --- output ---------------------------------------------------------------------------------
+    def clips(self, out: dict) -> list[Clip]:
+        params_json = self.params.model_dump(mode="json")
+        clips = [Clip(views=[], meta={}) for _ in self.specs]
+        for v in range(self.V):
+            c = int(self.clip_of[v])
+            n_valid = int(out["stats"][v, 0])
+            agree = int(out["stats"][v, 1])
+            meta = {
+                "index": int(self.m_of[v]),
+                "source_frame": int(self.frame_of[v]),
+                "box": [float(x) for x in self.boxes[v]],
+                "iou": float(self.iou[v]),
+                "iou_ref": int(self.iou_ref[v]),
+                "iou_range": [float(x) for x in self.iou_range[v]],
+                "iou_in_schedule": bool(self.iou_ok[v]),
+                "box_valid_fraction": float(self.valid_fraction[v]),
+                "calibration": "fixed" if self.fixed[v] else "varying",
+                "calibration_note": self.calib_note[v],
+                "dolly": float(self.dolly[v]) if self.fixed[v] else None,
+                "rotation": None
+                if not self.rotated[v]
+                else {
+                    "angle_deg": float(self.rot_angle[v]),
+                    "axis": [float(x) for x in self.rot_axis[v]],
+                    "centroid": [float(x) for x in self.centroid[v]],
+                },
+                "rotation_status": str(self.rot_status[v]),
+                "front_cov": None if not np.isfinite(self.front_cov[v]) else float(self.front_cov[v]),
+                "img_cov": None if not np.isfinite(self.img_cov[v]) else float(self.img_cov[v]),
+                "render": "splat" if self.splat[v] else "homography",
+                "hole_fraction": None if not (self.splat[v] and np.isfinite(self.hole_fraction[v])) else float(self.hole_fraction[v]),
+                "outside_fraction_2d": float(self.aug_outside[v]),
+                "augment_2d": self.aug.meta(v),
+                "agreement": {
+                    "mode": "sampled" if self.splat[v] else "exact",
+                    "rel_tol": EXACT_TOL,
+                    "valid_pixels": n_valid,
+                    "agree_fraction": 1.0 if n_valid == 0 else agree / n_valid,
+                    "max_rel_err": float(out["stats"][v, 2]),
+                    "masked_pixels": int(out["masked"][v]),
+                },
+            }
+            clips[c].views.append(
+                View(
+                    rgb=out["rgb"][v],
+                    depth=out["depth"][v],
+                    valid=out["valid"][v],
+                    K=self.K_final[v].copy(),
+                    camera_pose=self.pose_final[v].copy(),
+                    meta=meta,
+                )
+            )
+        for c, spec in enumerate(self.specs):
+            clips[c].meta.update(
+                {
+                    "seed": spec.seed,
+                    "params": params_json,
+                    "version": __version__,
+                    "device": str(self.scene.device),
+                    "num_source_frames": self.scene.num_frames,
+                    "source_size": [self.scene.height, self.scene.width],
+                    **spec.meta,
+                }
+            )
+        return clips
+
+
+def _np(a: Any) -> np.ndarray:
+    return a.numpy() if hasattr(a, "numpy") and not isinstance(a, np.ndarray) else np.asarray(a)
+
+
+def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``x`` where ``mask`` (NaN for rows without any)."""
+    y = np.where(mask, x, np.nan)
+    with np.errstate(all="ignore"):
+        cnt = mask.sum(axis=-1)
+        med = np.full(x.shape[:-1], np.nan)
+        ok = cnt > 0
+        if np.any(ok):
+            med[ok] = np.nanmedian(y[ok], axis=-1)
+    return med

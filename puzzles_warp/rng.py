@@ -1,0 +1,79 @@
+"""Counter-based random numbers: one seed in, per-clip and per-view streams out, all vectorised.
+
+A value is a pure function of ``(seed, view, stream, counter)`` (splitmix64 mixing), so a clip does
+not depend on what else shares its batch, on the batch order or on how many numbers another view
+drew; and the numbers of B clips x M views are drawn with a handful of NumPy calls, not B*M
+generator objects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+
+SEED_MAX = 2**63 - 1
+"""Largest accepted seed (JSON-safe as a signed 64-bit integer)."""
+
+# Stream ids: one per independent random decision, so adding a decision never shifts another's numbers.
+BOX_SCALE, BOX_POS_X, BOX_POS_Y, BOX_REF, BOX_IOU = 1, 2, 3, 4, 5
+CALIB_MODE = 10
+ROT_GATE, ROT_ANGLE_U, ROT_ANGLE_N1, ROT_ANGLE_N2, ROT_AXIS = 20, 21, 22, 23, 24
+AFF_GATE, AFF_ROT, AFF_SHIFT, AFF_SCALE, PERSP_GATE, PERSP = 30, 31, 32, 33, 34, 35
+GROUP_SPLIT = 40
+
+
+def mix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    x = np.asarray(x, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> _S30)) * _M1
+        x = (x ^ (x >> _S27)) * _M2
+        return x ^ (x >> _S31)
+
+
+def clip_keys(seeds) -> np.ndarray:
+    """Keys ``[B]`` of clips from integer seeds in ``[0, SEED_MAX]``."""
+    s = np.asarray(seeds, dtype=np.int64)
+    if np.any(s < 0):
+        raise ValueError("seeds must be non-negative")
+    with np.errstate(over="ignore"):
+        return mix64(s.astype(np.uint64) * _GOLDEN + np.uint64(1))
+
+
+def view_keys(clip_key: np.ndarray, num_views: int) -> np.ndarray:
+    """Keys ``[B, M]`` of the views of each clip."""
+    m = np.arange(num_views, dtype=np.uint64) + np.uint64(1)
+    with np.errstate(over="ignore"):
+        return mix64(np.asarray(clip_key, np.uint64)[..., None] ^ (m * _GOLDEN))
+
+
+def uniform(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
+    """Uniform floats in ``[0, 1)``: shape ``keys.shape`` (n None) or ``keys.shape + (n,)``."""
+    keys = np.asarray(keys, np.uint64)
+    with np.errstate(over="ignore"):
+        k = mix64(keys ^ (np.uint64(stream) * _M2))
+        if n is None:
+            h = mix64(k + _GOLDEN)
+        else:
+            c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
+            h = mix64(k[..., None] + c)
+    return (h >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def normal(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
+    """Standard normal floats (Box-Muller on two streams derived from ``stream``)."""
+    u1 = uniform(keys, stream * 2 + 1000, n)
+    u2 = uniform(keys, stream * 2 + 1001, n)
+    return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+
+
+def unit_vectors(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
+    """Uniform random unit 3-vectors (normalised Gaussian, paper: n ~ N(0, I), |n| = 1)."""
+    g = np.stack([normal(keys, stream * 3 + k, n) for k in range(3)], axis=-1)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    # A zero-length Gaussian draw has probability 0 but would give NaN; map it to +z.
+    return np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), np.array([0.0, 0.0, 1.0]))

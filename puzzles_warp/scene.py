@@ -1,0 +1,102 @@
+"""A Scene: frames prepared once for many clips, resident on one Warp device.
+
+Preparing a scene unprojects and estimates normals on the device, compacts the valid points of
+all frames into one cloud (the union cloud of Clips-to-Clips), builds summed-area tables for box
+scoring and keeps host copies of what the host-side planning reads. Clips then only launch
+kernels on data that is already there.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import warp as wp
+
+from . import kernels
+from .errors import InputError
+from .patches import valid_sat
+from .types import Frame
+
+
+class Scene:
+    """Frames of one size on one device, with derived data.
+
+    Attributes:
+        frames: the input frames.
+        num_frames, height, width: sizes.
+        device: the Warp device holding the arrays.
+        rgb, depth, K, pose: stacked host arrays ``[N, ...]`` (float32 / uint8).
+        pts3d, normals: ``[N, H, W, 3]`` host copies of the world points and normals.
+        point_range: ``[N, 2]`` int32 range of each frame's valid points in the union cloud.
+        d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
+            ``d_pts3d`` vec3 ``[N, H, W]``, ``d_points``, ``d_colors``, ``d_normals``, ``d_point_frame``,
+            ``d_point_pixel``: the union cloud of valid points, their frame and flat pixel index).
+    """
+
+    def __init__(self, frames: Sequence[Frame], device: Any = None):
+        frames = list(frames)
+        if not frames:
+            raise InputError("at least one frame is required", "frames")
+        for i, f in enumerate(frames):
+            if not isinstance(f, Frame):
+                raise InputError(f"frames[{i}] must be a Frame, got {type(f).__name__}", f"frames[{i}]")
+        H, W = frames[0].height, frames[0].width
+        for i, f in enumerate(frames):
+            if (f.height, f.width) != (H, W):
+                raise InputError(
+                    f"frames[{i}] is {f.height}x{f.width}, frames[0] is {H}x{W}: frames of a scene share one size",
+                    f"frames[{i}]",
+                )
+        self.frames = frames
+        self.num_frames = len(frames)
+        self.height, self.width = H, W
+        self.device = kernels.resolve_device(device)
+        dev = self.device
+        self.rgb = np.stack([f.rgb for f in frames])
+        self.depth = np.stack([f.depth for f in frames])
+        self.K = np.stack([f.K for f in frames]).astype(np.float32)
+        self.pose = np.stack([f.pose for f in frames]).astype(np.float32)
+        self.valid = self.depth > 0
+        self.sats = [valid_sat(v) for v in self.valid]
+
+        self.d_rgb = wp.array(self.rgb, dtype=wp.vec3ub, device=dev)
+        self.d_depth = wp.array(self.depth, dtype=wp.float32, device=dev)
+        self.d_K = wp.array(self.K, dtype=wp.mat33, device=dev)
+        self.d_pose = wp.array(self.pose, dtype=wp.mat44, device=dev)
+        d_valid = wp.array(self.valid, dtype=wp.bool, device=dev)
+        d_pts = kernels.unproject(self.d_depth, self.d_K, self.d_pose, device=dev)
+        centres = wp.array(np.ascontiguousarray(self.pose[:, :3, 3]), dtype=wp.vec3, device=dev)
+        d_nrm = kernels.normals(d_pts, d_valid, centres, device=dev)
+        self.d_pts3d = d_pts
+        self.pts3d = d_pts.numpy().reshape(self.num_frames, H, W, 3)
+        self.normals = d_nrm.numpy().reshape(self.num_frames, H, W, 3)
+
+        flat = np.flatnonzero(self.valid.reshape(-1))
+        counts = self.valid.reshape(self.num_frames, -1).sum(axis=1)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.point_range = np.stack([starts, starts + counts], axis=1).astype(np.int32)
+        self.num_points = int(len(flat))
+        point_frame = (flat // (H * W)).astype(np.int32)
+        self.d_points = wp.array(self.pts3d.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
+        self.d_normals = wp.array(self.normals.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
+        self.d_colors = wp.array(self.rgb.reshape(-1, 3)[flat], dtype=wp.vec3ub, device=dev)
+        self.d_point_frame = wp.array(point_frame, dtype=wp.int32, device=dev)
+        self.d_point_pixel = wp.array((flat % (H * W)).astype(np.int32), dtype=wp.int32, device=dev)
+        self._overlap_cache: dict[tuple, np.ndarray] = {}
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held on the device (for byte-bounded caches)."""
+        n = self.num_frames * self.height * self.width
+        return n * (3 + 4 + 12) + self.num_points * (12 + 12 + 3 + 4 + 4) + self.num_frames * (36 + 64)
+
+    def overlap_matrix(self, depth_threshold: float | None, stride: int = 1) -> np.ndarray:
+        """Overlap matrix of the scene's frames (cached per threshold and stride)."""
+        key = (None if depth_threshold is None else float(depth_threshold), int(stride))
+        if key not in self._overlap_cache:
+            O = kernels.overlap_matrix(
+                self.d_depth, self.d_K, self.d_pose, depth_threshold, stride=stride, device=self.device
+            )
+            self._overlap_cache[key] = np.asarray(O.numpy() if isinstance(O, wp.array) else O, dtype=np.float32)
+        return self._overlap_cache[key]

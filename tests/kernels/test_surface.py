@@ -1,0 +1,179 @@
+"""resolve_surface, mask_disagreeing and count_per_view against their twins and the geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from puzzles_warp import kernels
+from puzzles_warp.kernels import reference as ref
+from puzzles_warp.samples import SampleScene, intrinsics, trajectory
+
+
+def _scene_inputs(rgb, depth, K, pose):
+    """Union-cloud arrays of one frame, as the pipeline builds them."""
+    pts = ref.unproject(depth[None], K[None], pose[None])
+    valid = depth[None] > 0
+    nrm = ref.normals(pts, valid, pose[None, :3, 3])
+    flat = np.flatnonzero(valid.reshape(-1))
+    return {
+        "points": pts.reshape(-1, 3)[flat],
+        "normals": nrm.reshape(-1, 3)[flat],
+        "colors": rgb.reshape(-1, 3)[flat],
+        "point_frame": np.zeros(len(flat), np.int32),
+        "point_pixel": flat.astype(np.int32),
+        "src_pts": pts,
+        "src_depth": depth[None],
+        "src_rgb": rgb[None],
+        "src_K": K[None],
+        "src_pose": pose[None],
+    }
+
+
+def _render(inp, Kv, Pv, H, W, device, radius=0):
+    _, zs, _, idx = kernels.splat(inp["points"], inp["colors"], Kv, Pv, H, W, radius=radius, return_index=True, device=device)
+    args = (idx, zs, inp["points"], inp["normals"], inp["point_frame"], inp["point_pixel"], inp["src_pts"],
+            inp["src_depth"], inp["src_rgb"], inp["src_K"], inp["src_pose"], Kv, Pv)
+    return args, kernels.resolve_surface(*args, device=device)
+
+
+def _orbit(pose, centre, angle_deg, axis=(0.0, 1.0, 0.0)):
+    from puzzles_warp.camera import make_pose, rodrigues
+
+    R = rodrigues(np.asarray(axis, float), np.radians(angle_deg))
+    T = make_pose(R, centre - R @ centre)
+    return (T @ pose).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    scene = SampleScene(0)
+    H, W = 36, 48
+    K = intrinsics(H, W)
+    pose = trajectory(1, "orbit")[0]
+    rgb, depth = scene.render(pose, K, H, W)
+    return scene, rgb, depth, K, pose
+
+
+def test_matches_twin_on_sample_scene(small_scene, device):
+    scene, rgb, depth, K, pose = small_scene
+    inp = _scene_inputs(rgb, depth, K, pose)
+    centre = inp["points"].mean(0)
+    Pv = np.stack([pose, _orbit(pose, centre, 25), _orbit(pose, centre, -40, (1, 0, 0))])
+    Kv = np.stack([K, K * np.array([[1.6, 1, 1.6], [1, 1.6, 1.6], [1, 1, 1]], np.float32), K])
+    args, (d, c, v, s) = _render(inp, Kv, Pv, 36, 48, device)
+    rd, rc, rv, rs = ref.resolve_surface(*args)
+    # float32 kernel vs float64 twin: a ray within ~1e-6 of a triangle edge or of the edge_rel
+    # bound can be decided differently, so allow 1 % of pixels to differ in validity; where both
+    # resolve, depths agree to float32 rounding of a ~3 m ray (1e-5 relative) and colours to 1
+    # level (barycentric weights rounded the other way).
+    assert np.mean(v != rv) < 0.01
+    both = v & rv
+    assert both.sum() > 0.5 * v.size
+    np.testing.assert_allclose(d[both], rd[both], rtol=1e-5)
+    assert np.abs(c[both].astype(int) - rc[both].astype(int)).max() <= 1
+    assert np.mean(s == rs) > 0.99
+
+
+def test_resolved_pixels_lie_on_the_source_surface(small_scene, device):
+    scene, rgb, depth, K, pose = small_scene
+    H, W = 72, 96
+    K2 = intrinsics(H, W)
+    rgb, depth = scene.render(pose, K2, H, W)
+    inp = _scene_inputs(rgb, depth, K2, pose)
+    centre = inp["points"].mean(0)
+    Pv = np.stack([_orbit(pose, centre, a) for a in (0, 20, 45, -35)])
+    Kv = np.stack([K2] * 4)
+    _, (d, c, v, s) = _render(inp, Kv, Pv, H, W, device)
+    # Every resolved pixel lies on a source triangle between exact surface samples: on the
+    # procedural room's planes that is the surface itself, up to the chord of a 2x2 cell across
+    # a box edge (cells straddling a crease stay within a few mm at this resolution).
+    for i in range(4):
+        X = np.asarray(ref.unproject(d[i:i + 1], Kv[i:i + 1], Pv[i:i + 1]))[0][v[i]]
+        dist = scene.surface_distance(X.reshape(-1, 3))
+        assert np.median(dist) < 1e-4
+        assert np.quantile(dist, 0.99) < 0.01
+    # ... and agrees with its source in the agreement kernel's neighbourhood mode, every pixel.
+    _, _, stats = kernels.agreement(d, Kv, Pv, s, inp["src_depth"], inp["src_K"], inp["src_pose"],
+                                    neighbourhood=True, device=device)
+    assert np.all(stats[:, 1] == stats[:, 0])
+
+
+def test_real_frame_agrees_everywhere(tum_frame, device):
+    rgb = np.ascontiguousarray(tum_frame["rgb"][::4, ::4])
+    depth = np.ascontiguousarray(tum_frame["depth"][::4, ::4])
+    K = tum_frame["K"].copy()
+    K[:2] /= 4  # every 4th pixel: pixel j of the subsampled frame is pixel 4j of the original
+    pose = np.eye(4, dtype=np.float32)
+    inp = _scene_inputs(rgb, depth, K, pose)
+    centre = inp["points"].mean(0)
+    Pv = np.stack([_orbit(pose, centre, a, ax) for a, ax in ((0, (0, 1, 0)), (30, (0, 1, 0)), (25, (1, 0, 0)))])
+    Kv = np.stack([K] * 3)
+    _, (d, c, v, s) = _render(inp, Kv, Pv, 120, 160, device)
+    # Real Kinect depth is noisy and quantised; the triangles are the source's own samples, so
+    # the agreement is still exact in neighbourhood mode (float rounding only).
+    _, _, stats = kernels.agreement(d, Kv, Pv, s, inp["src_depth"], inp["src_K"], inp["src_pose"],
+                                    neighbourhood=True, device=device)
+    assert np.all(stats[:, 1] == stats[:, 0])
+    # The source camera itself sees its own valid pixels back: almost all resolve.
+    assert v[0].sum() >= 0.95 * (depth > 0).sum() - 4 * (120 + 160)
+
+
+def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
+    # A near plane (z = 1) in front of a far one (z = 4); the view moves 0.5 forward, so the near
+    # plane is magnified 2x (its splats land on every other pixel) while the far plane only grows
+    # 1.14x (dense splats): at radius 0 far points win in the gaps between near ones.
+    H, W = 24, 32
+    K = np.array([[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]], np.float32)
+    depth = np.full((H, W), 4.0, np.float32)
+    depth[9:15, 12:20] = 1.0
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[depth == 1.0] = (255, 0, 0)
+    rgb[depth == 4.0] = (0, 0, 255)
+    pose = np.eye(4, dtype=np.float32)
+    inp = _scene_inputs(rgb, depth, K, pose)
+    Pv = pose.copy()
+    Pv[2, 3] = 0.5
+    args, (d, c, v, s) = _render(inp, K[None], Pv[None], H, W, device)
+    zs = args[1][0]
+    near = np.zeros((H, W), bool)
+    near[8:16, 10:22] = True  # inside the near plane's image: u' = 2u - 15.5, v' = 2v - 11.5
+    assert (zs[near] > 3.0).any(), "the test needs bleed-through in the raw splat"
+    np.testing.assert_allclose(d[0][near], 0.5, rtol=1e-5)
+    assert np.all(c[0][near] == [255, 0, 0])
+
+
+def test_empty_and_degenerate(device):
+    K = np.eye(3, dtype=np.float32)
+    K[0, 0] = K[1, 1] = 1
+    args = (np.full((2, 1, 1), -1, np.int32), np.zeros((2, 1, 1), np.float32), np.zeros((0, 3), np.float32),
+            np.zeros((0, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((1, 1, 1, 3), np.float32),
+            np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1, 3), np.uint8), K[None], np.eye(4, dtype=np.float32)[None],
+            np.stack([K, K]), np.stack([np.eye(4, dtype=np.float32)] * 2))
+    d, c, v, s = kernels.resolve_surface(*args, device=device)
+    assert d.shape == (2, 1, 1) and not v.any() and np.all(s == -1) and np.all(c == 255)
+    zero = (np.zeros((0, 4, 4), np.int32), np.zeros((0, 4, 4), np.float32)) + args[2:11] + (
+        np.zeros((0, 3, 3), np.float32), np.zeros((0, 4, 4), np.float32))
+    d, c, v, s = kernels.resolve_surface(*zero, device=device)
+    assert d.shape == (0, 4, 4)
+
+
+def test_mask_and_count(device, rng):
+    import warp as wp
+
+    valid = rng.random((3, 5, 7)) < 0.6
+    agree = rng.random((3, 5, 7)) < 0.7
+    depth = np.where(valid, 2.0, 0.0).astype(np.float32)
+    wd = wp.array(depth, dtype=wp.float32, device=device)
+    wv = wp.array(valid, dtype=wp.bool, device=device)
+    kernels.mask_disagreeing(agree, wd, wv, device=device)
+    keep = valid & agree
+    assert np.array_equal(wv.numpy(), keep)
+    assert np.array_equal(wd.numpy() > 0, keep)
+    np.testing.assert_array_equal(kernels.count_per_view(keep, device=device), keep.sum(axis=(1, 2)))
+    np.testing.assert_array_equal(kernels.count_per_view(np.zeros((0, 2, 2), bool), device=device), np.zeros(0))
+
+
+def test_count_index_maps(device):
+    source = np.array([[[-1, 0, 2], [1, -1, -1]], [[-1, -1, -1], [-1, -1, 5]]], np.int32)
+    np.testing.assert_array_equal(kernels.count_per_view(source, device=device), [3, 1])
