@@ -75,6 +75,7 @@ def _search(
     src_K: wp.array(dtype=wp.mat33),
     src_pose: wp.array(dtype=wp.mat44),
     edge_rel: float,
+    min_cos: float,
 ) -> _Hit:
     """Nearest hit of the ray (origin c, direction ray) on the source surface around point j."""
     hit = _Hit()
@@ -140,6 +141,12 @@ def _search(
                 if lo <= 0.0 or hi > lo * (1.0 + edge_rel):
                     continue
                 A = src_pts[f, y0 + tri, x0 + tri] - c
+                # A triangle seen edge-on from its own camera is a skin across an occlusion edge
+                # (foreground and background a few per cent apart in depth), not a surface.
+                nt = wp.cross(P10 - A, P01 - A)
+                view_dir = (A + P10 + P01) / 3.0 - (cs - c)
+                if wp.abs(wp.dot(nt, view_dir)) < min_cos * wp.length(nt) * wp.length(view_dir):
+                    continue
                 h = _ray_triangle(ray, A, P10, P01)
                 if h[0] > 0.0 and (hit.t < 0.0 or h[0] < hit.t):
                     hit.t = h[0]
@@ -167,6 +174,7 @@ def _resolve_kernel(
     pose: wp.array(dtype=wp.mat44),
     point_pixel: wp.array(dtype=wp.int32),
     edge_rel: float,
+    min_cos: float,
     fill_radius: int,
     background: wp.vec3ub,
     depth: wp.array3d(dtype=wp.float32),
@@ -190,7 +198,7 @@ def _resolve_kernel(
     # far point seen through a gap between the splats of a nearer, magnified surface.
     suspect = i < 0
     if i >= 0:
-        best = _search(i, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel)
+        best = _search(i, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel, min_cos)
         z_own = splat_depth[v, y, x]
         for dy in range(-1, 2):
             for dx in range(-1, 2):
@@ -221,7 +229,7 @@ def _resolve_kernel(
                     if j < 0 or j == last or j == i:
                         continue
                     last = j
-                    h = _search(j, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel)
+                    h = _search(j, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel, min_cos)
                     if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
                         best = h
     if best.t > 0.0:
@@ -305,6 +313,7 @@ def resolve_surface(
     camera_pose: Any,
     *,
     edge_rel: float = 0.05,
+    min_cos: float = 0.1,
     fill_radius: int = 2,
     background: Sequence[int] = (255, 255, 255),
     device: Any = None,
@@ -334,6 +343,9 @@ def resolve_surface(
         K: ``[V, 3, 3]``; camera_pose: ``[V, 4, 4]`` camera-to-world, of the views.
         edge_rel: largest relative depth spread of a triangle's corners that still counts as one
             surface (sensor noise is ~1 %; occlusion edges are far above 5 %).
+        min_cos: smallest |cos| between a triangle's normal and its own camera's viewing ray:
+            triangles seen nearly edge-on (beyond ~84 degrees) are skins across occlusion edges
+            whose depths happen to lie within ``edge_rel``.
         fill_radius: pixels whose own winner gives no hit (or that no point covered) try the
             winners of neighbours up to this many pixels away, nearest ring first: gaps between
             splats on magnified surfaces close, disocclusions (no source triangle) stay empty.
@@ -387,6 +399,7 @@ def resolve_surface(
                 to_warp(camera_pose, wp.mat44, dev, "camera_pose"),
                 to_warp(point_pixel, wp.int32, dev, "point_pixel"),
                 float(edge_rel),
+                float(min_cos),
                 int(fill_radius),
                 bg,
             ],
@@ -398,7 +411,7 @@ def resolve_surface(
 
 def resolve_surface_reference(
     index, splat_depth, points, normals, point_frame, point_pixel, src_pts, src_depth, src_rgb, src_K, src_pose, K,
-    camera_pose, *, edge_rel=0.05, fill_radius=2, background=(255, 255, 255),
+    camera_pose, *, edge_rel=0.05, min_cos=0.1, fill_radius=2, background=(255, 255, 255),
 ):
     """NumPy twin of :func:`resolve_surface` (per-pixel Python loops: small test images only)."""
     index = np.asarray(index)
@@ -466,8 +479,13 @@ def resolve_surface_reference(
                     ds = [sd[f, y0 + tri, x0 + tri], sd[f, y0, x0 + 1], sd[f, y0 + 1, x0]]
                     if min(ds) <= 0 or max(ds) > min(ds) * (1 + edge_rel):
                         continue
-                    verts = [src_pts[f, y0 + tri, x0 + tri], src_pts[f, y0, x0 + 1], src_pts[f, y0 + 1, x0]]
-                    h = ray_triangle(ray, *[vv.astype(np.float64) - c for vv in verts])
+                    verts = [src_pts[f, y0 + tri, x0 + tri].astype(np.float64) - c, src_pts[f, y0, x0 + 1].astype(np.float64) - c,
+                             src_pts[f, y0 + 1, x0].astype(np.float64) - c]
+                    nt = np.cross(verts[1] - verts[0], verts[2] - verts[0])
+                    view_dir = sum(verts) / 3.0 - (Ts[:3, 3] - c)
+                    if abs(nt @ view_dir) < min_cos * np.linalg.norm(nt) * np.linalg.norm(view_dir):
+                        continue
+                    h = ray_triangle(ray, *verts)
                     if h is not None and (best is None or h[0] < best[0]):
                         best = (h[0], h[1], h[2], x0, y0, tri, f)
         return best

@@ -1,0 +1,231 @@
+"""HTTP client of the puzzles-warp service (httpx, one keep-alive connection pool).
+
+Example::
+
+    from puzzles_warp.client import Client
+    with Client("http://127.0.0.1:8000", token=None) as c:
+        scene = c.upload_scene(frames)                      # content-addressed id
+        clip = c.clip(scene, seed=0, params={"num_views": 8, "resolution": [224, 224]})
+        views = clip.to_dust3r_views()
+
+Requests are retried with exponential backoff (and jitter) on 429, 503 and connection errors,
+waiting at least the server's Retry-After. Retrying is safe: a clip is a pure function of
+(scene, params, seed), and uploads are content-addressed.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import json
+import random
+import time
+from typing import Any, Sequence
+
+import httpx
+
+from . import codec
+from .params import ClipParams
+from .types import Clip, Frame
+
+RETRY_STATUSES = (429, 503)
+
+
+class ServiceError(Exception):
+    """The service answered with an error.
+
+    Attributes:
+        status: HTTP status.
+        code: the error's code (``"scene_not_found"``, ``"invalid_value"``, ``"queue_full"``, ...).
+        message: the server's explanation.
+        field: the offending input, if the server named one.
+    """
+
+    def __init__(self, status: int, code: str, message: str, field: str | None = None):
+        super().__init__(f"{status} {code}: {message}" + (f" (field {field})" if field else ""))
+        self.status = status
+        self.code = code
+        self.message = message
+        self.field = field
+
+
+class NotFound(ServiceError):
+    """404: unknown scene (evicted from a server without a store, deleted, or never uploaded)."""
+
+
+class Unavailable(ServiceError):
+    """429 or 503 still answered after every retry."""
+
+
+class Client:
+    """Client of one service.
+
+    Args:
+        url: base URL, e.g. ``http://127.0.0.1:8000``.
+        token: bearer token, if the server requires one.
+        timeout: seconds per HTTP request (connect, read, write).
+        retries: retries after the first attempt on 429, 503 and connection errors.
+        backoff_s: first backoff delay; doubled each retry (with jitter), capped by ``max_backoff_s``.
+        max_backoff_s: largest delay between retries (Retry-After is honoured up to 60 s).
+        transport: an httpx transport (tests).
+    """
+
+    def __init__(self, url: str, token: str | None = None, *, timeout: float = 60.0, retries: int = 8,
+                 backoff_s: float = 0.05, max_backoff_s: float = 5.0, transport: httpx.BaseTransport | None = None):
+        headers = {"User-Agent": "puzzles-warp-client"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self.url = url.rstrip("/")
+        self.retries = int(retries)
+        self.backoff_s = float(backoff_s)
+        self.max_backoff_s = float(max_backoff_s)
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout, transport=transport,
+                                  limits=httpx.Limits(max_connections=64, max_keepalive_connections=64,
+                                                      keepalive_expiry=30.0))
+        self._jitter = random.Random()
+
+    # --- scenes -------------------------------------------------------------------------------
+    def upload_scene(self, frames: Sequence[Frame] | Frame) -> str:
+        """Upload frames (once per content: repeats answer the same id) and return the scene id."""
+        frames = [frames] if isinstance(frames, Frame) else list(frames)
+        r = self._request("POST", "/v1/scenes", content=codec.encode_frames(frames),
+                          headers={"Content-Type": codec.FRAMES_MEDIA_TYPE})
+        return r.json()["id"]
+
+    def ensure_scene(self, frames: Sequence[Frame] | Frame) -> str:
+        """The scene id of ``frames``, uploading them only if the server does not know them."""
+        frames = [frames] if isinstance(frames, Frame) else list(frames)
+        scene_id = codec.scene_id(frames)
+        try:
+            self.scene(scene_id)
+            return scene_id
+        except NotFound:
+            return self.upload_scene(frames)
+
+    def scene(self, scene_id: str) -> dict:
+        """The scene's summary (sizes, resident, stored)."""
+        return self._request("GET", f"/v1/scenes/{scene_id}").json()
+
+    def delete_scene(self, scene_id: str) -> None:
+        self._request("DELETE", f"/v1/scenes/{scene_id}")
+
+    # --- clips --------------------------------------------------------------------------------
+    def clip(self, scene_id: str, seed: int, params: ClipParams | dict | None = None, *, depth_dtype: str = "float32",
+             include_valid: bool = False, include_pts3d: bool = False, timeout_ms: float | None = None) -> Clip:
+        """One clip of an uploaded scene. The same (scene, params, seed) gives the same clip."""
+        body = _clip_request(seed, params, depth_dtype, include_valid, include_pts3d)
+        r = self._request("POST", f"/v1/scenes/{scene_id}/clips", content=body,
+                          headers=_clip_headers(codec.CLIP_MEDIA_TYPE, timeout_ms))
+        return codec.decode_clip(r.content)
+
+    def contact_sheet(self, scene_id: str, seed: int, params: ClipParams | dict | None = None) -> bytes:
+        """PNG contact sheet of the clip that :meth:`clip` returns for the same arguments."""
+        body = _clip_request(seed, params, "float32", False, False)
+        return self._request("POST", f"/v1/scenes/{scene_id}/clips", content=body,
+                             headers=_clip_headers("image/png", None)).content
+
+    def augment(self, frames: Sequence[Frame] | Frame, params: ClipParams | dict | None = None, seed: int = 0, *,
+                depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> Clip:
+        """One-shot ``POST /v1/clips``: frames and request in one multipart request (nothing is kept
+        on the server; use :meth:`upload_scene` and :meth:`clip` for many clips of one scene)."""
+        frames = [frames] if isinstance(frames, Frame) else list(frames)
+        files = {
+            "frames": ("frames.safetensors", codec.encode_frames(frames), codec.FRAMES_MEDIA_TYPE),
+            "request": ("request.json", _clip_request(seed, params, depth_dtype, include_valid, include_pts3d),
+                        "application/json"),
+        }
+        r = self._request("POST", "/v1/clips", files=files, headers={"Accept": codec.CLIP_MEDIA_TYPE})
+        return codec.decode_clip(r.content)
+
+    # --- health -------------------------------------------------------------------------------
+    def healthz(self) -> dict:
+        return self._request("GET", "/healthz").json()
+
+    def ready(self) -> bool:
+        """Whether /readyz answers 200 now (no retries)."""
+        try:
+            return self._http.get("/readyz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while not self.ready():
+            if time.monotonic() > end:
+                raise TimeoutError(f"{self.url} not ready after {timeout} s")
+            time.sleep(0.1)
+
+    # --- plumbing -----------------------------------------------------------------------------
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _delay(self, attempt: int) -> float:
+        return min(self.max_backoff_s, self.backoff_s * (2 ** attempt)) * (0.5 + 0.5 * self._jitter.random())
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        last: BaseException | None = None
+        for attempt in range(self.retries + 1):
+            final = attempt == self.retries
+            try:
+                r = self._http.request(method, path, **kwargs)
+            except httpx.TransportError as e:  # connect/read/write errors and timeouts
+                last = e
+                if final:
+                    raise
+                time.sleep(self._delay(attempt))
+                continue
+            if r.status_code in RETRY_STATUSES and not final:
+                time.sleep(max(self._delay(attempt), _retry_after(r)))
+                continue
+            if r.is_success:
+                return r
+            raise _error(r)
+        raise AssertionError("unreachable") from last
+
+
+def _clip_request(seed: int, params: ClipParams | dict | None, depth_dtype: str, include_valid: bool,
+                  include_pts3d: bool) -> bytes:
+    if isinstance(params, ClipParams):
+        params = params.model_dump(mode="json")
+    doc = {"seed": seed, "params": params, "depth_dtype": depth_dtype, "include_valid": include_valid,
+           "include_pts3d": include_pts3d}
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+def _clip_headers(accept: str, timeout_ms: float | None) -> dict[str, str]:
+    h = {"Content-Type": "application/json", "Accept": accept}
+    if timeout_ms is not None:
+        h["X-Request-Timeout-Ms"] = str(timeout_ms)
+    return h
+
+
+def _retry_after(r: httpx.Response) -> float:
+    """Seconds of a Retry-After header (delta-seconds or HTTP date), capped at 60; 0 if absent."""
+    value = r.headers.get("retry-after")
+    if not value:
+        return 0.0
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return 0.0
+        seconds = when.timestamp() - time.time()
+    return min(max(seconds, 0.0), 60.0)
+
+
+def _error(r: httpx.Response) -> ServiceError:
+    code, message, field = "error", r.text[:500], None
+    try:
+        err = r.json()["error"]
+        code, message, field = err.get("code", code), err.get("message", message), err.get("field")
+    except (ValueError, KeyError, TypeError, AttributeError):
+        pass
+    cls = NotFound if r.status_code == 404 else Unavailable if r.status_code in RETRY_STATUSES else ServiceError
+    return cls(r.status_code, code, message, field)
