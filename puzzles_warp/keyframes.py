@@ -16,11 +16,12 @@ Documented behaviour where the paper is silent (the reference crashes on some of
 * seed ties: the candidate with the largest summed overlap over its cover set, then the lowest index;
 * all frames redundant: only the lowest-index frame of the cover set survives pruning;
 * order: frame order when every consecutive pair of kept frames overlaps (``max(O_ij, O_ji) > eta``),
-  else a greedy chain from the lowest-index keyframe, each step to the unvisited keyframe with the
-  largest symmetric overlap (ties: lowest index).
+  else the order whose weakest consecutive overlap is largest (see :func:`order_keyframes`).
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 
@@ -77,22 +78,43 @@ def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: flo
 
 
 def order_keyframes(O: np.ndarray, keys: list[int], eta: float = 0.1) -> list[int]:
-    """Order keyframes so that consecutive ones overlap (frame order when it already does)."""
+    """Order keyframes so that consecutive ones overlap.
+
+    Frame order when every consecutive pair overlaps (``max(O_ij, O_ji) > eta``); otherwise the
+    order that maximises the weakest consecutive overlap, then their sum (exhaustive for up to 7
+    keyframes, else the best greedy chain over all starting frames); ties go to the
+    lexicographically smallest order. Members of a cover set all overlap the seed, so a connected
+    order exists for three of them; for more it may not, and the weakest link is then as strong as
+    it can be.
+    """
     if len(keys) <= 1:
         return list(keys)
     sym = np.maximum(O, O.T)
     keys = sorted(keys)
     if all(sym[a, b] > eta for a, b in zip(keys[:-1], keys[1:])):
         return keys
-    chain = [keys[0]]
-    rest = keys[1:]
-    while rest:
-        last = chain[-1]
-        scores = np.array([sym[last, k] for k in rest])
-        nxt = rest[int(np.argmax(scores))]  # argmax returns the first max: lowest index on ties
-        chain.append(nxt)
-        rest.remove(nxt)
-    return chain
+
+    def score(order) -> tuple:
+        links = [sym[a, b] for a, b in zip(order[:-1], order[1:])]
+        return (min(links), sum(links))
+
+    if len(keys) <= 7:
+        candidates = itertools.permutations(keys)
+    else:
+        candidates = []
+        for start in keys:
+            chain, rest = [start], [k for k in keys if k != start]
+            while rest:
+                nxt = max(rest, key=lambda k: (sym[chain[-1], k], -k))
+                chain.append(nxt)
+                rest.remove(nxt)
+            candidates.append(tuple(chain))
+    best = None
+    for order in candidates:
+        sc = score(order)
+        if best is None or sc > best[0] or (sc == best[0] and order < best[1]):
+            best = (sc, order)
+    return list(best[1])
 
 
 def split_views(num_views: int, num_keys: int, u: np.ndarray) -> list[int]:

@@ -109,8 +109,10 @@ class ClipParams(BaseModel):
     """Depth agreement threshold of the overlap matrix (eq. 9's tau), in depth units; ``None``
     counts frustum inclusion only. Ours: the paper calls it scene dependent."""
 
-    overlap_stride: Annotated[int, Field(ge=1, le=64)] = 4
-    """Overlap matrix on every n-th pixel of each source frame (stays within 0.01 of n = 1)."""
+    overlap_stride: Annotated[int, Field(ge=1, le=64)] | None = None
+    """Overlap matrix on every n-th source row and column, for speed. ``None``: the largest n with
+    ``n / min(H, W) <= 0.01`` (4 for 640x480): a region's edge moves the sampled fraction by less
+    than one grid step, so the matrix stays within 0.01 of n = 1."""
 
     # --- 2D augmentation (paper appendix), made pose-consistent --------------------------------
     affine_prob: Prob = 1.0

@@ -110,7 +110,8 @@ class Augmentor:
         params = ClipParams.parse(params)
         seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
         scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
-        O = scene.overlap_matrix(params.overlap_depth_threshold, params.overlap_stride)
+        stride = params.overlap_stride or max(1, int(0.01 * min(scene.height, scene.width)))
+        O = scene.overlap_matrix(params.overlap_depth_threshold, stride)
         keys_all = select_keyframes(O, params.eta, params.tau, params.rho)
         keys = subsample_keys(keys_all, params.num_views)
         specs = []
