@@ -15,7 +15,7 @@ from .normals import normals
 from .overlap import overlap_matrix
 from .resample import resample
 from .splat import splat
-from .surface import count_per_view, mask_disagreeing, resolve_surface
+from .surface import count_per_view, mask_disagreeing, resolve_surface, surface_planes
 from .unproject import unproject
 
 __all__ = [
@@ -29,5 +29,6 @@ __all__ = [
     "resolve_device",
     "resolve_surface",
     "splat",
+    "surface_planes",
     "unproject",
 ]

@@ -16,6 +16,9 @@ import warp as wp
 from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
 from .unproject import depth_is_valid, intrinsics_are_valid, unproject_pixel
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 # rel_err of a valid pixel that the source did not see (behind it, outside it, no valid source
 # depth there, no source frame): finite, so that outputs never hold inf, and far above any
 # sensible tolerance (the agree flag of such a pixel is False whatever rel_tol is).
@@ -210,6 +213,7 @@ def _agreement_kernel(
     n_valid = int(0)
     n_agree = int(0)
     worst = float(0.0)
+    worst_agree = float(0.0)
     u_end = wp.min(W, (c + 1) * chunk)
     for u in range(c * chunk, u_end):
         z = depth[v, row, u]
@@ -224,6 +228,7 @@ def _agreement_kernel(
             n_valid += 1
             if ok:
                 n_agree += 1
+                worst_agree = wp.max(worst_agree, e)
             worst = wp.max(worst, e)
         agree[v, row, u] = ok
         rel_err[v, row, u] = e
@@ -232,6 +237,7 @@ def _agreement_kernel(
         wp.atomic_add(stats, v, 0, float(n_valid))
         wp.atomic_add(stats, v, 1, float(n_agree))
         wp.atomic_max(stats, v, 2, worst)
+        wp.atomic_max(stats, v, 3, worst_agree)
 
 
 def _check_cameras(k_name: str, K: Any, pose_name: str, pose: Any) -> None:
@@ -337,8 +343,10 @@ def agreement(
         device: Warp device (``None``: that of a Warp input, else first CUDA device, else CPU).
 
     Returns:
-        ``(agree [V, H, W] bool, rel_err [V, H, W] float32, stats [V, 3] float32)`` with
-        ``stats[v] = (valid pixels, agreeing pixels, worst rel_err over valid pixels or 0)``, all
+        ``(agree [V, H, W] bool, rel_err [V, H, W] float32, stats [V, 4] float32)`` with
+        ``stats[v] = (valid pixels, agreeing pixels, worst rel_err over valid pixels or 0, worst
+        rel_err over agreeing pixels or 0)`` (the last is the view's worst error once its
+        disagreeing pixels are masked invalid), all
         from one launch: NumPy for NumPy inputs, else Warp arrays.
 
     Raises:
@@ -371,7 +379,7 @@ def agreement(
     as_warp = any_warp(*arrays)
     agree_out = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
     err_out = wp.zeros((V, H, W), dtype=float, device=dev)
-    stats = wp.zeros((V, 3), dtype=float, device=dev)
+    stats = wp.zeros((V, 4), dtype=float, device=dev)
     if V * H * W > 0:
         if per_pixel:
             pixel_src = to_warp(source_index, wp.int32, dev, "source_index")
@@ -504,5 +512,6 @@ def agreement_reference(
     rel_err = rel_err.astype(np.float32)
     n_valid = valid.sum(axis=(1, 2))
     worst = np.where(valid, rel_err, 0.0).max(axis=(1, 2), initial=0.0)
-    stats = np.stack([n_valid, agree.sum(axis=(1, 2)), worst], axis=1).astype(np.float32).reshape(V, 3)
+    worst_agree = np.where(valid & agree, rel_err, 0.0).max(axis=(1, 2), initial=0.0)
+    stats = np.stack([n_valid, agree.sum(axis=(1, 2)), worst, worst_agree], axis=1).astype(np.float32).reshape(V, 4)
     return agree, rel_err, stats

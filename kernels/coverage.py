@@ -18,7 +18,7 @@ from .splat import _check_cameras, _check_ranges, _check_size
 
 # No FMA contraction: every decision (in front, inside the image, front-facing) is taken on values
 # rounded after each operation, exactly like the NumPy twin.
-wp.set_module_options({"fuse_fp": False})
+wp.set_module_options({"fuse_fp": False, "enable_backward": False, "optimization_level": 3})
 
 # Chunks are at least this long (per-thread loop amortises the atomics) and a candidate gets at
 # most _MAX_CHUNKS of them (bounding atomics per counter) however many points it has.

@@ -9,6 +9,9 @@ import warp as wp
 
 from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 # A normal is kept only where |dx x dy| > NORMAL_SINE_EPS * |dx| * |dy|, i.e. where the horizontal
 # and vertical differences are at least ~1e-3 rad from parallel. Why this size: float32 rounding
 # perturbs each difference by about 2^-24 * |p| per coordinate, so the direction of dx (or dy)

@@ -11,6 +11,9 @@ import warp as wp
 from ._common import any_warp, call_device, check_shape, to_output, to_warp
 from .unproject import check_cameras, depth_is_valid, intrinsics_are_valid, unproject_pixel
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 # Below this |det R| a camera-to-world rotation block cannot be inverted in float32 to useful
 # accuracy (a rigid pose has det 1); such a frame is treated as degenerate.
 _MIN_ABS_DET = 1e-6

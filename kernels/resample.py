@@ -17,6 +17,9 @@ import warp as wp
 from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
 from .unproject import depth_is_valid
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 # taps x taps colour samples per output pixel; 16 covers a 16x downscale, and the bound keeps a
 # bad argument from turning one launch into an unbounded loop.
 MAX_TAPS = 16

@@ -18,7 +18,7 @@ from ._common import any_warp, call_device, check_finite, check_shape, is_warp, 
 
 # No FMA contraction: the projection must round after every operation, exactly like the NumPy
 # twin, so that kernel and twin pick the same pixel and the same float32 depth, bit for bit.
-wp.set_module_options({"fuse_fp": False})
+wp.set_module_options({"fuse_fp": False, "enable_backward": False, "optimization_level": 3})
 
 # Key of an empty pixel: larger than any key of a point (z bits of a finite positive float are
 # below 0x7F800000).
@@ -37,18 +37,18 @@ def _splat_keys(
     K: wp.array(dtype=wp.mat33),
     poses: wp.array(dtype=wp.mat44),
     radius: wp.array(dtype=wp.int32),
-    ranges: wp.array2d(dtype=wp.int32),
+    ranges: wp.array3d(dtype=wp.int32),
     use_ranges: int,
     zbuf: wp.array3d(dtype=wp.uint64),
 ):
-    v, j = wp.tid()
+    v, rr, j = wp.tid()
     num_points = points.shape[0]
     start = int(0)
     end = num_points
     if use_ranges != 0:
         # The wrapper validates NumPy ranges; clamping keeps Warp-given ranges memory-safe.
-        start = wp.clamp(ranges[v, 0], 0, num_points)
-        end = wp.clamp(ranges[v, 1], start, num_points)
+        start = wp.clamp(ranges[v, rr, 0], 0, num_points)
+        end = wp.clamp(ranges[v, rr, 1], start, num_points)
     i = start + j
     if i >= end:
         return
@@ -155,10 +155,16 @@ def _check_size(name: str, value: Any) -> int:
 
 
 def _check_ranges(
-    point_ranges: Any, num_views: int, num_points: int, dims: dict, dim: str = "V"
+    point_ranges: Any, num_views: int, num_points: int, dims: dict, dim: str = "V", multi: bool = False
 ) -> int | None:
-    """Validate NumPy ranges and return the longest one (None for Warp ranges: unknown on host)."""
-    check_shape("point_ranges", point_ranges, [dim, 2], dims)
+    """Validate NumPy ranges and return the longest one (None for Warp ranges: unknown on host).
+
+    With ``multi``, ``[V, R, 2]`` (R ranges per view) is accepted besides ``[V, 2]``.
+    """
+    if multi and len(np.shape(point_ranges) if not is_warp(point_ranges) else point_ranges.shape) == 3:
+        check_shape("point_ranges", point_ranges, [dim, None, 2], dims)
+    else:
+        check_shape("point_ranges", point_ranges, [dim, 2], dims)
     if is_warp(point_ranges):
         if point_ranges.dtype != wp.int32:
             raise ValueError(
@@ -168,13 +174,13 @@ def _check_ranges(
     pr = np.asarray(point_ranges)
     if pr.size and not np.issubdtype(pr.dtype, np.integer):
         raise ValueError(f"point_ranges: expected integers, got dtype {pr.dtype}")
-    pr = pr.astype(np.int64)
+    pr = pr.astype(np.int64).reshape(-1, 2)
     bad = np.flatnonzero(~((pr[:, 0] >= 0) & (pr[:, 0] <= pr[:, 1]) & (pr[:, 1] <= num_points)))
     if bad.size:
         raise ValueError(
             f"point_ranges[{bad[0]}] = {pr[bad[0]].tolist()}: need 0 <= start <= end <= P = {num_points}"
         )
-    return int((pr[:, 1] - pr[:, 0]).max()) if num_views else 0
+    return int((pr[:, 1] - pr[:, 0]).max()) if pr.size else 0
 
 
 def _radius_array(radius: Any, num_views: int, height: int, width: int) -> Any:
@@ -251,7 +257,9 @@ def splat(
         height, width: output image size (>= 0).
         radius: splat radius in pixels, an int or an int array [V] (per view), >= 0.
         point_ranges: optional [V, 2] int (start, end): view v renders points start..end-1 only
-            (views of different source frames whose clouds are concatenated). None: all points.
+            (views of different source frames whose clouds are concatenated); or [V, R, 2]: view v
+            renders the union of its R ranges (several frames' subsets at once; empty ranges
+            (s, s) pad views that need fewer). None: all points.
         background: RGB of pixels no point covers.
         return_index: also return the winning point index per pixel.
         device: Warp device; None = that of the first Warp input, else the default device.
@@ -281,7 +289,7 @@ def splat(
     bg = _check_background(background)
     longest = num_points
     if point_ranges is not None:
-        longest = _check_ranges(point_ranges, num_views, num_points, dims)
+        longest = _check_ranges(point_ranges, num_views, num_points, dims, multi=True)
         if longest is None:
             longest = num_points
     r = _radius_array(radius, num_views, height, width)
@@ -293,10 +301,14 @@ def splat(
     K_w = to_warp(K, wp.mat33, dev, "K")
     T_w = to_warp(camera_pose, wp.mat44, dev, "camera_pose")
     r_w = to_warp(r, wp.int32, dev, "radius")
+    n_ranges = 1
     if point_ranges is None:
-        ranges_w = wp.zeros((1, 2), dtype=wp.int32, device=dev)
+        ranges_w = wp.zeros((1, 1, 2), dtype=wp.int32, device=dev)
     else:
         ranges_w = to_warp(point_ranges, wp.int32, dev, "point_ranges")
+        if ranges_w.ndim == 2:
+            ranges_w = ranges_w.reshape((ranges_w.shape[0], 1, 2))
+        n_ranges = ranges_w.shape[1]
 
     shape = (num_views, height, width)
     zbuf = wp.full(shape, value=int(_EMPTY_KEY), dtype=wp.uint64, device=dev)
@@ -305,11 +317,11 @@ def splat(
     valid = wp.empty(shape, dtype=wp.bool, device=dev)
     index = wp.empty(shape, dtype=wp.int32, device=dev)
     if num_views and height and width:
-        if longest:
-            # Thread (v, j) handles point start_v + j: the launch is as wide as the longest range.
+        if longest and n_ranges:
+            # Thread (v, r, j) handles point start_vr + j: the launch is as wide as the longest range.
             wp.launch(
                 _splat_keys,
-                dim=(num_views, longest),
+                dim=(num_views, n_ranges, longest),
                 inputs=[pts_w, K_w, T_w, r_w, ranges_w, int(point_ranges is not None)],
                 outputs=[zbuf],
                 device=dev,
@@ -376,13 +388,12 @@ def splat_reference(
     depth = np.zeros((num_views, height, width), dtype=np.float32)
     index = np.full((num_views, height, width), -1, dtype=np.int32)
     for view in range(num_views):
-        start, end = (
-            (0, num_points)
-            if point_ranges is None
-            else (int(point_ranges[view][0]), int(point_ranges[view][1]))
-        )
-        ids = np.arange(start, end, dtype=np.int64)
-        z, fu, fv = _project_reference(points[start:end], K[view], camera_pose[view])
+        if point_ranges is None:
+            ids = np.arange(num_points, dtype=np.int64)
+        else:
+            spans = np.asarray(point_ranges[view]).reshape(-1, 2)
+            ids = np.concatenate([np.arange(int(a), int(b), dtype=np.int64) for a, b in spans] + [np.zeros(0, np.int64)])
+        z, fu, fv = _project_reference(points[ids], K[view], camera_pose[view])
         r = int(radii[view])
         with np.errstate(invalid="ignore"):
             keep = (z > 0) & np.isfinite(z) & np.isfinite(fu) & np.isfinite(fv)

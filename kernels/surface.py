@@ -1,9 +1,13 @@
 """Surface resolution of splatted views, masking and per-view counts.
 
-After :func:`puzzles_warp.kernels.splat` has chosen a winning point per pixel, these kernels turn
-that choice into the view's depth: the depth where the pixel-centre ray meets the winning point's
-tangent plane (so that the unprojected pixel lies on the surface the source saw, not half a pixel
-beside it), and the frame each pixel's point came from.
+The splat (:func:`puzzles_warp.kernels.splat`) decides visibility: which source point is nearest
+along each pixel. These kernels then put each pixel exactly on the surface its source frame saw:
+every 2x2 cell of a frame's pixels is split into two triangles of their world points
+(:func:`surface_planes`, once per frame; cells across occlusion edges are no surface), and the
+pixel-centre ray is intersected with the triangles around its winning point
+(:func:`resolve_surface`). A point of such a triangle projects into the source inside the cell,
+with a depth between its corners' depths: rendered views agree with their sources by construction,
+on exact synthetic depth and on noisy, quantised sensor depth alike.
 """
 
 from __future__ import annotations
@@ -15,45 +19,56 @@ import warp as wp
 
 from ._common import any_warp, call_device, check_shape, to_output, to_warp
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
-@wp.func
-def _ray_triangle(d: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
-    """Moller-Trumbore for a ray from the origin along ``d``: (t, beta, gamma); t < 0 when missed.
-
-    Barycentric weights are (1 - beta - gamma, beta, gamma) for (a, b, c); a small tolerance on the
-    edges makes a ray through the shared edge of two triangles hit at least one of them.
-    """
-    e1 = b - a
-    e2 = c - a
-    h = wp.cross(d, e2)
-    det = wp.dot(e1, h)
-    if wp.abs(det) < 1.0e-12:
-        return wp.vec3(-1.0, 0.0, 0.0)
-    inv = 1.0 / det
-    s = -a
-    beta = inv * wp.dot(s, h)
-    q = wp.cross(s, e1)
-    gamma = inv * wp.dot(d, q)
-    t = inv * wp.dot(e2, q)
-    eps = 1.0e-4
-    if beta < -eps or gamma < -eps or beta + gamma > 1.0 + eps or not (t > 0.0):
-        return wp.vec3(-1.0, 0.0, 0.0)
-    return wp.vec3(t, beta, gamma)
+# Tolerance, in source pixels, on the cell and triangle bounds of a hit: a ray through the shared
+# edge of two triangles must hit one of them despite float32 rounding of the projection.
+_EDGE_EPS = wp.constant(1.0e-4)
 
 
-@wp.func
-def _surface_vertex(src_depth: wp.array3d(dtype=float), f: int, x: int, y: int) -> float:
-    d = src_depth[f, y, x]
-    if d > 0.0 and wp.isfinite(d):
-        return d
-    return 0.0
+@wp.kernel
+def _planes_kernel(
+    pts: wp.array3d(dtype=wp.vec3),
+    depth: wp.array3d(dtype=float),
+    pose: wp.array(dtype=wp.mat44),
+    edge_rel: float,
+    min_cos: float,
+    planes: wp.array4d(dtype=wp.vec4),
+):
+    f, y, x = wp.tid()
+    T = pose[f]
+    cs = wp.vec3(T[0, 3], T[1, 3], T[2, 3])
+    d10 = depth[f, y, x + 1]
+    d01 = depth[f, y + 1, x]
+    B = pts[f, y, x + 1]
+    C = pts[f, y + 1, x]
+    for tri in range(2):
+        da = depth[f, y + tri, x + tri]
+        A = pts[f, y + tri, x + tri]
+        out = wp.vec4(0.0)
+        lo = wp.min(da, wp.min(d10, d01))
+        hi = wp.max(da, wp.max(d10, d01))
+        # Three valid corners within edge_rel of each other in depth: one surface, not a jump
+        # across an occlusion edge.
+        if lo > 0.0 and wp.isfinite(hi) and hi <= lo * (1.0 + edge_rel):
+            n = wp.cross(B - A, C - A)
+            view = (A + B + C) / 3.0 - cs
+            nd = wp.dot(n, view)
+            # Seen nearly edge-on from its own camera: a skin between foreground and background
+            # whose depths happen to lie within edge_rel, not a surface.
+            ln = wp.length(n)
+            if ln > 0.0 and nd * nd >= min_cos * min_cos * ln * ln * wp.length_sq(view):
+                n = n / ln
+                out = wp.vec4(n[0], n[1], n[2], wp.dot(n, A))
+        planes[f, y, x, tri] = out
 
 
 @wp.struct
 class _Hit:
     t: float
-    beta: float
-    gamma: float
+    fx: float
+    fy: float
     x0: int
     y0: int
     tri: int
@@ -61,100 +76,145 @@ class _Hit:
 
 
 @wp.func
-def _search(
+def _cell_hit(
+    f: int,
+    cx: int,
+    cy: int,
+    ray: wp.vec3,
+    c: wp.vec3,
+    cs: wp.vec3,
+    ex: wp.vec3,
+    ey: wp.vec3,
+    ez: wp.vec3,
+    Ks: wp.mat33,
+    planes: wp.array4d(dtype=wp.vec4),
+) -> _Hit:
+    """The ray against cell (cx, cy)'s two triangle planes of frame f: the nearest hit inside its
+    triangle, or (t < 0) the source position (fx, fy) where it meets the first plane, for the next
+    step (x0 = -1 when it meets no plane in front of either camera)."""
+    hit = _Hit()
+    hit.t = -1.0
+    hit.f = f
+    hit.x0 = -1
+    for tri in range(2):
+        pl = planes[f, cy, cx, tri]
+        nn = wp.vec3(pl[0], pl[1], pl[2])
+        dn = wp.dot(nn, ray)
+        if dn == 0.0:
+            continue
+        t = (pl[3] - wp.dot(nn, c)) / dn
+        if not (t > 0.0):
+            continue
+        Y = c + t * ray - cs
+        z = wp.dot(ez, Y)
+        if not (z > 0.0):
+            continue
+        px = Ks[0, 0] * wp.dot(ex, Y) / z + Ks[0, 2]
+        py = Ks[1, 1] * wp.dot(ey, Y) / z + Ks[1, 2]
+        u = px - float(cx)
+        w = py - float(cy)
+        inside = u >= -_EDGE_EPS and u <= 1.0 + _EDGE_EPS and w >= -_EDGE_EPS and w <= 1.0 + _EDGE_EPS
+        if tri == 0:
+            inside = inside and u + w <= 1.0 + _EDGE_EPS
+        else:
+            inside = inside and u + w >= 1.0 - _EDGE_EPS
+        if inside:
+            if hit.t < 0.0 or t < hit.t:
+                hit.t = t
+                hit.fx = wp.clamp(u, 0.0, 1.0)
+                hit.fy = wp.clamp(w, 0.0, 1.0)
+                hit.x0 = cx
+                hit.y0 = cy
+                hit.tri = tri
+        elif hit.t < 0.0 and hit.x0 == -1:
+            hit.fx = px
+            hit.fy = py
+            hit.x0 = -2
+    if hit.t < 0.0 and hit.x0 == -2:
+        hit.x0 = 0
+    return hit
+
+
+@wp.func
+def _walk(
     j: int,
     ray: wp.vec3,
     c: wp.vec3,
-    R: wp.mat33,
+    zaxis: wp.vec3,
     points: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     point_frame: wp.array(dtype=wp.int32),
     point_pixel: wp.array(dtype=wp.int32),
-    src_pts: wp.array3d(dtype=wp.vec3),
-    src_depth: wp.array3d(dtype=float),
+    planes: wp.array4d(dtype=wp.vec4),
     src_K: wp.array(dtype=wp.mat33),
     src_pose: wp.array(dtype=wp.mat44),
-    edge_rel: float,
-    min_cos: float,
 ) -> _Hit:
-    """Nearest hit of the ray (origin c, direction ray) on the source surface around point j."""
+    """Where the ray (origin c, direction ray with unit view z) meets the source surface around
+    point j: start in the cell under the point's tangent-plane guess, then step to the cell where
+    the ray meets the current cell's plane, until the hit lies inside its own triangle."""
     hit = _Hit()
     hit.t = -1.0
     f = point_frame[j]
     hit.f = f
-    Hs = src_depth.shape[1]
-    Ws = src_depth.shape[2]
+    Hc = planes.shape[1]
+    Wc = planes.shape[2]
     qpix = point_pixel[j]
-    qx = qpix % Ws
-    qy = qpix // Ws
+    qx = qpix % (Wc + 1)
+    qy = qpix // (Wc + 1)
     p = points[j]
-    # Initial guess of where the ray meets the surface: the point's tangent plane, else its depth.
-    z_p = wp.dot(wp.vec3(R[0, 2], R[1, 2], R[2, 2]), p - c)
-    t0 = z_p
+    t0 = wp.dot(zaxis, p - c)
     n = normals[j]
-    denom = wp.dot(n, ray)
-    if wp.length_sq(n) > 0.5 and wp.abs(denom) > 1.0e-3 * wp.length(ray):
-        tp = wp.dot(n, p - c) / denom
-        if tp > 0.0 and wp.abs(tp - z_p) <= 0.25 * z_p:
+    den = wp.dot(n, ray)
+    if wp.length_sq(n) > 0.5 and wp.abs(den) > 1.0e-3 * wp.length(ray):
+        tp = wp.dot(n, p - c) / den
+        if tp > 0.0 and wp.abs(tp - t0) <= 0.25 * t0:
             t0 = tp
-    # Project the guess into the point's frame to find the source cell the ray crosses there.
     Ts = src_pose[f]
     Ks = src_K[f]
-    Rs = wp.mat33(Ts[0, 0], Ts[0, 1], Ts[0, 2], Ts[1, 0], Ts[1, 1], Ts[1, 2], Ts[2, 0], Ts[2, 1], Ts[2, 2])
     cs = wp.vec3(Ts[0, 3], Ts[1, 3], Ts[2, 3])
-    Xs = wp.transpose(Rs) * (c + t0 * ray - cs)
-    cx0 = qx
-    cy0 = qy
-    if Xs[2] > 0.0:
-        px = Ks[0, 0] * Xs[0] / Xs[2] + Ks[0, 2]
-        py = Ks[1, 1] * Xs[1] / Xs[2] + Ks[1, 2]
+    # Source camera axes (columns of the camera-to-world rotation).
+    ex = wp.vec3(Ts[0, 0], Ts[1, 0], Ts[2, 0])
+    ey = wp.vec3(Ts[0, 1], Ts[1, 1], Ts[2, 1])
+    ez = wp.vec3(Ts[0, 2], Ts[1, 2], Ts[2, 2])
+    X = c + t0 * ray - cs
+    zs = wp.dot(ez, X)
+    cx = wp.clamp(qx, 0, Wc - 1)
+    cy = wp.clamp(qy, 0, Hc - 1)
+    lastx = float(qx)
+    lasty = float(qy)
+    if zs > 0.0:
+        px = Ks[0, 0] * wp.dot(ex, X) / zs + Ks[0, 2]
+        py = Ks[1, 1] * wp.dot(ey, X) / zs + Ks[1, 2]
         if wp.abs(px - float(qx)) < 4.0 and wp.abs(py - float(qy)) < 4.0:
-            cx0 = int(wp.floor(px))
-            cy0 = int(wp.floor(py))
-    # The cell of the guess first; the 3x3 cells around it only when the ray misses it.
-    for ring in range(2):
-        if ring == 1 and hit.t > 0.0:
+            cx = wp.clamp(int(wp.floor(px)), 0, Wc - 1)
+            cy = wp.clamp(int(wp.floor(py)), 0, Hc - 1)
+            lastx = px
+            lasty = py
+    for step in range(4):
+        h = _cell_hit(f, cx, cy, ray, c, cs, ex, ey, ez, Ks, planes)
+        if h.t > 0.0:
+            return h
+        if h.x0 == -1:
             break
-        for k in range(9):
-            if ring == 0 and k > 0:
-                break
-            ox = int(0)
-            oy = int(0)
-            if ring == 1:
-                ox = k % 3 - 1
-                oy = k // 3 - 1
-            x0 = cx0 + ox
-            y0 = cy0 + oy
-            if x0 < 0 or y0 < 0 or x0 + 1 >= Ws or y0 + 1 >= Hs:
-                continue
-            d10 = _surface_vertex(src_depth, f, x0 + 1, y0)
-            d01 = _surface_vertex(src_depth, f, x0, y0 + 1)
-            P10 = src_pts[f, y0, x0 + 1] - c
-            P01 = src_pts[f, y0 + 1, x0] - c
-            for tri in range(2):
-                # Cell split along the 10-01 diagonal: (00, 10, 01) and (11, 10, 01).
-                da = _surface_vertex(src_depth, f, x0 + tri, y0 + tri)
-                lo = wp.min(da, wp.min(d10, d01))
-                hi = wp.max(da, wp.max(d10, d01))
-                # Three valid vertices on one surface: a depth spread beyond edge_rel is a
-                # discontinuity (the cell straddles an occlusion edge), not a surface.
-                if lo <= 0.0 or hi > lo * (1.0 + edge_rel):
-                    continue
-                A = src_pts[f, y0 + tri, x0 + tri] - c
-                # A triangle seen edge-on from its own camera is a skin across an occlusion edge
-                # (foreground and background a few per cent apart in depth), not a surface.
-                nt = wp.cross(P10 - A, P01 - A)
-                view_dir = (A + P10 + P01) / 3.0 - (cs - c)
-                if wp.abs(wp.dot(nt, view_dir)) < min_cos * wp.length(nt) * wp.length(view_dir):
-                    continue
-                h = _ray_triangle(ray, A, P10, P01)
-                if h[0] > 0.0 and (hit.t < 0.0 or h[0] < hit.t):
-                    hit.t = h[0]
-                    hit.beta = h[1]
-                    hit.gamma = h[2]
-                    hit.x0 = x0
-                    hit.y0 = y0
-                    hit.tri = tri
+        # Far-off plane hits are clamped before the int conversion (which must not overflow).
+        lastx = wp.clamp(h.fx, float(cx) - 2.0, float(cx) + 3.0)
+        lasty = wp.clamp(h.fy, float(cy) - 2.0, float(cy) + 3.0)
+        nx = wp.clamp(wp.clamp(int(wp.floor(lastx)), cx - 1, cx + 1), 0, Wc - 1)
+        ny = wp.clamp(wp.clamp(int(wp.floor(lasty)), cy - 1, cy + 1), 0, Hc - 1)
+        if nx == cx and ny == cy:
+            break
+        cx = nx
+        cy = ny
+    # The ray meets the surface at a cell corner or edge (a view that shares source pixel rays,
+    # or rounding): try the four cells around the nearest corner of where it was last seen.
+    vx = int(wp.floor(lastx + 0.5))
+    vy = int(wp.floor(lasty + 0.5))
+    for k in range(4):
+        ox = wp.clamp(vx - 1 + k % 2, 0, Wc - 1)
+        oy = wp.clamp(vy - 1 + k // 2, 0, Hc - 1)
+        h = _cell_hit(f, ox, oy, ray, c, cs, ex, ey, ez, Ks, planes)
+        if h.t > 0.0 and (hit.t < 0.0 or h.t < hit.t):
+            hit = h
     return hit
 
 
@@ -165,16 +225,14 @@ def _resolve_kernel(
     points: wp.array(dtype=wp.vec3),
     normals: wp.array(dtype=wp.vec3),
     point_frame: wp.array(dtype=wp.int32),
-    src_pts: wp.array3d(dtype=wp.vec3),
-    src_depth: wp.array3d(dtype=float),
+    point_pixel: wp.array(dtype=wp.int32),
+    planes: wp.array4d(dtype=wp.vec4),
     src_rgb: wp.array3d(dtype=wp.vec3ub),
     src_K: wp.array(dtype=wp.mat33),
     src_pose: wp.array(dtype=wp.mat44),
     K: wp.array(dtype=wp.mat33),
     pose: wp.array(dtype=wp.mat44),
-    point_pixel: wp.array(dtype=wp.int32),
     edge_rel: float,
-    min_cos: float,
     fill_radius: int,
     background: wp.vec3ub,
     depth: wp.array3d(dtype=wp.float32),
@@ -185,37 +243,70 @@ def _resolve_kernel(
     v, y, x = wp.tid()
     H = index.shape[1]
     W = index.shape[2]
-    Ws = src_depth.shape[2]
+    Ws = src_rgb.shape[2]
     T = pose[v]
     Kv = K[v]
-    R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
     c = wp.vec3(T[0, 3], T[1, 3], T[2, 3])
-    ray = R * wp.vec3((float(x) - Kv[0, 2]) / Kv[0, 0], (float(y) - Kv[1, 2]) / Kv[1, 1], 1.0)
+    zaxis = wp.vec3(T[0, 2], T[1, 2], T[2, 2])
+    rx = (float(x) - Kv[0, 2]) / Kv[0, 0]
+    ry = (float(y) - Kv[1, 2]) / Kv[1, 1]
+    ray = wp.vec3(T[0, 0] * rx + T[0, 1] * ry + T[0, 2], T[1, 0] * rx + T[1, 1] * ry + T[1, 2], T[2, 0] * rx + T[2, 1] * ry + T[2, 2])
     i = index[v, y, x]
     best = _Hit()
     best.t = -1.0
-    # A covered pixel whose point lies well behind its neighbours' points is a bleed-through: a
-    # far point seen through a gap between the splats of a nearer, magnified surface.
+    # The nearest of the 8 neighbours' points.
+    zmin = float(0.0)
+    jmin = int(-1)
+    for k in range(9):
+        yy = y + k // 3 - 1
+        xx = x + k % 3 - 1
+        if k != 4 and yy >= 0 and yy < H and xx >= 0 and xx < W:
+            zn = splat_depth[v, yy, xx]
+            if zn > 0.0 and (jmin < 0 or zn < zmin):
+                zmin = zn
+                jmin = index[v, yy, xx]
     suspect = i < 0
     if i >= 0:
-        best = _search(i, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel, min_cos)
-        z_own = splat_depth[v, y, x]
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                yy = wp.clamp(y + dy, 0, H - 1)
-                xx = wp.clamp(x + dx, 0, W - 1)
-                zn = splat_depth[v, yy, xx]
-                if zn > 0.0 and z_own > zn * (1.0 + edge_rel):
-                    suspect = True
+        best = _walk(i, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
         if best.t < 0.0:
             suspect = True
-    # Empty, bleed-through and unresolved pixels try the surfaces around the winners of their
-    # neighbours, nearest ring first, and keep the nearest hit: gaps between splats on a magnified
-    # surface close, while a disocclusion stays open (no source triangle spans it).
-    if suspect:
-        last = i
+        # Bleed-through: a far point seen through a gap between the splats of a nearer, magnified
+        # surface lies behind both neighbours of some opposite pair (a slanted surface has one
+        # nearer and one farther); the nearer of that pair is the surface to try.
+        z_own = splat_depth[v, y, x]
+        for k in range(4):
+            dx = 1
+            dy = 0
+            if k == 1:
+                dx = 0
+                dy = 1
+            if k == 2:
+                dy = 1
+            if k == 3:
+                dy = -1
+            ya = wp.clamp(y + dy, 0, H - 1)
+            xa = wp.clamp(x + dx, 0, W - 1)
+            yb = wp.clamp(y - dy, 0, H - 1)
+            xb = wp.clamp(x - dx, 0, W - 1)
+            za = splat_depth[v, ya, xa]
+            zb = splat_depth[v, yb, xb]
+            if za > 0.0 and zb > 0.0 and z_own > (1.0 + edge_rel) * wp.max(za, zb):
+                suspect = True
+                if za < zb:
+                    jmin = index[v, ya, xa]
+                else:
+                    jmin = index[v, yb, xb]
+    # Suspects (empty pixels, unresolved ones, bleed-through) try the nearest neighbour's surface,
+    # then, while still empty, the others within fill_radius; the nearest hit wins. Gaps between
+    # splats close; a disocclusion stays open (no source triangle spans it).
+    if suspect and fill_radius > 0 and jmin >= 0 and jmin != i:
+        h = _walk(jmin, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
+        if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
+            best = h
+    if suspect and best.t < 0.0:
+        last = jmin
         for r in range(1, fill_radius + 1):
-            if best.t > 0.0 and r > 1:
+            if best.t > 0.0:
                 break
             for dy in range(-r, r + 1):
                 for dx in range(-r, r + 1):
@@ -226,23 +317,33 @@ def _resolve_kernel(
                     if yy < 0 or yy >= H or xx < 0 or xx >= W:
                         continue
                     j = index[v, yy, xx]
-                    if j < 0 or j == last or j == i:
+                    if j < 0 or j == last or j == i or j == jmin:
                         continue
                     last = j
-                    h = _search(j, ray, c, R, points, normals, point_frame, point_pixel, src_pts, src_depth, src_K, src_pose, edge_rel, min_cos)
+                    h = _walk(j, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
                     if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
                         best = h
     if best.t > 0.0:
         f = best.f
-        xa = best.x0 + best.tri
-        ya = best.y0 + best.tri
-        ca = src_rgb[f, ya, xa]
-        cb = src_rgb[f, best.y0, best.x0 + 1]
-        cc = src_rgb[f, best.y0 + 1, best.x0]
-        wa = 1.0 - best.beta - best.gamma
+        u = best.fx
+        w = best.fy
+        x0 = best.x0
+        y0 = best.y0
+        c10 = src_rgb[f, y0, x0 + 1]
+        c01 = src_rgb[f, y0 + 1, x0]
+        # Barycentric weights of the hit in the cell's triangle, in source-pixel coordinates.
+        wa = 1.0 - u - w
+        wb = u
+        wc = w
+        ca = src_rgb[f, y0, x0]
+        if best.tri == 1:
+            wa = u + w - 1.0
+            wb = 1.0 - w
+            wc = 1.0 - u
+            ca = src_rgb[f, y0 + 1, x0 + 1]
         col = wp.vec3ub(wp.uint8(0), wp.uint8(0), wp.uint8(0))
         for ch in range(3):
-            val = wa * float(ca[ch]) + best.beta * float(cb[ch]) + best.gamma * float(cc[ch])
+            val = wa * float(ca[ch]) + wb * float(c10[ch]) + wc * float(c01[ch])
             col[ch] = wp.uint8(int(wp.clamp(wp.floor(val + 0.5), 0.0, 255.0)))
         rgb[v, y, x] = col
         depth[v, y, x] = best.t
@@ -297,6 +398,74 @@ def _count_index_rows_kernel(index: wp.array3d(dtype=wp.int32), counts: wp.array
         wp.atomic_add(counts, v, n)
 
 
+def surface_planes(
+    pts3d: Any, depth: Any, camera_pose: Any, *, edge_rel: float = 0.05, min_cos: float = 0.1, device: Any = None
+) -> Any:
+    """Triangle planes of frames' point maps: ``[F, H-1, W-1, 2, 4]`` float32 ``(n, d)``, ``n . X = d``.
+
+    Cell ``(x, y)`` (pixels x..x+1, y..y+1) holds triangle 0 = (00, 10, 01) and triangle 1 =
+    (11, 10, 01) of the cell's world points; ``n`` is the unit normal. A triangle is no surface
+    (all zeros) when a corner's depth is invalid, when its corners' depths spread by more than
+    ``edge_rel`` (relative), or when it is seen from its own camera at more than
+    ``acos(min_cos)`` from its normal (a skin across an occlusion edge).
+
+    Convention:
+        World frame points (``pts3d = unproject(depth, K, camera_pose)``); poses camera-to-world.
+
+    Args:
+        pts3d: ``[F, H, W, 3]`` world points; depth: ``[F, H, W]``; camera_pose: ``[F, 4, 4]``.
+        edge_rel: largest relative depth spread of one surface triangle (sensor noise ~1 %).
+        min_cos: smallest |cos| between a triangle's normal and its camera's viewing ray.
+    """
+    dev = call_device(device, pts3d, depth, camera_pose)
+    as_warp = any_warp(pts3d, depth, camera_pose)
+    dims: dict[str, int] = {}
+    check_shape("pts3d", pts3d, ("F", "H", "W", 3), dims)
+    check_shape("depth", depth, ("F", "H", "W"), dims)
+    check_shape("camera_pose", camera_pose, ("F", 4, 4), dims)
+    F, H, W = dims["F"], dims["H"], dims["W"]
+    out = wp.zeros((F, max(H - 1, 0), max(W - 1, 0), 2), dtype=wp.vec4, device=dev)
+    if F and H > 1 and W > 1:
+        wp.launch(
+            _planes_kernel,
+            dim=(F, H - 1, W - 1),
+            inputs=[to_warp(pts3d, wp.vec3, dev, "pts3d"), to_warp(depth, wp.float32, dev, "depth"),
+                    to_warp(camera_pose, wp.mat44, dev, "camera_pose"), float(edge_rel), float(min_cos)],
+            outputs=[out],
+            device=dev,
+        )
+    return to_output(out, as_warp)
+
+
+def surface_planes_reference(pts3d, depth, camera_pose, *, edge_rel=0.05, min_cos=0.1):
+    """NumPy twin of :func:`surface_planes` (float64 arithmetic, float32 result)."""
+    P = np.asarray(pts3d, np.float64)
+    D = np.asarray(depth, np.float64)
+    T = np.asarray(camera_pose, np.float64)
+    F, H, W = D.shape
+    out = np.zeros((F, max(H - 1, 0), max(W - 1, 0), 2, 4), np.float32)
+    if not (F and H > 1 and W > 1):
+        return out
+    cs = T[:, None, None, :3, 3]
+    B, C = P[:, :-1, 1:], P[:, 1:, :-1]
+    dB, dC = D[:, :-1, 1:], D[:, 1:, :-1]
+    for tri, (A, dA) in enumerate(((P[:, :-1, :-1], D[:, :-1, :-1]), (P[:, 1:, 1:], D[:, 1:, 1:]))):
+        with np.errstate(invalid="ignore"):
+            lo = np.minimum(dA, np.minimum(dB, dC))
+            hi = np.maximum(dA, np.maximum(dB, dC))
+            ok = (lo > 0) & np.isfinite(hi) & (hi <= lo * (1 + edge_rel))
+        n = np.cross(B - A, C - A)
+        view = (A + B + C) / 3.0 - cs
+        ln = np.linalg.norm(n, axis=-1)
+        nd = np.sum(n * view, -1)
+        ok &= (ln > 0) & (nd**2 >= min_cos**2 * ln**2 * np.sum(view * view, -1))
+        nu = n / np.where(ln > 0, ln, 1.0)[..., None]
+        d = np.sum(nu * A, -1)
+        out[..., tri, :3] = np.where(ok[..., None], nu, 0.0)
+        out[..., tri, 3] = np.where(ok, d, 0.0)
+    return out
+
+
 def resolve_surface(
     index: Any,
     splat_depth: Any,
@@ -304,8 +473,7 @@ def resolve_surface(
     normals: Any,
     point_frame: Any,
     point_pixel: Any,
-    src_pts: Any,
-    src_depth: Any,
+    planes: Any,
     src_rgb: Any,
     src_K: Any,
     src_pose: Any,
@@ -313,42 +481,35 @@ def resolve_surface(
     camera_pose: Any,
     *,
     edge_rel: float = 0.05,
-    min_cos: float = 0.1,
-    fill_radius: int = 2,
+    fill_radius: int = 1,
     background: Sequence[int] = (255, 255, 255),
     device: Any = None,
 ) -> tuple[Any, Any, Any, Any]:
     """Depth and colour of splatted pixels on the source surface their winning points came from.
 
-    The splat decides visibility (which point is nearest along each pixel); this pass pins the
-    pixel on the source's surface: the pixel-centre ray is intersected with the triangles of the
-    winner's source frame (each 2x2 cell of source pixels split into two triangles of their world
-    points, cells straddling a depth edge skipped), starting at the cell where the ray meets the
-    winner's tangent plane and widening to the 3x3 cells around it. The hit gives the depth and the
-    barycentric colour. Since a point of such a triangle projects into the source inside the cell
-    with a depth between its corners' depths, every resolved pixel agrees with its source in the
-    sense of :func:`agreement` (neighbourhood mode) by construction.
+    Each pixel-centre ray is intersected with the triangles (:func:`surface_planes`) of its winning
+    point's frame, starting in the cell under the point's tangent plane and stepping to the cell
+    where the ray meets the current triangle's plane (at most four cells). The hit gives the depth
+    and the barycentric colour. Empty pixels (gaps between splats), pixels whose winner's surface
+    the ray misses, and bleed-through pixels (a far point seen through a gap between the splats of
+    a nearer surface: behind both neighbours of an opposite pair) also try their nearest
+    neighbour's surface, then, while still empty, the others within ``fill_radius``; the nearest
+    hit wins. A disocclusion stays empty: no source triangle spans it.
 
     Convention:
         Pixel centres at integer ``(u, v)``; poses camera-to-world; depth is z in the view camera.
 
     Args:
         index: ``[V, H, W]`` int32 winning point per pixel (-1 = empty), from ``splat``.
-        splat_depth: ``[V, H, W]`` the winners' depths, from ``splat`` (finds bleed-through).
+        splat_depth: ``[V, H, W]`` the winners' depths, from ``splat``.
         points: ``[P, 3]`` world points that were splatted; normals: ``[P, 3]`` (zero = unknown).
         point_frame: ``[P]`` int32 frame of each point; point_pixel: ``[P]`` int32 its flat pixel
             index ``row * Ws + col`` in that frame.
-        src_pts: ``[F, Hs, Ws, 3]`` world point maps of the frames; src_depth: ``[F, Hs, Ws]``;
-            src_rgb: ``[F, Hs, Ws, 3]`` uint8; src_K ``[F, 3, 3]``, src_pose ``[F, 4, 4]``.
+        planes: ``[F, Hs-1, Ws-1, 2, 4]`` from :func:`surface_planes`.
+        src_rgb: ``[F, Hs, Ws, 3]`` uint8; src_K ``[F, 3, 3]``; src_pose ``[F, 4, 4]``.
         K: ``[V, 3, 3]``; camera_pose: ``[V, 4, 4]`` camera-to-world, of the views.
-        edge_rel: largest relative depth spread of a triangle's corners that still counts as one
-            surface (sensor noise is ~1 %; occlusion edges are far above 5 %).
-        min_cos: smallest |cos| between a triangle's normal and its own camera's viewing ray:
-            triangles seen nearly edge-on (beyond ~84 degrees) are skins across occlusion edges
-            whose depths happen to lie within ``edge_rel``.
-        fill_radius: pixels whose own winner gives no hit (or that no point covered) try the
-            winners of neighbours up to this many pixels away, nearest ring first: gaps between
-            splats on magnified surfaces close, disocclusions (no source triangle) stay empty.
+        edge_rel: relative depth margin of the bleed-through test.
+        fill_radius: neighbourhood (pixels) searched by suspects; 0 disables the search.
         background: colour of empty pixels.
 
     Returns:
@@ -357,7 +518,7 @@ def resolve_surface(
         is hit (such pixels keep the winner's colour: something is there, its depth is uncertain);
         source is the frame of the surface hit (or of the winner), -1 where empty.
     """
-    arrays = (index, splat_depth, points, normals, point_frame, point_pixel, src_pts, src_depth, src_rgb, src_K, src_pose, K, camera_pose)
+    arrays = (index, splat_depth, points, normals, point_frame, point_pixel, planes, src_rgb, src_K, src_pose, K, camera_pose)
     dev = call_device(device, *arrays)
     as_warp = any_warp(*arrays)
     dims: dict[str, int] = {}
@@ -367,20 +528,27 @@ def resolve_surface(
     check_shape("normals", normals, ("P", 3), dims)
     check_shape("point_frame", point_frame, ("P",), dims)
     check_shape("point_pixel", point_pixel, ("P",), dims)
-    check_shape("src_pts", src_pts, ("F", "Hs", "Ws", 3), dims)
-    check_shape("src_depth", src_depth, ("F", "Hs", "Ws"), dims)
     check_shape("src_rgb", src_rgb, ("F", "Hs", "Ws", 3), dims)
+    check_shape("planes", planes, ("F", None, None, 2, 4), dims)
     check_shape("src_K", src_K, ("F", 3, 3), dims)
     check_shape("src_pose", src_pose, ("F", 4, 4), dims)
     check_shape("K", K, ("V", 3, 3), dims)
     check_shape("camera_pose", camera_pose, ("V", 4, 4), dims)
     V, H, W = dims["V"], dims["H"], dims["W"]
+    pshape = planes.shape if isinstance(planes, wp.array) else np.shape(planes)[:4]
+    if tuple(pshape[1:3]) != (max(dims["Hs"] - 1, 0), max(dims["Ws"] - 1, 0)):
+        raise ValueError(f"planes: cells {tuple(pshape[1:3])} do not match frames of {dims['Hs']}x{dims['Ws']}")
     bg = wp.vec3ub(*(int(b) for b in background))
     depth = wp.zeros((V, H, W), dtype=wp.float32, device=dev)
-    rgb = wp.zeros((V, H, W), dtype=wp.vec3ub, device=dev)
+    # Sources without cells (1-pixel rows or columns) have no surface: everything stays empty.
+    rgb = wp.full((V, H, W), bg, dtype=wp.vec3ub, device=dev)
     valid = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
     source = wp.full((V, H, W), -1, dtype=wp.int32, device=dev)
-    if V * H * W > 0:
+    if isinstance(planes, wp.array):
+        planes_w = planes
+    else:
+        planes_w = wp.array(np.ascontiguousarray(planes, np.float32), dtype=wp.vec4, device=dev)
+    if V * H * W > 0 and dims["Hs"] > 1 and dims["Ws"] > 1:
         wp.launch(
             _resolve_kernel,
             dim=(V, H, W),
@@ -390,16 +558,14 @@ def resolve_surface(
                 to_warp(points, wp.vec3, dev, "points"),
                 to_warp(normals, wp.vec3, dev, "normals"),
                 to_warp(point_frame, wp.int32, dev, "point_frame"),
-                to_warp(src_pts, wp.vec3, dev, "src_pts"),
-                to_warp(src_depth, wp.float32, dev, "src_depth"),
+                to_warp(point_pixel, wp.int32, dev, "point_pixel"),
+                planes_w,
                 to_warp(src_rgb, wp.vec3ub, dev, "src_rgb"),
                 to_warp(src_K, wp.mat33, dev, "src_K"),
                 to_warp(src_pose, wp.mat44, dev, "src_pose"),
                 to_warp(K, wp.mat33, dev, "K"),
                 to_warp(camera_pose, wp.mat44, dev, "camera_pose"),
-                to_warp(point_pixel, wp.int32, dev, "point_pixel"),
                 float(edge_rel),
-                float(min_cos),
                 int(fill_radius),
                 bg,
             ],
@@ -410,84 +576,94 @@ def resolve_surface(
 
 
 def resolve_surface_reference(
-    index, splat_depth, points, normals, point_frame, point_pixel, src_pts, src_depth, src_rgb, src_K, src_pose, K,
-    camera_pose, *, edge_rel=0.05, min_cos=0.1, fill_radius=2, background=(255, 255, 255),
+    index, splat_depth, points, normals, point_frame, point_pixel, planes, src_rgb, src_K, src_pose, K, camera_pose,
+    *, edge_rel=0.05, fill_radius=1, background=(255, 255, 255),
 ):
-    """NumPy twin of :func:`resolve_surface` (per-pixel Python loops: small test images only)."""
+    """NumPy twin of :func:`resolve_surface` (float64, per-pixel Python loops: small images only)."""
     index = np.asarray(index)
-    splat_depth = np.asarray(splat_depth, np.float32)
+    splat_depth = np.asarray(splat_depth, np.float64)
     V, H, W = index.shape
-    points = np.asarray(points, np.float32)
-    normals = np.asarray(normals, np.float32)
-    src_pts = np.asarray(src_pts, np.float32)
+    points = np.asarray(points, np.float64)
+    normals = np.asarray(normals, np.float64)
+    planes = np.asarray(planes, np.float64)
     src_rgb = np.asarray(src_rgb)
-    src_depth = np.asarray(src_depth, np.float32)
-    F, Hs, Ws = src_depth.shape
-    sd = np.where(np.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0).astype(np.float32)
+    F, Hc, Wc = planes.shape[:3]
+    eps = 1e-4
     depth = np.zeros((V, H, W), np.float32)
     rgb = np.zeros((V, H, W, 3), np.uint8)
     valid = np.zeros((V, H, W), bool)
     source = np.full((V, H, W), -1, np.int32)
 
-    def ray_triangle(d, a, b, c):
-        e1, e2 = b - a, c - a
-        h = np.cross(d, e2)
-        det = np.dot(e1, h)
-        if abs(det) < 1e-12:
-            return None
-        inv = 1.0 / det
-        s = -a
-        beta = inv * np.dot(s, h)
-        q = np.cross(s, e1)
-        gamma = inv * np.dot(d, q)
-        t = inv * np.dot(e2, q)
-        if beta < -1e-4 or gamma < -1e-4 or beta + gamma > 1 + 1e-4 or not t > 0:
-            return None
-        return t, beta, gamma
-
-    def search(j, ray, c, R):
+    def walk(j, ray, c, zaxis):
         f = int(point_frame[j])
-        qy, qx = divmod(int(point_pixel[j]), Ws)
-        p = points[j].astype(np.float64)
-        z_p = R[:, 2] @ (p - c)
-        t0 = z_p
-        n = normals[j].astype(np.float64)
+        qy, qx = divmod(int(point_pixel[j]), Wc + 1)
+        p = points[j]
+        t0 = zaxis @ (p - c)
+        n = normals[j]
         den = n @ ray
         if n @ n > 0.5 and abs(den) > 1e-3 * np.linalg.norm(ray):
             tp = n @ (p - c) / den
-            if tp > 0 and abs(tp - z_p) <= 0.25 * z_p:
+            if tp > 0 and abs(tp - t0) <= 0.25 * t0:
                 t0 = tp
         Ts = np.asarray(src_pose[f], np.float64)
         Ks = np.asarray(src_K[f], np.float64)
-        Xs = Ts[:3, :3].T @ (c + t0 * ray - Ts[:3, 3])
-        cx0, cy0 = qx, qy
-        if Xs[2] > 0:
-            px = Ks[0, 0] * Xs[0] / Xs[2] + Ks[0, 2]
-            py = Ks[1, 1] * Xs[1] / Xs[2] + Ks[1, 2]
-            if abs(px - qx) < 4 and abs(py - qy) < 4:
-                cx0, cy0 = int(np.floor(px)), int(np.floor(py))
-        best = None
-        for ring in range(2):
-            if ring == 1 and best is not None:
-                break
-            offsets = [(0, 0)] if ring == 0 else [(k % 3 - 1, k // 3 - 1) for k in range(9)]
-            for ox, oy in offsets:
-                x0, y0 = cx0 + ox, cy0 + oy
-                if x0 < 0 or y0 < 0 or x0 + 1 >= Ws or y0 + 1 >= Hs:
+        Rs, cs = Ts[:3, :3], Ts[:3, 3]
+
+        def proj(Y):
+            Xs = Rs.T @ (Y - cs)
+            if not Xs[2] > 0:
+                return None
+            return Ks[0, 0] * Xs[0] / Xs[2] + Ks[0, 2], Ks[1, 1] * Xs[1] / Xs[2] + Ks[1, 2]
+
+        def cell_hit(cx, cy):
+            best, step = None, None
+            for tri in range(2):
+                pl = planes[f, cy, cx, tri]
+                dn = pl[:3] @ ray
+                if dn == 0:
                     continue
-                for tri in range(2):
-                    ds = [sd[f, y0 + tri, x0 + tri], sd[f, y0, x0 + 1], sd[f, y0 + 1, x0]]
-                    if min(ds) <= 0 or max(ds) > min(ds) * (1 + edge_rel):
-                        continue
-                    verts = [src_pts[f, y0 + tri, x0 + tri].astype(np.float64) - c, src_pts[f, y0, x0 + 1].astype(np.float64) - c,
-                             src_pts[f, y0 + 1, x0].astype(np.float64) - c]
-                    nt = np.cross(verts[1] - verts[0], verts[2] - verts[0])
-                    view_dir = sum(verts) / 3.0 - (Ts[:3, 3] - c)
-                    if abs(nt @ view_dir) < min_cos * np.linalg.norm(nt) * np.linalg.norm(view_dir):
-                        continue
-                    h = ray_triangle(ray, *verts)
-                    if h is not None and (best is None or h[0] < best[0]):
-                        best = (h[0], h[1], h[2], x0, y0, tri, f)
+                t = (pl[3] - pl[:3] @ c) / dn
+                if not t > 0:
+                    continue
+                pp = proj(c + t * ray)
+                if pp is None:
+                    continue
+                u, w = pp[0] - cx, pp[1] - cy
+                inside = -eps <= u <= 1 + eps and -eps <= w <= 1 + eps
+                inside = inside and (u + w <= 1 + eps if tri == 0 else u + w >= 1 - eps)
+                if inside:
+                    if best is None or t < best[0]:
+                        best = (t, min(max(u, 0), 1), min(max(w, 0), 1), cx, cy, tri, f)
+                elif step is None:
+                    step = pp
+            return best, step
+
+        cx, cy = min(max(qx, 0), Wc - 1), min(max(qy, 0), Hc - 1)
+        last = (float(qx), float(qy))
+        pp = proj(c + t0 * ray)
+        if pp is not None and abs(pp[0] - qx) < 4 and abs(pp[1] - qy) < 4:
+            cx, cy = min(max(int(np.floor(pp[0])), 0), Wc - 1), min(max(int(np.floor(pp[1])), 0), Hc - 1)
+            last = pp
+        for _ in range(4):
+            hit, step = cell_hit(cx, cy)
+            if hit is not None:
+                return hit
+            if step is None:
+                break
+            last = (min(max(step[0], cx - 2.0), cx + 3.0), min(max(step[1], cy - 2.0), cy + 3.0))
+            nx = min(max(min(max(int(np.floor(last[0])), cx - 1), cx + 1), 0), Wc - 1)
+            ny = min(max(min(max(int(np.floor(last[1])), cy - 1), cy + 1), 0), Hc - 1)
+            if (nx, ny) == (cx, cy):
+                break
+            cx, cy = nx, ny
+        vx, vy = int(np.floor(last[0] + 0.5)), int(np.floor(last[1] + 0.5))
+        best = None
+        for k in range(4):
+            ox = min(max(vx - 1 + k % 2, 0), Wc - 1)
+            oy = min(max(vy - 1 + k // 2, 0), Hc - 1)
+            h, _ = cell_hit(ox, oy)
+            if h is not None and (best is None or h[0] < best[0]):
+                best = h
         return best
 
     for v in range(V):
@@ -498,21 +674,34 @@ def resolve_surface_reference(
             for x in range(W):
                 ray = R @ np.array([(x - Kv[0, 2]) / Kv[0, 0], (y - Kv[1, 2]) / Kv[1, 1], 1.0])
                 i = int(index[v, y, x])
+                zmin, jmin = 0.0, -1
+                for k in range(9):
+                    yy, xx = y + k // 3 - 1, x + k % 3 - 1
+                    if k != 4 and 0 <= yy < H and 0 <= xx < W:
+                        zn = splat_depth[v, yy, xx]
+                        if zn > 0 and (jmin < 0 or zn < zmin):
+                            zmin, jmin = zn, int(index[v, yy, xx])
                 best = None
                 suspect = i < 0
                 if i >= 0:
-                    best = search(i, ray, c, R)
+                    best = walk(i, ray, c, R[:, 2])
+                    suspect = best is None
                     z_own = splat_depth[v, y, x]
-                    for dy in (-1, 0, 1):
-                        for dx in (-1, 0, 1):
-                            zn = splat_depth[v, min(max(y + dy, 0), H - 1), min(max(x + dx, 0), W - 1)]
-                            if zn > 0 and z_own > zn * (1 + edge_rel):
-                                suspect = True
-                    suspect = suspect or best is None
-                if suspect:
-                    last = i
+                    for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
+                        ya, xa = min(max(y + dy, 0), H - 1), min(max(x + dx, 0), W - 1)
+                        yb, xb = min(max(y - dy, 0), H - 1), min(max(x - dx, 0), W - 1)
+                        za, zb = splat_depth[v, ya, xa], splat_depth[v, yb, xb]
+                        if za > 0 and zb > 0 and z_own > (1 + edge_rel) * max(za, zb):
+                            suspect = True
+                            jmin = int(index[v, ya, xa]) if za < zb else int(index[v, yb, xb])
+                if suspect and fill_radius > 0 and jmin >= 0 and jmin != i:
+                    h = walk(jmin, ray, c, R[:, 2])
+                    if h is not None and (best is None or h[0] < best[0]):
+                        best = h
+                if suspect and best is None:
+                    last = jmin
                     for r in range(1, fill_radius + 1):
-                        if best is not None and r > 1:
+                        if best is not None:
                             break
                         for dy in range(-r, r + 1):
                             for dx in range(-r, r + 1):
@@ -522,23 +711,28 @@ def resolve_surface_reference(
                                 if not (0 <= yy < H and 0 <= xx < W):
                                     continue
                                 j = int(index[v, yy, xx])
-                                if j < 0 or j == last or j == i:
+                                if j < 0 or j == last or j == i or j == jmin:
                                     continue
                                 last = j
-                                h = search(j, ray, c, R)
+                                h = walk(j, ray, c, R[:, 2])
                                 if h is not None and (best is None or h[0] < best[0]):
                                     best = h
                 if best is not None:
-                    t, b_, g_, x0, y0, tri, f = best
-                    w = np.array([1 - b_ - g_, b_, g_])
-                    cols = np.stack([src_rgb[f, y0 + tri, x0 + tri], src_rgb[f, y0, x0 + 1], src_rgb[f, y0 + 1, x0]]).astype(np.float64)
-                    rgb[v, y, x] = np.clip(np.floor(w @ cols + 0.5), 0, 255).astype(np.uint8)
+                    t, u, w, x0, y0, tri, f = best
+                    if tri == 0:
+                        wts = (1 - u - w, u, w)
+                        cols = (src_rgb[f, y0, x0], src_rgb[f, y0, x0 + 1], src_rgb[f, y0 + 1, x0])
+                    else:
+                        wts = (u + w - 1, 1 - w, 1 - u)
+                        cols = (src_rgb[f, y0 + 1, x0 + 1], src_rgb[f, y0, x0 + 1], src_rgb[f, y0 + 1, x0])
+                    val = sum(wt * cc.astype(np.float64) for wt, cc in zip(wts, cols))
+                    rgb[v, y, x] = np.clip(np.floor(val + 0.5), 0, 255).astype(np.uint8)
                     depth[v, y, x] = t
                     valid[v, y, x] = True
                     source[v, y, x] = f
                 elif i >= 0:
                     f = int(point_frame[i])
-                    qy, qx = divmod(int(point_pixel[i]), Ws)
+                    qy, qx = divmod(int(point_pixel[i]), src_rgb.shape[2])
                     rgb[v, y, x] = src_rgb[f, qy, qx]
                     source[v, y, x] = f
                 else:

@@ -9,6 +9,9 @@ import warp as wp
 
 from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
 
+# Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
 
 @wp.func
 def depth_is_valid(z: float) -> bool:

@@ -23,6 +23,22 @@ class CliError(Exception):
     """A user-facing failure: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error contract: one ``error: ...`` line and status 2, no usage dump."""
+
+    def error(self, message: str):
+        raise CliError(f"{self.prog}: {message}")
+
+
+def _augmentor(device: str):
+    from .pipeline import Augmentor
+
+    try:
+        return Augmentor(None if device == "auto" else device)
+    except (ValueError, RuntimeError) as e:
+        raise CliError(f"--device {device}: {e}") from None
+
+
 def _size(text: str) -> tuple[int, int]:
     """Parse ``WxH`` (e.g. ``224x224``, ``320x240``) into ``(H, W)``."""
     try:
@@ -79,6 +95,8 @@ def read_depth(path: str, depth_scale: float) -> np.ndarray:
         raise CliError(f"{path}: depth image must have one channel, got shape {raw.shape}")
     if raw.dtype not in (np.uint16, np.uint8, np.float32):
         raise CliError(f"{path}: unsupported depth dtype {raw.dtype}")
+    if raw.dtype == np.float32:
+        return raw  # a float image (TIFF/EXR) already holds depth in units, like a float .npy
     return raw.astype(np.float32) / np.float32(depth_scale)
 
 
@@ -155,7 +173,6 @@ def _summary(clip, elapsed: float) -> str:
 
 
 def cmd_augment(args) -> int:
-    from .pipeline import Augmentor
     from .types import Frame
 
     n = len(args.rgb)
@@ -180,7 +197,7 @@ def cmd_augment(args) -> int:
         except InputError as e:
             raise CliError(f"frame {i}: {e.message}") from None
     params = _params(args)
-    aug = Augmentor(None if args.device == "auto" else args.device)
+    aug = _augmentor(args.device)
     t0 = time.perf_counter()
     clip = aug.augment(frames, params, args.seed)
     elapsed = time.perf_counter() - t0
@@ -192,12 +209,11 @@ def cmd_augment(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .pipeline import Augmentor
     from .samples import sample_frames
 
     frames = sample_frames(args.frames, 480, 640, kind="orbit", seed=0)
     params = _params(args)
-    aug = Augmentor(None if args.device == "auto" else args.device)
+    aug = _augmentor(args.device)
     t0 = time.perf_counter()
     clip = aug.augment(frames, params, args.seed)
     elapsed = time.perf_counter() - t0
@@ -216,8 +232,8 @@ def cmd_serve(argv: Sequence[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="puzzles-warp", description="Puzzles augmentation on NVIDIA Warp.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="puzzles-warp", description="Puzzles augmentation on NVIDIA Warp.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def clip_options(p):
         p.add_argument("--views", type=int, default=8, help="views per clip (default 8)")
@@ -252,8 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] == "serve":
         return cmd_serve(argv[1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
         if getattr(args, "frames", 1) < 1:
             raise CliError("--frames must be at least 1")
         return args.func(args)

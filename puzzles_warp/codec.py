@@ -44,6 +44,11 @@ def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool
     if depth_dtype not in DEPTH_DTYPES:
         raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
     arrays = clip.stacked()
+    if depth_dtype == "float16" and arrays["depth"].size and float(arrays["depth"].max()) > float(np.finfo(np.float16).max):
+        raise InputError(
+            f"depth up to {float(arrays['depth'].max()):.6g} does not fit float16 (max 65504): ask for float32",
+            "depth_dtype",
+        )
     tensors = {
         "rgb": arrays["rgb"],
         "depth": arrays["depth"].astype(DEPTH_DTYPES[depth_dtype], copy=False),
@@ -97,6 +102,8 @@ def encode_frames(frames: Sequence[Frame], *, depth_dtype: str = "float32") -> b
     frames = list(frames)
     if not frames:
         raise InputError("at least one frame is required", "frames")
+    if depth_dtype not in DEPTH_DTYPES:
+        raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
     tensors = {
         "rgb": np.stack([f.rgb for f in frames]),
         "depth": np.stack([f.depth for f in frames]).astype(DEPTH_DTYPES[depth_dtype]),

@@ -9,18 +9,19 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import InputError
 
 Prob = Annotated[float, Field(ge=0.0, le=1.0)]
-Positive = Annotated[float, Field(gt=0.0)]
+Positive = Annotated[float, Field(gt=0.0, le=1.0e3)]
 
 
 class ClipParams(BaseModel):
     """Parameters of one clip. Immutable, validated, JSON-serialisable (``model_dump(mode="json")``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+    # NaN and inf are never parameters (they would reach the kernels as broken cameras).
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
 
     # --- output -----------------------------------------------------------------------------
     num_views: Annotated[int, Field(ge=1, le=1024)] = 8
@@ -55,7 +56,7 @@ class ClipParams(BaseModel):
     fixed for the clip, pose solved and the view rendered from it); otherwise varying intrinsics
     (crop and scale, paper eq. 2). The paper applies fixed intrinsics "more often" without a value."""
 
-    fixed_focal_scale: Positive | None = None
+    fixed_focal_scale: Annotated[float, Field(gt=0.0, le=100.0)] | None = None
     """Focal of fixed-intrinsics views as a multiple of the source focal. ``None``: chosen so that a
     box of the geometric-mean size is seen at its own scale (``W' / w_mean``); ``1.0`` is the
     paper's choice (source focal, unscaled)."""
@@ -124,7 +125,7 @@ class ClipParams(BaseModel):
     affine_shift: Annotated[float, Field(ge=0.0, le=1.0)] = 0.2
     """Shift up to this fraction of the image size, realised as a principal-point shift (paper: 0.2)."""
 
-    affine_scale: tuple[Positive, Positive] = (0.8, 1.0)
+    affine_scale: tuple[Annotated[float, Field(gt=0.0, le=4.0)], Annotated[float, Field(gt=0.0, le=4.0)]] = (0.8, 1.0)
     """Scale range, realised as a focal change (paper: [0.8, 1.0])."""
 
     perspective_prob: Prob = 0.1
@@ -133,15 +134,20 @@ class ClipParams(BaseModel):
     perspective_distortion: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     """Perspective distortion scale (paper: 0.1), realised as a small camera rotation's homography."""
 
-    @model_validator(mode="after")
-    def _ordered_ranges(self) -> "ClipParams":
-        for name in ("box_scale", "iou_first", "iou_last", "theta_range_deg", "affine_scale"):
-            lo, hi = getattr(self, name)
-            if lo > hi:
-                raise ValueError(f"{name}: lower bound {lo} exceeds upper bound {hi}")
-        if self.box_scale[1] > 1.0:
-            raise ValueError("box_scale: boxes larger than the source (upper bound > 1) are not supported")
-        return self
+    @field_validator("box_scale", "iou_first", "iou_last", "theta_range_deg", "affine_scale")
+    @classmethod
+    def _ordered_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = value
+        if lo > hi:
+            raise ValueError(f"lower bound {lo} exceeds upper bound {hi}")
+        return value
+
+    @field_validator("box_scale")
+    @classmethod
+    def _box_inside(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if value[1] > 1.0:
+            raise ValueError("boxes larger than the source (upper bound > 1) are not supported")
+        return value
 
     @classmethod
     def parse(cls, data: "ClipParams | dict[str, Any] | None") -> "ClipParams":
@@ -157,4 +163,5 @@ class ClipParams(BaseModel):
         except ValidationError as e:
             err = e.errors()[0]
             loc = ".".join(str(p) for p in err.get("loc", ()))
-            raise InputError(f"{loc or 'params'}: {err['msg']}", f"params.{loc}" if loc else "params") from None
+            msg = err["msg"].removeprefix("Value error, ")
+            raise InputError(f"{loc or 'params'}: {msg}", f"params.{loc}" if loc else "params") from None

@@ -444,22 +444,28 @@ class _Plan:
             out["rgb"][hs] = _np(rgb)
             out["depth"][hs] = _np(depth)
             out["valid"][hs] = _np(valid)
-            out["stats"][hs] = _np(stats)
+            out["stats"][hs] = _np(stats)[:, :3]
             out["masked"][hs] = 0
         if len(ss):
             f = self.frame_of[ss]
-            if self.union[ss].all():
-                ranges = np.tile([0, scene.num_points], (len(ss), 1))
-            else:
-                ranges = np.where(self.union[ss][:, None], [0, scene.num_points], scene.point_range[f])
-            radius = self._radius(ss)
+            radius, coarse = self._footprint(ss)
+            # Each view splats its frame's points, or every frame's (union cloud, Clips-to-Clips);
+            # views that see the source downscaled splat the half-resolution prefix only.
+            full = np.where(coarse[:, None, None], scene.coarse_range[None], scene.point_range[None])  # [S, N, 2]
+            own = np.zeros_like(full)
+            own[:, :, :] = full[:, :, :1]  # empty ranges (start, start)
+            rows = np.arange(len(ss))
+            own[rows, f] = full[rows, f]
+            ranges = np.where(self.union[ss][:, None, None], full, own)
+            if not self.union[ss].any():
+                ranges = full[rows, f][:, None, :]
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, K32[ss], P32[ss], Hout, Wout, radius=radius,
-                point_ranges=ranges.astype(np.int32), return_index=True, device=device,
+                point_ranges=np.ascontiguousarray(ranges, dtype=np.int32), return_index=True, device=device,
             )
             depth, rgb, valid, source = kernels.resolve_surface(
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
-                scene.d_pts3d, scene.d_depth, scene.d_rgb, scene.d_K, scene.d_pose, K32[ss], P32[ss], device=device,
+                scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, K32[ss], P32[ss], device=device,
             )
             # Holes: pixels that no point covered and no neighbour's surface filled.
             covered = _np(kernels.count_per_view(source, device=device))
@@ -468,23 +474,25 @@ class _Plan:
                 depth, K32[ss], P32[ss], source, scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=True, device=device,
             )
+            # Resolved pixels lie on source triangles, so all should agree; any that do not are
+            # masked invalid, and the view reports the agreement of what it returns.
             kernels.mask_disagreeing(agree, depth, valid, device=device)
-            _, _, post = kernels.agreement(
-                depth, K32[ss], P32[ss], source, scene.d_depth, scene.d_K, scene.d_pose,
-                rel_tol=EXACT_TOL, neighbourhood=True, device=device,
-            )
             pre = _np(pre)
-            post = _np(post)
+            post = np.stack([pre[:, 1], pre[:, 1], pre[:, 3]], axis=1)
             out["rgb"][ss] = _np(rgb)
             out["depth"][ss] = _np(depth)
             out["valid"][ss] = _np(valid)
             out["stats"][ss] = post
             out["masked"][ss] = (pre[:, 0] - post[:, 0]).astype(np.int64)
 
-    def _radius(self, ss: np.ndarray) -> np.ndarray:
-        """Per-view splat radius: enough for the view's magnification of the source's points."""
-        if self.params.splat_radius is not None:
-            return np.full(len(ss), self.params.splat_radius, np.int32)
+    def _footprint(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-view splat radius and whether the half-resolution cloud suffices.
+
+        With ``m`` the view's median magnification (output pixels per source pixel, from the
+        patch samples), seeds of a cloud of stride ``s`` land ``s m`` pixels apart. The surface pass
+        closes gaps of up to two pixels between seeds (from their neighbours' surfaces), so the
+        half-resolution cloud is used when ``2 m <= 2`` and the radius grows only past that.
+        """
         P = self.pose_final[ss].astype(np.float64)
         Tinv = invert_pose(P)
         Xc = np.einsum("vij,vnj->vni", Tinv[:, :3, :3], self.s_pts[ss]) + Tinv[:, None, :3, 3]
@@ -495,7 +503,12 @@ class _Plan:
         mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth[ss], 1.0))
         med = _masked_median(mag, ok)
         med = np.where(np.isfinite(med), med, 1.0)
-        return np.clip(np.ceil(np.maximum(med - 1.0, 0.0) / 2.0), 0, MAX_AUTO_RADIUS).astype(np.int32)
+        coarse = 2.0 * med <= 2.0
+        spacing = np.where(coarse, 2.0 * med, med)
+        radius = np.clip(np.ceil(np.maximum(spacing - 2.0, 0.0) / 2.0), 0, MAX_AUTO_RADIUS).astype(np.int32)
+        if self.params.splat_radius is not None:
+            radius = np.full(len(ss), self.params.splat_radius, np.int32)
+        return radius, coarse
 
     # --- output ---------------------------------------------------------------------------------
     def clips(self, out: dict) -> list[Clip]:

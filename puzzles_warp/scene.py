@@ -29,6 +29,8 @@ class Scene:
         rgb, depth, K, pose: stacked host arrays ``[N, ...]`` (float32 / uint8).
         pts3d, normals: ``[N, H, W, 3]`` host copies of the world points and normals.
         point_range: ``[N, 2]`` int32 range of each frame's valid points in the union cloud.
+        coarse_range: ``[N, 2]`` the prefix of each frame's range holding its even-row, even-column
+            pixels (a half-resolution cloud).
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
             ``d_pts3d`` vec3 ``[N, H, W]``, ``d_points``, ``d_colors``, ``d_normals``, ``d_point_frame``,
             ``d_point_pixel``: the union cloud of valid points, their frame and flat pixel index).
@@ -69,13 +71,27 @@ class Scene:
         centres = wp.array(np.ascontiguousarray(self.pose[:, :3, 3]), dtype=wp.vec3, device=dev)
         d_nrm = kernels.normals(d_pts, d_valid, centres, device=dev)
         self.d_pts3d = d_pts
+        self.d_planes = kernels.surface_planes(d_pts, self.d_depth, self.d_pose, device=dev)
         self.pts3d = d_pts.numpy().reshape(self.num_frames, H, W, 3)
         self.normals = d_nrm.numpy().reshape(self.num_frames, H, W, 3)
 
-        flat = np.flatnonzero(self.valid.reshape(-1))
-        counts = self.valid.reshape(self.num_frames, -1).sum(axis=1)
+        # Union cloud, frame by frame; inside a frame the points of the every-2nd-pixel grid come
+        # first, so a prefix of each frame's range is a half-resolution cloud that views which
+        # see the source downscaled splat instead (the surface pass fills between the seeds).
+        yy, xx = np.mgrid[0:H, 0:W]
+        coarse = ((yy % 2 == 0) & (xx % 2 == 0)).reshape(-1)
+        order = np.concatenate([np.flatnonzero(coarse), np.flatnonzero(~coarse)])
+        flat_parts, coarse_counts = [], []
+        for i in range(self.num_frames):
+            v = self.valid[i].reshape(-1)[order]
+            sel = order[v]
+            flat_parts.append(sel + i * H * W)
+            coarse_counts.append(int(coarse[sel].sum()))
+        flat = np.concatenate(flat_parts) if flat_parts else np.zeros(0, np.int64)
+        counts = np.array([len(p) for p in flat_parts])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self.point_range = np.stack([starts, starts + counts], axis=1).astype(np.int32)
+        self.coarse_range = np.stack([starts, starts + np.array(coarse_counts)], axis=1).astype(np.int32)
         self.num_points = int(len(flat))
         point_frame = (flat // (H * W)).astype(np.int32)
         self.d_points = wp.array(self.pts3d.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
@@ -89,7 +105,7 @@ class Scene:
     def nbytes(self) -> int:
         """Bytes held on the device (for byte-bounded caches)."""
         n = self.num_frames * self.height * self.width
-        return n * (3 + 4 + 12) + self.num_points * (12 + 12 + 3 + 4 + 4) + self.num_frames * (36 + 64)
+        return n * (3 + 4 + 12 + 32) + self.num_points * (12 + 12 + 3 + 4 + 4) + self.num_frames * (36 + 64)
 
     def overlap_matrix(self, depth_threshold: float | None, stride: int = 1) -> np.ndarray:
         """Overlap matrix of the scene's frames (cached per threshold and stride)."""

@@ -111,6 +111,7 @@ def assert_stats_consistent(depth, agree, rel_err, stats) -> None:
     np.testing.assert_array_equal(stats[:, 0], valid.sum(axis=(1, 2)))
     np.testing.assert_array_equal(stats[:, 1], agree.sum(axis=(1, 2)))
     np.testing.assert_array_equal(stats[:, 2], np.where(valid, rel_err, 0).max(axis=(1, 2), initial=0))
+    np.testing.assert_array_equal(stats[:, 3], np.where(valid & agree, rel_err, 0).max(axis=(1, 2), initial=0))
     assert not np.any(agree & ~valid) and not np.any(rel_err[~valid])
 
 
@@ -308,7 +309,7 @@ def test_not_seen_pixels_get_the_sentinel(device):
     agree, rel_err, stats = agreement(views, np.repeat(K[None], 4, 0), poses, [0, 0, 1, -1], src_depth,
                                       np.repeat(K[None], 2, 0), np.stack([I4, I4]), device=device)
     assert not agree.any() and np.all(rel_err == NOT_SEEN)
-    np.testing.assert_array_equal(stats, np.tile([64.0, 0.0, NOT_SEEN], (4, 1)).astype(np.float32))
+    np.testing.assert_array_equal(stats, np.tile([64.0, 0.0, NOT_SEEN, 0.0], (4, 1)).astype(np.float32))
 
 
 def test_invalid_view_pixels_are_not_counted(device):
@@ -323,7 +324,7 @@ def test_invalid_view_pixels_are_not_counted(device):
     # No valid pixel at all: zeros.
     _, _, stats = agreement(np.zeros((1, 6, 7)), K[None], np.eye(4)[None], [0], src[None], K[None],
                             np.eye(4)[None], device=device)
-    np.testing.assert_array_equal(stats, np.zeros((1, 3), np.float32))
+    np.testing.assert_array_equal(stats, np.zeros((1, 4), np.float32))
 
 
 def test_per_pixel_source_frames(device, tum_frame):
@@ -352,26 +353,26 @@ def test_empty_and_tiny(device):
     K1 = np.eye(3, dtype=np.float32)[None]
     out = agreement(np.zeros((0, 3, 4)), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), np.zeros(0, int),
                     np.ones((2, 5, 5)), np.repeat(K1, 2, 0), np.repeat(I4, 2, 0), device=device)
-    assert [a.shape for a in out] == [(0, 3, 4), (0, 3, 4), (0, 3)]
+    assert [a.shape for a in out] == [(0, 3, 4), (0, 3, 4), (0, 4)]
     nothing = (np.zeros((0, 3, 4)), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), np.zeros(0, int),
                np.zeros((0, 5, 5)), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)))
     out = agreement(*nothing, device=device)
-    assert [a.shape for a in out] == [(0, 3, 4), (0, 3, 4), (0, 3)]
+    assert [a.shape for a in out] == [(0, 3, 4), (0, 3, 4), (0, 4)]
     assert [a.shape for a in agreement_reference(*nothing)] == [a.shape for a in out]
     # No source frames at all: every valid pixel is unseen.
     no_source = (np.ones((1, 2, 2)), K1, I4, [-1], np.zeros((0, 5, 5)), np.zeros((0, 3, 3)), np.zeros((0, 4, 4)))
     agree, rel_err, stats = agreement(*no_source, device=device)
-    assert not agree.any() and np.all(rel_err == NOT_SEEN) and stats.tolist() == [[4.0, 0.0, 1.0]]
+    assert not agree.any() and np.all(rel_err == NOT_SEEN) and stats.tolist() == [[4.0, 0.0, 1.0, 0.0]]
     for a, b in zip(agreement_reference(*no_source), (agree, rel_err, stats)):
         np.testing.assert_array_equal(a, b)
     # 1x1 view of a 1x1 source, both modes.
     for nb in (False, True):
         agree, rel_err, stats = agreement(np.full((1, 1, 1), 2.0), K1, I4, [0], np.full((1, 1, 1), 2.0), K1, I4,
                                           neighbourhood=nb, device=device)
-        assert agree.tolist() == [[[True]]] and rel_err.tolist() == [[[0.0]]] and stats.tolist() == [[1, 1, 0]]
+        assert agree.tolist() == [[[True]]] and rel_err.tolist() == [[[0.0]]] and stats.tolist() == [[1, 1, 0, 0]]
         ref = agreement_reference(np.full((1, 1, 1), 2.0), K1, I4, [0], np.full((1, 1, 1), 2.0), K1, I4,
                                   neighbourhood=nb)
-        assert ref[0].tolist() == [[[True]]] and ref[2].tolist() == [[1, 1, 0]]
+        assert ref[0].tolist() == [[[True]]] and ref[2].tolist() == [[1, 1, 0, 0]]
 
 
 def test_warp_inputs_give_warp_outputs(device, rng):

@@ -376,3 +376,23 @@ def test_rejects_bad_input():
     ):
         with pytest.raises(ValueError, match=field):
             splat(**ok, **kwargs, device="cpu")
+
+
+def test_several_ranges_per_view(device, rng):
+    # [V, R, 2]: a view renders the union of its ranges, exactly as if the points were contiguous.
+    P = 600
+    pts = (rng.normal(size=(P, 3)) * [1, 1, 0.3] + [0, 0, 4]).astype(np.float32)
+    colors = rng.integers(0, 256, size=(P, 3), dtype=np.uint8)
+    K = np.tile(np.array([[30, 0, 15.5], [0, 30, 11.5], [0, 0, 1]], np.float32), (3, 1, 1))
+    T = np.tile(np.eye(4, dtype=np.float32), (3, 1, 1))
+    ranges = np.array([[[0, 100], [300, 450]], [[450, 450], [0, 600]], [[10, 10], [20, 20]]], np.int32)
+    got = splat(pts, colors, K, T, 24, 32, 1, point_ranges=ranges, return_index=True, device=device)
+    ref = splat_reference(pts, colors, K, T, 24, 32, 1, point_ranges=ranges, return_index=True)
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a, b)
+    idx = got[3]
+    sel = idx[0][idx[0] >= 0]
+    assert np.all(((sel >= 0) & (sel < 100)) | ((sel >= 300) & (sel < 450)))
+    assert np.all(idx[2] == -1)
+    single = splat(pts, colors, K[:1], T[:1], 24, 32, 1, point_ranges=np.array([[0, 600]]), return_index=True, device=device)
+    np.testing.assert_array_equal(single[3][0], idx[1])

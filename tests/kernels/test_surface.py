@@ -23,6 +23,7 @@ def _scene_inputs(rgb, depth, K, pose):
         "point_frame": np.zeros(len(flat), np.int32),
         "point_pixel": flat.astype(np.int32),
         "src_pts": pts,
+        "planes": ref.surface_planes(pts, depth[None], pose[None]),
         "src_depth": depth[None],
         "src_rgb": rgb[None],
         "src_K": K[None],
@@ -32,8 +33,8 @@ def _scene_inputs(rgb, depth, K, pose):
 
 def _render(inp, Kv, Pv, H, W, device, radius=0):
     _, zs, _, idx = kernels.splat(inp["points"], inp["colors"], Kv, Pv, H, W, radius=radius, return_index=True, device=device)
-    args = (idx, zs, inp["points"], inp["normals"], inp["point_frame"], inp["point_pixel"], inp["src_pts"],
-            inp["src_depth"], inp["src_rgb"], inp["src_K"], inp["src_pose"], Kv, Pv)
+    args = (idx, zs, inp["points"], inp["normals"], inp["point_frame"], inp["point_pixel"], inp["planes"],
+            inp["src_rgb"], inp["src_K"], inp["src_pose"], Kv, Pv)
     return args, kernels.resolve_surface(*args, device=device)
 
 
@@ -145,17 +146,37 @@ def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
 
 def test_empty_and_degenerate(device):
     K = np.eye(3, dtype=np.float32)
-    K[0, 0] = K[1, 1] = 1
+    eye = np.eye(4, dtype=np.float32)
+    planes = np.zeros((1, 0, 0, 2, 4), np.float32)  # a 1x1 source frame has no cells
     args = (np.full((2, 1, 1), -1, np.int32), np.zeros((2, 1, 1), np.float32), np.zeros((0, 3), np.float32),
-            np.zeros((0, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((1, 1, 1, 3), np.float32),
-            np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1, 3), np.uint8), K[None], np.eye(4, dtype=np.float32)[None],
-            np.stack([K, K]), np.stack([np.eye(4, dtype=np.float32)] * 2))
+            np.zeros((0, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32), planes,
+            np.zeros((1, 1, 1, 3), np.uint8), K[None], eye[None], np.stack([K, K]), np.stack([eye, eye]))
     d, c, v, s = kernels.resolve_surface(*args, device=device)
     assert d.shape == (2, 1, 1) and not v.any() and np.all(s == -1) and np.all(c == 255)
-    zero = (np.zeros((0, 4, 4), np.int32), np.zeros((0, 4, 4), np.float32)) + args[2:11] + (
+    zero = (np.zeros((0, 4, 4), np.int32), np.zeros((0, 4, 4), np.float32)) + args[2:10] + (
         np.zeros((0, 3, 3), np.float32), np.zeros((0, 4, 4), np.float32))
     d, c, v, s = kernels.resolve_surface(*zero, device=device)
     assert d.shape == (0, 4, 4)
+    assert kernels.surface_planes(np.zeros((1, 1, 1, 3), np.float32), np.ones((1, 1, 1), np.float32), eye[None],
+                                  device=device).shape == (1, 0, 0, 2, 4)
+
+
+def test_surface_planes_match_twin(small_scene, tum_frame, device):
+    _, rgb, depth, K, pose = small_scene
+    for d, k, p in ((depth, K, pose), (tum_frame["depth"][::8, ::8], tum_frame["K"] / np.float32(8), np.eye(4, dtype=np.float32))):
+        k = k.copy()
+        k[2, 2] = 1
+        pts = ref.unproject(d[None], k[None], p[None])
+        got = kernels.surface_planes(pts, d[None], p[None], device=device)
+        want = ref.surface_planes(pts, d[None], p[None])
+        # float32 normals of ~1e-2 m edges: components within 1e-5; d within 1e-5 m of ~3 m offsets
+        # (a few float32 ulps). Validity can differ only at the edge_rel / min_cos bounds.
+        same = (np.abs(got).sum(-1) > 0) == (np.abs(want).sum(-1) > 0)
+        assert same.mean() > 0.999
+        both = same & (np.abs(want).sum(-1) > 0)
+        np.testing.assert_allclose(got[both], want[both], atol=2e-5)
+        # Occlusion edges of the scene have no surface triangles; flat walls do.
+        assert 0.5 < both.mean() < 1.0
 
 
 def test_mask_and_count(device, rng):
