@@ -162,7 +162,9 @@ def main(argv=None) -> int:
         for dev in devices:
             wd = per_device[dev]
             fn = calls(wd, wd.get("f32"))[ci][2]
-            r = timeit(lambda: fn(dev), dev, repeat=args.repeat if dev != "cpu" else max(3, args.repeat // 4))
+            heavy = load.startswith("32 x")  # ~20 s a launch on one CPU thread
+            rep = args.repeat if dev != "cpu" else (1 if heavy else max(3, args.repeat // 4))
+            r = timeit(lambda: fn(dev), dev, repeat=rep, warmup=0 if (heavy and dev == "cpu") else 3)
             row[f"{dev} median ms"] = r["median_ms"]
             outs[dev] = fn(dev)
         if len(devices) > 1:

@@ -16,6 +16,10 @@ from .errors import InputError
 ORTHONORMAL_TOL = 1e-3
 """Largest deviation of ``R^T R`` from the identity accepted for a rotation (then projected onto SO(3))."""
 
+FLOAT32_ORTHONORMAL = 1e-6
+"""Deviation of ``R^T R`` from the identity that float32 rounding of an exact rotation can leave
+(a few ulps of 1): below it a rotation is kept bit for bit."""
+
 
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid 4x4 transforms ``[..., 4, 4]`` (world-to-camera from camera-to-world)."""
@@ -189,7 +193,8 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     """Check a rigid 4x4 camera-to-world pose and return it as float32 with an exact rotation.
 
     Rotations within ``ORTHONORMAL_TOL`` of orthonormal (``|R^T R - I|``, max abs entry) are projected
-    onto SO(3), so that downstream inverses by transpose are exact; larger deviations, reflections
+    onto SO(3), so that downstream inverses by transpose are exact (rotations already orthonormal to
+    float32 precision are kept bit for bit: validation is idempotent); larger deviations, reflections
     (det < 0), non-finite values and a last row other than ``0 0 0 1`` are rejected.
     """
     T = np.asarray(T)
@@ -211,5 +216,8 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     if np.linalg.det(R) < 0:
         raise InputError("camera_pose rotation is a reflection (det < 0)", field)
     out = T.copy()
-    out[:3, :3] = nearest_rotation(R)
+    # Already orthonormal to float32 precision: keep the bits, so validation is idempotent (a
+    # frame validated twice, e.g. after an encode/decode round trip, hashes and renders the same).
+    if dev > FLOAT32_ORTHONORMAL:
+        out[:3, :3] = nearest_rotation(R)
     return out.astype(np.float32)

@@ -87,19 +87,23 @@ class Client:
     def upload_scene(self, frames: Sequence[Frame] | Frame) -> str:
         """Upload frames (once per content: repeats answer the same id) and return the scene id."""
         frames = [frames] if isinstance(frames, Frame) else list(frames)
-        r = self._request("POST", "/v1/scenes", content=codec.encode_frames(frames),
-                          headers={"Content-Type": codec.FRAMES_MEDIA_TYPE})
-        return r.json()["id"]
+        return self._upload(codec.encode_frames(frames))
 
     def ensure_scene(self, frames: Sequence[Frame] | Frame) -> str:
         """The scene id of ``frames``, uploading them only if the server does not know them."""
         frames = [frames] if isinstance(frames, Frame) else list(frames)
-        scene_id = codec.scene_id(frames)
+        body = codec.encode_frames(frames)
+        # The id the server computes: the hash of the frames it decodes from this body.
+        scene_id = codec.scene_id(codec.decode_frames(body, max_frames=len(frames), max_pixels=frames[0].height * frames[0].width))
         try:
             self.scene(scene_id)
             return scene_id
         except NotFound:
-            return self.upload_scene(frames)
+            return self._upload(body)
+
+    def _upload(self, body: bytes) -> str:
+        r = self._request("POST", "/v1/scenes", content=body, headers={"Content-Type": codec.FRAMES_MEDIA_TYPE})
+        return r.json()["id"]
 
     def scene(self, scene_id: str) -> dict:
         """The scene's summary (sizes, resident, stored)."""

@@ -1,0 +1,229 @@
+"""Bounded load generator for the puzzles-warp service (loopback only).
+
+Uploads a sample scene, then for each concurrency level runs that many keep-alive workers (one
+connection each) sending ``POST /v1/scenes/{id}/clips`` with distinct seeds for a fixed duration,
+and reports clips/s, body throughput, p50/p95/p99 latency, errors and the server's mean batch size
+per level.
+
+    python benchmarks/loadtest.py --spawn                      # start a server, sweep, stop it
+    python benchmarks/loadtest.py --url http://127.0.0.1:8000  # a running server
+    python benchmarks/loadtest.py --spawn --views 8 --resolution 224 224 --frame-size 480 640 --json out.json
+
+Only loopback URLs are accepted: this tool generates load, and must not be pointed at anything
+but the machine it runs on. Every level is bounded in time (``--duration``) and in requests
+(``--max-requests``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import ipaddress
+import itertools
+import json
+import socket
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+
+
+def is_loopback_url(url: str) -> bool:
+    """True only for http(s) URLs whose host is, and resolves only to, loopback addresses."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        return False
+    host = parts.hostname
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    if host != "localhost":
+        return False
+    try:
+        infos = socket.getaddrinfo(host, parts.port or 80, proto=socket.IPPROTO_TCP)
+    except socket.gaierror:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(info[4][0]).is_loopback for info in infos)
+
+
+def percentile(sorted_values: list[float], q: float) -> float | None:
+    """Nearest-rank percentile (q in [0, 100]) of an ascending list; None when empty."""
+    if not sorted_values:
+        return None
+    rank = max(1, int(-(-q * len(sorted_values) // 100)))
+    return sorted_values[min(rank, len(sorted_values)) - 1]
+
+
+def _batch_totals(metrics_text: str) -> tuple[float, float]:
+    total = count = 0.0
+    for line in metrics_text.splitlines():
+        if line.startswith("puzzles_warp_batch_size_sum "):
+            total = float(line.split()[1])
+        elif line.startswith("puzzles_warp_batch_size_count "):
+            count = float(line.split()[1])
+    return total, count
+
+
+async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
+                    max_requests: int, seeds) -> dict:
+    latencies: list[float] = []
+    errors: Counter = Counter()
+    sent = 0
+    nbytes = 0
+    loop = asyncio.get_running_loop()
+    end = loop.time() + duration
+
+    async def worker() -> None:
+        nonlocal sent, nbytes
+        while loop.time() < end and sent < max_requests:
+            sent += 1
+            content = body_of(next(seeds))
+            t0 = time.perf_counter()
+            try:
+                r = await client.post(path, content=content)
+            except httpx.HTTPError as e:
+                errors[type(e).__name__] += 1
+                continue
+            dt = time.perf_counter() - t0
+            if r.status_code == 200:
+                latencies.append(dt)
+                nbytes += len(r.content)
+            else:
+                errors[str(r.status_code)] += 1
+
+    before = _batch_totals((await client.get("/metrics")).text)
+    t0 = time.perf_counter()
+    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    elapsed = time.perf_counter() - t0
+    after = _batch_totals((await client.get("/metrics")).text)
+    latencies.sort()
+    ms = lambda v: None if v is None else round(v * 1e3, 2)
+    batches = after[1] - before[1]
+    return {
+        "concurrency": concurrency,
+        "seconds": round(elapsed, 3),
+        "requests": sent,
+        "ok": len(latencies),
+        "errors": dict(errors),
+        "clips_per_s": round(len(latencies) / elapsed, 1) if elapsed > 0 else 0.0,
+        "mb_per_s": round(nbytes / elapsed / 1e6, 2) if elapsed > 0 else 0.0,
+        "p50_ms": ms(percentile(latencies, 50)),
+        "p95_ms": ms(percentile(latencies, 95)),
+        "p99_ms": ms(percentile(latencies, 99)),
+        "mean_batch": round((after[0] - before[0]) / batches, 2) if batches else None,
+    }
+
+
+async def sweep(url: str, args: argparse.Namespace) -> dict:
+    from puzzles_warp import codec
+    from puzzles_warp.samples import sample_frames
+
+    headers = {"Content-Type": "application/json", "Accept": codec.CLIP_MEDIA_TYPE}
+    if args.token:
+        headers["Authorization"] = f"Bearer {args.token}"
+    top = max(args.levels)
+    limits = httpx.Limits(max_connections=top, max_keepalive_connections=top)
+    async with httpx.AsyncClient(base_url=url, headers=headers, limits=limits, timeout=args.timeout) as client:
+        ready = await client.get("/readyz")
+        if ready.status_code != 200:
+            raise SystemExit(f"{url} is not ready: {ready.status_code} {ready.text[:200]}")
+        frames = sample_frames(args.frames, args.frame_size[0], args.frame_size[1])
+        up = await client.post("/v1/scenes", content=codec.encode_frames(frames),
+                               headers={**headers, "Content-Type": codec.FRAMES_MEDIA_TYPE})
+        if up.status_code not in (200, 201):
+            raise SystemExit(f"upload failed: {up.status_code} {up.text[:300]}")
+        scene = up.json()
+        params = {"num_views": args.views, "resolution": list(args.resolution)}
+        extra = {"depth_dtype": args.depth_dtype}
+        path = f"/v1/scenes/{scene['id']}/clips"
+
+        def body_of(seed: int) -> bytes:
+            return json.dumps({"seed": seed, "params": params, **extra}, separators=(",", ":")).encode()
+
+        probe = await client.post(path, content=body_of(0))
+        if probe.status_code != 200:
+            raise SystemExit(f"clip request failed: {probe.status_code} {probe.text[:300]}")
+        seeds = itertools.count(1)
+        levels = []
+        for c in args.levels:
+            levels.append(await run_level(client, path, body_of, c, args.duration, args.max_requests, seeds))
+            if not args.quiet:
+                print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
+        return {"url": url, "device": ready.json().get("device"), "scene": scene, "params": params, **extra,
+                "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
+
+
+def _header() -> str:
+    return f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'ok':>7}  errors"
+
+
+def _row(r: dict) -> str:
+    f = lambda v: "-" if v is None else f"{v:.2f}"
+    errors = ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"
+    return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
+            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['ok']:>7}  {errors}")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--url", help="base URL of a running server (loopback only)")
+    where.add_argument("--spawn", action="store_true", help="start a server on a free loopback port, then stop it")
+    p.add_argument("--device", default="auto", help="--spawn: the server's device (auto, cpu, cuda:N)")
+    p.add_argument("--server-arg", action="append", default=[], help="--spawn: extra server option (repeatable)")
+    p.add_argument("--token", help="bearer token of the server")
+    p.add_argument("--levels", default="1,2,4,8,16,32,64", type=lambda s: [int(x) for x in s.split(",") if x],
+                   help="comma-separated concurrency levels")
+    p.add_argument("--duration", type=float, default=2.0, help="seconds per level")
+    p.add_argument("--max-requests", type=int, default=100_000, help="most requests per level")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
+    p.add_argument("--frames", type=int, default=1, help="frames of the sample scene (1: Image-to-Clips)")
+    p.add_argument("--frame-size", type=int, nargs=2, default=(120, 160), metavar=("H", "W"))
+    p.add_argument("--views", type=int, default=4, help="views per clip")
+    p.add_argument("--resolution", type=int, nargs=2, default=(64, 64), metavar=("H", "W"))
+    p.add_argument("--depth-dtype", choices=("float32", "float16"), default="float32")
+    p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
+    p.add_argument("--quiet", action="store_true", help="no table")
+    args = p.parse_args(argv)
+    if not args.levels or min(args.levels) < 1 or max(args.levels) > 1024:
+        p.error("levels must be between 1 and 1024")
+    if not 0 < args.duration <= 600:
+        p.error("duration must be in (0, 600] seconds")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.url and not is_loopback_url(args.url):
+        print(f"refusing {args.url!r}: only loopback URLs (127.0.0.0/8, ::1, localhost) are allowed", file=sys.stderr)
+        return 2
+    server = None
+    if args.spawn:
+        from puzzles_warp.server.process import ServerProcess
+
+        server = ServerProcess(["--device", args.device, "--log-level", "warning", *args.server_arg],
+                               env={"PUZZLES_WARP_TOKEN": args.token or ""})
+        server.start()
+        url = server.url
+    else:
+        url = args.url.rstrip("/")
+    try:
+        result = asyncio.run(sweep(url, args))
+    finally:
+        if server is not None:
+            server.close()
+    if args.json:
+        text = json.dumps(result, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""The FastAPI application: wiring of settings, executor, scene store, metrics and routes."""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+
+from fastapi import Depends, FastAPI, Request
+from starlette.concurrency import run_in_threadpool
+
+from puzzles_warp import __version__
+from puzzles_warp.types import MAX_SIDE, Frame
+
+from .errors import ApiError, install_handlers
+from .executor import Executor, ThreadExecutor
+from .metrics import Metrics, MetricsMiddleware
+from .settings import Settings
+from .store import SceneStore, is_scene_id
+
+log = logging.getLogger("puzzles_warp.server")
+
+
+@dataclass(eq=False)
+class Service:
+    """Everything a route needs; one per app (``request.app.state.service``)."""
+
+    settings: Settings
+    executor: Executor
+    metrics: Metrics
+    store: SceneStore | None
+    _loading: dict[str, asyncio.Future] = field(default_factory=dict)
+    _upload_locks: dict[str, asyncio.Lock] = field(default_factory=dict)
+
+    def load_stored(self, scene_id: str) -> list[Frame] | None:
+        """Frames of a stored scene (blocking: disk read, decode, hash check)."""
+        if self.store is None:
+            return None
+        # Stored scenes passed the limits when they were uploaded; a restart with smaller limits
+        # must not turn them into "corrupt" files, so only the frame type's own bounds apply here.
+        return self.store.load(scene_id, max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+
+    async def stored_frames(self, scene_id: str) -> list[Frame] | None:
+        """Frames of a stored scene, read once in a worker thread however many requests want them."""
+        if self.store is None:
+            return None
+        fut = self._loading.get(scene_id)
+        if fut is None:
+            fut = asyncio.ensure_future(run_in_threadpool(self.load_stored, scene_id))
+            self._loading[scene_id] = fut
+            fut.add_done_callback(lambda _: self._loading.pop(scene_id, None))
+        return await asyncio.shield(fut)
+
+    def upload_lock(self, scene_id: str) -> asyncio.Lock:
+        lock = self._upload_locks.get(scene_id)
+        if lock is None:
+            lock = self._upload_locks[scene_id] = asyncio.Lock()
+        return lock
+
+    def release_upload_lock(self, scene_id: str, lock: asyncio.Lock) -> None:
+        if not lock.locked() and self._upload_locks.get(scene_id) is lock:
+            del self._upload_locks[scene_id]
+
+    def summary(self, scene_id: str) -> dict | None:
+        """The scene's summary, or None when it is neither resident nor stored (blocking: may read a
+        stored file's header)."""
+        info = self.executor.scene_info(scene_id)
+        stored = self.store is not None and self.store.exists(scene_id)
+        if info is not None:
+            sizes = {"num_frames": info.num_frames, "height": info.height, "width": info.width}
+        elif stored:
+            sizes = self.store.summary(scene_id)
+            if sizes is None:
+                return None
+        else:
+            return None
+        return {
+            "id": scene_id,
+            **sizes,
+            "mode": "image_to_clips" if sizes["num_frames"] == 1 else "clips_to_clips",
+            "resident": info is not None,
+            "stored": stored,
+            "device_bytes": None if info is None else info.device_bytes,
+            "clips_url": f"/v1/scenes/{scene_id}/clips",
+        }
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+def check_scene_id(scene_id: str) -> str:
+    """400 for anything but 32 lowercase hex digits, before the id reaches a path or a cache."""
+    if not is_scene_id(scene_id):
+        raise ApiError(400, "scene id must be 32 lowercase hexadecimal digits", "scene_id", code="malformed")
+    return scene_id
+
+
+def _auth_dependency(settings: Settings):
+    expected = None if settings.token is None else settings.token.get_secret_value().encode("utf-8")
+
+    async def require_token(request: Request) -> None:
+        if expected is None:
+            return
+        scheme, _, credentials = request.headers.get("authorization", "").partition(" ")
+        # compare_digest takes time independent of where the strings differ.
+        if scheme.lower() != "bearer" or not hmac.compare_digest(credentials.strip().encode("utf-8"), expected):
+            raise ApiError(401, "missing or invalid bearer token", "Authorization", code="unauthorized",
+                           headers={"WWW-Authenticate": 'Bearer realm="puzzles-warp"'})
+
+    return require_token
+
+
+def create_app(settings: Settings | None = None, *, executor: Executor | None = None) -> FastAPI:
+    """Build the app.
+
+    Args:
+        settings: service settings (default: from the environment).
+        executor: replaces the default :class:`ThreadExecutor` (it must record into its own
+            ``metrics`` attribute if it has one).
+    """
+    from .routes import clips, health, scenes
+
+    settings = settings if settings is not None else Settings()
+    store = SceneStore(settings.store) if settings.store is not None else None
+    metrics = getattr(executor, "metrics", None) or Metrics()
+    service_box: list[Service] = []
+    if executor is None:
+        executor = ThreadExecutor(
+            settings.resolved_device(),
+            metrics=metrics,
+            loader=lambda sid: service_box[0].load_stored(sid),
+            queue_size=settings.queue_size,
+            max_batch=settings.max_batch,
+            batch_window_s=settings.batch_window_ms / 1000.0,
+            cache_bytes=settings.cache_bytes,
+            retry_after_s=settings.retry_after_s,
+            warm=settings.warmup,
+            delay_s=settings.worker_delay_ms / 1000.0,
+        )
+    service = Service(settings=settings, executor=executor, metrics=metrics, store=store)
+    service_box.append(service)
+    metrics.bind_executor(executor.queue_depth, executor.resident, lambda: executor.ready)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        executor.start()
+        try:
+            yield
+        finally:
+            await executor.close(settings.drain_timeout_s)
+
+    app = FastAPI(
+        title="puzzles-warp",
+        version=__version__,
+        summary="Puzzles augmentation service: posed RGB-D frames in, consistent video-depth clips out.",
+        lifespan=lifespan,
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.service = service
+    install_handlers(app)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    auth = [Depends(_auth_dependency(settings))]
+    app.include_router(health.router)
+    app.include_router(scenes.router, dependencies=auth)
+    app.include_router(clips.router, dependencies=auth)
+    return app

@@ -1,0 +1,38 @@
+"""Liveness, readiness and Prometheus metrics (not behind the token: probes and scrapers)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from puzzles_warp import __version__
+
+from ..app import Service, get_service
+from ..errors import error_response
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", summary="Liveness: the process answers")
+async def healthz() -> dict:
+    return {"status": "alive", "version": __version__}
+
+
+@router.get("/readyz", summary="Readiness: kernels compiled, warm-up clip made, not draining",
+            responses={503: {"description": "warming up, failed or draining (Retry-After)"}})
+async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
+    ex = service.executor
+    if ex.ready:
+        return JSONResponse({"status": "ready", "version": __version__, "device": str(getattr(ex, "device", ""))})
+    retry = {"Retry-After": str(service.settings.retry_after_s)}
+    if ex.draining:
+        return error_response(503, "draining", "the server is shutting down", None, retry)
+    if ex.failure:
+        return error_response(503, "warmup_failed", ex.failure, None, retry)
+    return error_response(503, "not_ready", "warming up: compiling kernels and making a warm-up clip", None, retry)
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(service: Service = Depends(get_service)) -> Response:
+    return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)

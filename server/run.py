@@ -1,0 +1,133 @@
+"""``puzzles-warp serve`` / ``python -m puzzles_warp.server``: settings, then uvicorn.
+
+Every :class:`~puzzles_warp.server.settings.Settings` field is a command-line option
+(``max_body_bytes`` -> ``--max-body-bytes``) and an environment variable
+(``PUZZLES_WARP_MAX_BODY_BYTES``); the command line wins. SIGTERM (or Ctrl+C) drains: new requests
+get 503 with Retry-After, /readyz turns 503, requests in flight complete (up to
+``drain_timeout_s``), then the worker finishes its queue and the process exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import logging
+import math
+import sys
+from typing import Callable, Sequence
+
+import uvicorn
+from pydantic import ValidationError
+
+from .settings import Settings
+
+log = logging.getLogger("puzzles_warp.server")
+
+
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server, telling the executor to refuse new work the moment a signal arrives.
+
+    uvicorn then stops accepting connections and waits for the open ones; the app's lifespan
+    shutdown finally drains the worker's queue.
+    """
+
+    def __init__(self, config: uvicorn.Config, on_drain: Callable[[], None]):
+        super().__init__(config)
+        self._on_drain = on_drain
+
+    def handle_exit(self, sig, frame) -> None:
+        self._on_drain()  # signal-safe: it only sets a flag
+        super().handle_exit(sig, frame)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options generated from the Settings fields (one source of truth), plus ``--warmup-only``."""
+    p = argparse.ArgumentParser(
+        prog="puzzles-warp serve",
+        description="Run the puzzles-warp augmentation service (FastAPI on uvicorn). Every option can also be "
+                    "set in the environment as PUZZLES_WARP_<OPTION>.",
+    )
+    for name, f in Settings.model_fields.items():
+        default = f.default
+        if name == "token":
+            default = "unset"
+        help_text = f"{f.description or ''} (env PUZZLES_WARP_{name.upper()}; default: {default})"
+        help_text = help_text.replace("%", "%%")
+        if f.annotation is bool:
+            p.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            p.add_argument(_flag(name), dest=name, default=None, metavar=name.upper(), help=help_text)
+    p.add_argument("--warmup-only", action="store_true",
+                   help="compile the Warp kernels on the device and make a warm-up clip, then exit "
+                        "(fills the kernel cache, e.g. when building an image)")
+    return p
+
+
+def load_settings(argv: Sequence[str] | None = None) -> tuple[Settings, argparse.Namespace]:
+    args = build_parser().parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if k in Settings.model_fields and v is not None}
+    return Settings(**overrides), args
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse settings and serve until SIGTERM/SIGINT. Returns the exit status."""
+    try:
+        settings, args = load_settings(argv)
+    except ValidationError as e:
+        lines = [f"  {_flag(str(err['loc'][0])) if err.get('loc') else ''}: {err['msg']}" for err in e.errors()]
+        print("puzzles-warp serve: invalid settings\n" + "\n".join(lines), file=sys.stderr)
+        return 2
+    level = getattr(logging, settings.log_level.upper())
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("puzzles_warp").setLevel(level)
+
+    if args.warmup_only:
+        import time
+
+        from puzzles_warp import Augmentor
+
+        from .executor import warmup
+
+        aug = Augmentor(settings.resolved_device())
+        t0 = time.perf_counter()
+        warmup(aug)
+        print(f"warm-up on {aug.device} done in {time.perf_counter() - t0:.2f} s")
+        return 0
+
+    if not _is_loopback(settings.host):
+        log.warning("binding %s, which is not a loopback address%s", settings.host,
+                    "" if settings.token else "; no token is set, so anyone who can reach it may use it")
+
+    from .app import create_app
+
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        access_log=settings.access_log,
+        timeout_keep_alive=settings.timeout_keep_alive_s,
+        timeout_graceful_shutdown=int(math.ceil(settings.drain_timeout_s)),
+        lifespan="on",
+    )
+    server = DrainingServer(config, on_drain=app.state.service.executor.begin_drain)
+    server.run()
+    return 0 if server.started else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Every setting of the service, from the command line or the environment (prefix ``PUZZLES_WARP_``).
+
+One pydantic-settings class is the single source: ``run.main`` builds its command-line options from
+these fields (``--max-body-bytes`` for ``max_body_bytes``), and each field is also read from the
+environment (``PUZZLES_WARP_MAX_BODY_BYTES``). Command-line values win over the environment.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MiB = 1 << 20
+GiB = 1 << 30
+
+
+class Settings(BaseSettings):
+    """Service settings. Field docstrings are the ``--help`` text."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="PUZZLES_WARP_", extra="forbid", frozen=True, use_attribute_docstrings=True
+    )
+
+    # --- network ------------------------------------------------------------------------------
+    host: str = "127.0.0.1"
+    """Address to bind. Loopback by default: a sidecar shares localhost with its trainer."""
+
+    port: int = Field(8000, ge=0, le=65535)
+    """TCP port (0 picks a free one)."""
+
+    token: SecretStr | None = None
+    """Bearer token required on every /v1 route (prefer the environment over the command line,
+    which other users can read in the process list). Unset: no authentication."""
+
+    timeout_keep_alive_s: int = Field(60, ge=1, le=3600)
+    """Seconds an idle keep-alive connection stays open (trainers keep theirs open)."""
+
+    access_log: bool = False
+    """Log every request (uvicorn's access log). Off by default: the hot path is many small requests."""
+
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    """Log level of the server and of uvicorn."""
+
+    # --- device and scenes --------------------------------------------------------------------
+    device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$")
+    """Warp device of the worker: auto (first CUDA device, else CPU), cpu, cuda or cuda:N."""
+
+    store: Path | None = None
+    """Directory keeping uploaded scenes on disk (safetensors, written atomically) so that a restarted
+    server still serves them; loaded back lazily on a cache miss. Unset: scenes live only in memory."""
+
+    cache_bytes: int = Field(8 * GiB, ge=1)
+    """Device bytes of the resident scene cache (least recently used scenes are evicted beyond it)."""
+
+    # --- input limits -------------------------------------------------------------------------
+    max_body_bytes: int = Field(512 * MiB, ge=1024)
+    """Largest upload body (scenes, one-shot clips); enforced while the body is read (413)."""
+
+    max_json_bytes: int = Field(1 * MiB, ge=256)
+    """Largest JSON body (clip requests)."""
+
+    max_frames: int = Field(256, ge=1)
+    """Most frames in one scene."""
+
+    max_pixels: int = Field(4096 * 4096, ge=1)
+    """Most pixels (H * W) of one uploaded frame."""
+
+    max_views: int = Field(64, ge=1, le=1024)
+    """Most views in one clip (params.num_views)."""
+
+    max_resolution: int = Field(1024, ge=1, le=8192)
+    """Largest side of a clip's views (params.resolution)."""
+
+    # --- execution ----------------------------------------------------------------------------
+    queue_size: int = Field(1024, ge=1)
+    """Jobs waiting for the worker beyond which requests are refused with 429 and Retry-After."""
+
+    max_batch: int = Field(64, ge=1)
+    """Most queued jobs the worker takes into one batch."""
+
+    batch_window_ms: float = Field(2.0, ge=0.0, le=1000.0)
+    """How long the worker waits for more jobs once it holds one, before running the batch."""
+
+    request_timeout_s: float = Field(30.0, gt=0.0)
+    """Deadline of a job from its arrival; a job still queued past it is answered 504 without being
+    computed. A request may ask for less with the header X-Request-Timeout-Ms."""
+
+    retry_after_s: int = Field(1, ge=0, le=3600)
+    """Retry-After (seconds) sent with 429 and 503."""
+
+    drain_timeout_s: float = Field(30.0, ge=0.0)
+    """On SIGTERM: how long in-flight requests may take to finish before connections are closed."""
+
+    warmup: bool = True
+    """Compile every Warp kernel and make a warm-up clip before /readyz answers 200."""
+
+    worker_delay_ms: float = Field(0.0, ge=0.0, le=60_000.0)
+    """Testing aid: the worker sleeps this long before each batch (makes queue-full, deadline and
+    drain behaviour deterministic in tests). Keep 0 in production."""
+
+    @field_validator("token", mode="before")
+    @classmethod
+    def _empty_token_is_none(cls, v):
+        # An empty PUZZLES_WARP_TOKEN= in a manifest means "no token", not "the empty token".
+        if v is None or (isinstance(v, str) and v == ""):
+            return None
+        return v
+
+    def resolved_device(self) -> str | None:
+        """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""
+        return None if self.device == "auto" else self.device

@@ -1,0 +1,182 @@
+"""The worker in process: batching and grouping, deadlines, cancellation, the byte-bounded LRU,
+lazy loading, back-pressure and drain."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from puzzles_warp import Augmentor, ClipParams
+from puzzles_warp.samples import sample_frames
+from puzzles_warp.server.errors import DeadlineExceeded, Draining, QueueFull, SceneNotFound
+from puzzles_warp.server.executor import ClipJob, ClipResult, PrepareJob, SceneInfo, ThreadExecutor
+
+P4 = ClipParams(num_views=4, resolution=(48, 48))
+P2 = ClipParams(num_views=2, resolution=(32, 32))
+
+
+def _far() -> float:
+    return time.monotonic() + 60.0
+
+
+def _sample(ex: ThreadExecutor, name: str, **labels) -> float:
+    return ex.metrics.registry.get_sample_value(name, labels) or 0.0
+
+
+def _run(ex: ThreadExecutor, coro_fn):
+    async def main():
+        ex.start()
+        try:
+            return await coro_fn()
+        finally:
+            await ex.close(30)
+
+    return asyncio.run(main())
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {"a" * 32: sample_frames(1, 60, 80, seed=1), "b" * 32: sample_frames(1, 60, 80, seed=2)}
+
+
+def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes):
+    # The delay holds the worker on a first, lone job while the others queue up behind it.
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0)
+    a, b = "a" * 32, "b" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        await ex.submit(PrepareJob(b, scenes[b], _far()))
+        first = asyncio.ensure_future(ex.submit(ClipJob(a, P4, 99, _far())))
+        await asyncio.sleep(0.1)
+        jobs = [ClipJob(a, P4, s, _far()) for s in range(5)] + [ClipJob(a, P2, s, _far()) for s in range(2)] \
+            + [ClipJob(b, P4, s, _far()) for s in range(3)]
+        results = await asyncio.gather(*(ex.submit(j) for j in jobs))
+        return await first, jobs, results
+
+    first, jobs, results = _run(ex, go)
+    assert first.batch_size == 1
+    sizes = [r.batch_size for r in results]
+    assert sizes == [5] * 5 + [2] * 2 + [3] * 3, sizes
+    aug = Augmentor("cpu")
+    for key in {(j.scene_id, j.params) for j in jobs}:
+        sid, params = key
+        mine = [(j, r) for j, r in zip(jobs, results) if (j.scene_id, j.params) == key]
+        ref = aug.scene_clips(aug.scene(scenes[sid]), params, [j.seed for j, _ in mine])
+        for (j, r), want in zip(mine, ref):
+            assert isinstance(r, ClipResult) and r.clip.meta["seed"] == j.seed
+            for x, y in zip(r.clip.views, want.views):
+                assert np.array_equal(x.rgb, y.rgb) and np.array_equal(x.depth, y.depth)
+    assert _sample(ex, "puzzles_warp_batch_size_sum") == 1 + 5 + 2 + 3
+
+
+def test_expired_and_cancelled_jobs_are_not_computed(scenes):
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0)
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        computed_before = _sample(ex, "puzzles_warp_batch_size_sum")
+        hold = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 0, _far())))
+        await asyncio.sleep(0.1)
+        expired = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 1, time.monotonic() + 0.05)))
+        cancelled = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 2, _far())))
+        await asyncio.sleep(0.05)
+        cancelled.cancel()
+        await hold
+        with pytest.raises(DeadlineExceeded):
+            await expired
+        with pytest.raises(asyncio.CancelledError):
+            await cancelled
+        return computed_before
+
+    batches_before = _run(ex, go)
+    assert _sample(ex, "puzzles_warp_batch_size_sum") - batches_before == 1, "only the held job was computed"
+    assert _sample(ex, "puzzles_warp_jobs_total", outcome="expired") == 1
+    assert _sample(ex, "puzzles_warp_jobs_total", outcome="cancelled") == 1
+
+
+def test_queue_bound_raises_queue_full_and_drain_refuses_new_jobs(scenes):
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, queue_size=1, retry_after_s=3)
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        running = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 0, _far())))
+        await asyncio.sleep(0.1)
+        queued = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 1, _far())))
+        await asyncio.sleep(0.02)
+        assert ex.queue_depth() == 1
+        with pytest.raises(QueueFull) as full:
+            await ex.submit(ClipJob(a, P2, 2, _far()))
+        assert full.value.status == 429 and full.value.headers["Retry-After"] == "3"
+        ex.begin_drain()
+        assert ex.draining and not ex.ready
+        with pytest.raises(Draining) as drain:
+            await ex.submit(ClipJob(a, P2, 3, _far()))
+        assert drain.value.status == 503
+        # Work accepted before the drain still completes.
+        return await running, await queued
+
+    r0, r1 = _run(ex, go)
+    assert r0.clip.meta["seed"] == 0 and r1.clip.meta["seed"] == 1
+
+
+def test_lru_is_byte_bounded_and_reloads_through_the_loader(scenes):
+    a, b = "a" * 32, "b" * 32
+    loads = []
+
+    def loader(sid):
+        loads.append(sid)
+        return scenes.get(sid)
+
+    probe = Augmentor("cpu").scene(scenes[a]).nbytes
+    ex = ThreadExecutor("cpu", warm=False, cache_bytes=int(probe * 1.5), loader=loader)
+
+    async def go():
+        info = await ex.submit(PrepareJob(a, scenes[a], _far()))
+        assert isinstance(info, SceneInfo) and info.device_bytes == probe
+        assert ex.resident() == (1, probe) and ex.has_scene(a)
+        await ex.submit(PrepareJob(b, scenes[b], _far()))
+        assert ex.resident() == (1, probe) and not ex.has_scene(a) and ex.has_scene(b), "a was evicted"
+        r = await ex.submit(ClipJob(a, P2, 0, _far()))  # a miss: loaded back lazily
+        assert loads == [a] and ex.has_scene(a) and not ex.has_scene(b)
+        with pytest.raises(SceneNotFound):
+            await ex.submit(ClipJob("c" * 32, P2, 0, _far()))
+        assert ex.drop_scene(a) and not ex.drop_scene(a) and ex.resident() == (0, 0)
+        # One-shot jobs (cache=False) do not enter the cache.
+        await ex.submit(ClipJob(b, P2, 0, _far(), frames=scenes[b], cache=False))
+        assert ex.resident() == (0, 0)
+        return r
+
+    assert _run(ex, go).clip.meta["seed"] == 0
+
+
+def test_scene_larger_than_the_cache_is_refused(scenes):
+    ex = ThreadExecutor("cpu", warm=False, cache_bytes=1000)
+
+    async def go():
+        with pytest.raises(Exception) as e:
+            await ex.submit(PrepareJob("a" * 32, scenes["a" * 32], _far()))
+        return e.value
+
+    err = _run(ex, go)
+    assert err.status == 422 and err.code == "scene_too_large"
+
+
+def test_warmup_sets_ready_and_a_bad_device_fails_at_start():
+    ex = ThreadExecutor("cpu", warm=True)
+
+    async def go():
+        for _ in range(600):
+            if ex.ready:
+                return True
+            await asyncio.sleep(0.05)
+        return False
+
+    assert _run(ex, go)
+    with pytest.raises(Exception):
+        ThreadExecutor("cuda:7", warm=False).start()

@@ -1,0 +1,52 @@
+"""benchmarks/loadtest.py: a short sweep end to end, and its refusal of anything but loopback."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "loadtest.py"
+
+
+@pytest.fixture(scope="module")
+def loadtest():
+    spec = importlib.util.spec_from_file_location("loadtest", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_spawned_sweep_reports_every_level(tmp_path):
+    out = tmp_path / "result.json"
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--spawn", "--device", "cpu", "--levels", "1,3", "--duration", "0.6",
+                           "--views", "2", "--resolution", "32", "32", "--depth-dtype", "float16", "--json", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "clips/s" in proc.stdout and "p99 ms" in proc.stdout
+    result = json.loads(out.read_text())
+    assert [lvl["concurrency"] for lvl in result["levels"]] == [1, 3]
+    assert result["depth_dtype"] == "float16" and result["params"] == {"num_views": 2, "resolution": [32, 32]}
+    for lvl in result["levels"]:
+        assert lvl["ok"] > 0 and lvl["errors"] == {} and lvl["clips_per_s"] > 0
+        assert lvl["p50_ms"] <= lvl["p95_ms"] <= lvl["p99_ms"]
+        assert lvl["requests"] == lvl["ok"] and lvl["mean_batch"] >= 1
+
+
+@pytest.mark.parametrize("url", ["http://10.0.0.1:8000", "http://example.com", "http://127.0.0.1.nip.io:8000",
+                                 "ftp://127.0.0.1/", "http://0.0.0.0:8000", "file:///etc/passwd"])
+def test_refuses_non_loopback_urls(url, loadtest, capsys):
+    assert loadtest.main(["--url", url, "--levels", "1", "--duration", "0.1"]) == 2
+    assert "only loopback" in capsys.readouterr().err
+
+
+def test_loopback_detection_and_percentiles(loadtest):
+    for url in ("http://127.0.0.1:8000", "http://127.9.9.9", "http://[::1]:8000/", "http://localhost:1"):
+        assert loadtest.is_loopback_url(url), url
+    xs = sorted(float(i) for i in range(1, 101))
+    assert (loadtest.percentile(xs, 50), loadtest.percentile(xs, 95), loadtest.percentile(xs, 99)) == (50.0, 95.0, 99.0)
+    assert loadtest.percentile([], 50) is None and loadtest.percentile([3.0], 99) == 3.0

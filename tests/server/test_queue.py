@@ -1,0 +1,164 @@
+"""Back-pressure and shutdown against real servers: a full queue answers 429 with Retry-After, an
+expired job 504 without being computed, the client retries through 429s, and SIGTERM drains.
+
+These servers use the documented test setting ``--worker-delay-ms``: the worker sleeps that long
+before each batch, so that "one job computing, one queued" is a state the tests can rely on.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import signal
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+
+from puzzles_warp import Augmentor, ClipParams, codec
+from puzzles_warp.client import Client
+from puzzles_warp.server.process import ServerProcess
+
+DELAY_MS = 800
+SLOW = ["--device", "cpu", "--queue-size", "1", "--max-batch", "1", "--batch-window-ms", "0",
+        "--worker-delay-ms", str(DELAY_MS), "--retry-after-s", "1"]
+
+
+@pytest.fixture(scope="module")
+def slow(h):
+    proc = ServerProcess(SLOW, env={"PUZZLES_WARP_TOKEN": h.TOKEN}).start()
+    yield proc
+    proc.close()
+
+
+@pytest.fixture(scope="module")
+def slow_scene(slow, frames1, h):
+    with httpx.Client(base_url=slow.url, headers=h.AUTH, timeout=60) as c:
+        r = h.upload(c, frames1)  # the upload itself is a job: it waits one delay
+        assert r.status_code == 201, r.text
+        return r.json()["id"]
+
+
+def test_full_queue_answers_429_with_retry_after(slow, slow_scene, h):
+    def one(seed):
+        with httpx.Client(base_url=slow.url, headers=h.AUTH, timeout=60) as c:
+            return h.clip_request(c, slow_scene, seed)
+
+    with cf.ThreadPoolExecutor(6) as pool:
+        rs = list(pool.map(one, range(6)))
+    ok = [r for r in rs if r.status_code == 200]
+    full = [r for r in rs if r.status_code == 429]
+    # One job in the worker, one in the queue of size 1: everything else is refused at once.
+    assert 1 <= len(ok) <= 2 and len(ok) + len(full) == 6, [r.status_code for r in rs]
+    for r in full:
+        h.assert_error(r, 429, None, "queue_full")
+        assert r.headers["retry-after"] == "1"
+    with httpx.Client(base_url=slow.url, headers=h.AUTH) as c:
+        counts = h.request_counts(c.get("/metrics").text)
+    assert counts[("/v1/scenes/{scene_id}/clips", "POST", "429")] >= 4
+
+
+def test_expired_job_is_answered_504_without_computing(slow, slow_scene, h):
+    with httpx.Client(base_url=slow.url, headers=h.AUTH, timeout=60) as c:
+        before = c.get("/metrics").text
+        with cf.ThreadPoolExecutor(2) as pool:
+            first = pool.submit(h.clip_request, c, slow_scene, 1)
+            time.sleep(0.2)  # the first job is in the worker now
+            late = pool.submit(h.clip_request, c, slow_scene, 2, headers={"X-Request-Timeout-Ms": "100"})
+            assert first.result().status_code == 200
+            r = late.result()
+        h.assert_error(r, 504, None, "deadline_exceeded")
+        after = c.get("/metrics").text
+    compute = lambda t: h.metric(t, "puzzles_warp_compute_seconds_count")
+    expired = lambda t: float(next((l.split()[1] for l in t.splitlines() if l.startswith('puzzles_warp_jobs_total{outcome="expired"}')), 0))
+    assert expired(after) == expired(before) + 1
+    assert compute(after) == compute(before) + 1, "only the first job was computed"
+
+
+def test_client_retries_through_429_and_gets_the_same_clips(slow, slow_scene, frames1, h):
+    """Four concurrent clients against a queue of one: all succeed after honouring Retry-After,
+    with exactly the clips an in-process Augmentor makes for the same seeds."""
+    seeds = [40, 41, 42, 43]
+    with Client(slow.url, token=h.TOKEN, retries=20, backoff_s=0.05) as client:
+        with cf.ThreadPoolExecutor(4) as pool:
+            clips = list(pool.map(lambda s: client.clip(slow_scene, s, h.PARAMS), seeds))
+    aug = Augmentor("cpu")
+    ref = aug.scene_clips(aug.scene(frames1), ClipParams(**h.PARAMS), seeds)
+    for got, want in zip(clips, ref):
+        assert got.meta["seed"] == want.meta["seed"]
+        for a, b in zip(got.views, want.views):
+            assert (a.rgb == b.rgb).all() and (a.depth == b.depth).all() and (a.camera_pose == b.camera_pose).all()
+    with httpx.Client(base_url=slow.url, headers=h.AUTH) as c:
+        assert h.faults(c.get("/metrics").text) == {}
+
+
+def _read_response(sock: socket.socket) -> bytes:
+    """One HTTP/1.1 response with a Content-Length body, read to its end."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(65536)
+        if not chunk:
+            return data
+        data += chunk
+    head, _, rest = data.partition(b"\r\n\r\n")
+    length = next((int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")), 0)
+    while len(rest) < length:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        rest += chunk
+    return head + b"\r\n\r\n" + rest
+
+
+def test_sigterm_drains_in_flight_and_queued_requests(frames1, h):
+    proc = ServerProcess(SLOW + ["--drain-timeout-s", "20"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}).start()
+    try:
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            sid = h.upload(c, frames1).json()["id"]
+        results: dict[str, httpx.Response] = {}
+
+        def send(name, seed):
+            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+                results[name] = h.clip_request(c, sid, seed)
+
+        in_flight = threading.Thread(target=send, args=("in_flight", 7))
+        in_flight.start()
+        time.sleep(0.25)  # in the worker
+        queued = threading.Thread(target=send, args=("queued", 8))
+        queued.start()
+        time.sleep(0.1)  # in the queue
+        # A third request whose body is still on its way when SIGTERM arrives.
+        body = b'{"seed": 9, "params": {"num_views": 4, "resolution": [64, 64]}}'
+        partial = socket.create_connection(("127.0.0.1", proc.port), timeout=20)
+        partial.sendall(b"POST /v1/scenes/%s/clips HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer %s\r\n"
+                        b"Content-Type: application/json\r\nContent-Length: %d\r\n\r\n" % (sid.encode(), h.TOKEN.encode(), len(body))
+                        + body[:10])
+        time.sleep(0.1)
+        t_term = time.monotonic()
+        proc.signal()
+        time.sleep(0.3)
+        partial.sendall(body[10:])
+        reply = _read_response(partial)
+        partial.close()
+        assert reply.startswith(b"HTTP/1.1 503"), reply[:300]
+        assert b"retry-after: 1" in reply.lower() and b'"code":"draining"' in reply
+        # New connections are refused once the listener is closed.
+        with pytest.raises(httpx.TransportError):
+            httpx.get(proc.url + "/healthz", timeout=2)
+        in_flight.join(30)
+        queued.join(30)
+        for name in ("in_flight", "queued"):
+            r = results[name]
+            assert r.status_code == 200, (name, r.status_code, r.text[:200])
+            h.views_consistent(codec.decode_clip(r.content))
+        rc = proc.proc.wait(30)
+        # uvicorn re-raises the signal once shut down, so the exit is "by SIGTERM" (143 in a
+        # container), after the complete drain that the log shows.
+        assert rc == -signal.SIGTERM, proc.log()
+        assert time.monotonic() - t_term < 20
+        log = proc.log()
+        assert "Application shutdown complete" in log and "Finished server process" in log
+        assert "Traceback" not in log
+    finally:
+        proc.close()

@@ -1,0 +1,78 @@
+"""Settings: one pydantic-settings class, every field from the environment and the command line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from puzzles_warp.server import run
+from puzzles_warp.server.settings import Settings
+
+
+def test_defaults_are_safe(monkeypatch):
+    import os
+
+    for k in list(os.environ):
+        if k.startswith("PUZZLES_WARP_"):
+            monkeypatch.delenv(k)
+    s = Settings()
+    assert s.host == "127.0.0.1" and s.port == 8000 and s.device == "auto" and s.token is None
+    assert s.store is None and s.worker_delay_ms == 0 and s.warmup
+
+
+def test_every_setting_comes_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("PUZZLES_WARP_PORT", "9123")
+    monkeypatch.setenv("PUZZLES_WARP_DEVICE", "cuda:1")
+    monkeypatch.setenv("PUZZLES_WARP_STORE", str(tmp_path))
+    monkeypatch.setenv("PUZZLES_WARP_TOKEN", "s3cret")
+    monkeypatch.setenv("PUZZLES_WARP_QUEUE_SIZE", "7")
+    monkeypatch.setenv("PUZZLES_WARP_WARMUP", "false")
+    monkeypatch.setenv("PUZZLES_WARP_BATCH_WINDOW_MS", "0.5")
+    s = Settings()
+    assert (s.port, s.device, s.store, s.queue_size, s.warmup, s.batch_window_ms) == (9123, "cuda:1", tmp_path, 7, False, 0.5)
+    assert s.token.get_secret_value() == "s3cret" and "s3cret" not in repr(s)
+    assert s.resolved_device() == "cuda:1"
+
+
+def test_command_line_wins_over_the_environment(monkeypatch):
+    monkeypatch.setenv("PUZZLES_WARP_PORT", "9123")
+    monkeypatch.setenv("PUZZLES_WARP_ACCESS_LOG", "true")
+    s, _ = run.load_settings(["--port", "9200", "--no-access-log", "--device", "cpu", "--max-views", "12"])
+    assert (s.port, s.access_log, s.device, s.max_views) == (9200, False, "cpu", 12)
+    s, _ = run.load_settings([])
+    assert s.port == 9123 and s.access_log
+
+
+def test_every_field_is_an_option_with_help():
+    parser = run.build_parser()
+    options = {a.dest: a for a in parser._actions}
+    for name, field in Settings.model_fields.items():
+        assert name in options, name
+        assert field.description, f"{name} has no docstring"
+        assert f"PUZZLES_WARP_{name.upper()}" in options[name].help
+
+
+@pytest.mark.parametrize("argv", [["--device", "gpu"], ["--port", "70000"], ["--queue-size", "0"], ["--port", "x"],
+                                  ["--log-level", "loud"]])
+def test_invalid_settings_exit_2(argv, capsys):
+    assert run.main(argv) == 2
+    assert "invalid settings" in capsys.readouterr().err
+
+
+def test_empty_token_means_no_token(monkeypatch):
+    monkeypatch.setenv("PUZZLES_WARP_TOKEN", "")
+    assert Settings().token is None
+
+
+def test_warmup_only_compiles_and_exits(capsys):
+    assert run.main(["--warmup-only", "--device", "cpu"]) == 0
+    assert "warm-up on cpu done" in capsys.readouterr().out
+
+
+def test_module_entry_point_help():
+    out = subprocess.run([sys.executable, "-m", "puzzles_warp.server", "--help"], capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).parent)
+    assert out.returncode == 0 and "--max-body-bytes" in out.stdout and "PUZZLES_WARP_STORE" in out.stdout
