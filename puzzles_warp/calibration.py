@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import crop_intrinsics, make_pose, pixel_rays, rotation_between
+from .camera import crop_intrinsics, make_pose, masked_median, pixel_rays, rotation_between
 from .params import ClipParams
 
 MIN_POSE_POINTS = 6
@@ -85,10 +85,9 @@ def fixed_pose(
     R_face = rotation_between(np.broadcast_to([0.0, 0.0, 1.0], centre_ray.shape), centre_ray)
     axis_cam = R_face[:, :, 2]  # new optical axis in the source camera frame
     X = sample_rays * sample_depth[..., None]
-    along = np.einsum("vni,vi->vn", X, axis_cam)
-    z = np.where(sample_valid, along, np.nan)
-    with np.errstate(all="ignore"):
-        z_med = np.nanmedian(np.where(sample_valid.any(axis=1)[:, None], z, 1.0), axis=1)
+    along = np.matmul(X, axis_cam[:, :, None])[..., 0]
+    z_med = masked_median(along, sample_valid)
+    z_med = np.where(np.isfinite(z_med), z_med, 1.0)
     dolly = z_med * (1.0 - K_fixed[:, 0, 0] / Kc[:, 0, 0])
     R_src = pose_src[:, :3, :3]
     R_new = R_src @ R_face

@@ -127,6 +127,21 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
 
 
+def masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``x`` where ``mask`` is True (NaN for rows without any).
+
+    A sort with masked entries pushed to the end, then the middle of each row's valid count:
+    vectorised, unlike a masked array or ``nanmedian`` over rows.
+    """
+    x = np.asarray(x, np.float64)
+    s = np.sort(np.where(mask, x, np.inf), axis=-1)
+    n = mask.sum(axis=-1)
+    lo = np.clip((n - 1) // 2, 0, None)[..., None]
+    hi = np.clip(n // 2, 0, None)[..., None]
+    med = 0.5 * (np.take_along_axis(s, lo, -1) + np.take_along_axis(s, hi, -1))[..., 0]
+    return np.where(n > 0, med, np.nan)
+
+
 def nearest_rotation(M: np.ndarray) -> np.ndarray:
     """Project 3x3 matrices onto SO(3) (polar decomposition by SVD)."""
     U, _, Vt = np.linalg.svd(np.asarray(M, np.float64))

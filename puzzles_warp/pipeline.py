@@ -21,7 +21,7 @@ import numpy as np
 
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
-from .camera import crop_intrinsics, homography, invert_pose, pixel_rays
+from .camera import crop_intrinsics, homography, invert_pose, masked_median, pixel_rays
 from .errors import InputError
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
@@ -337,7 +337,7 @@ class _Plan:
         axes, angles = motion.sample_rotations(self.keys[r_idx], params)
         valid = self.s_valid[r_idx]
         cnt = valid.sum(axis=1)
-        centroid = np.einsum("rn,rni->ri", valid, self.s_pts[r_idx]) / cnt[:, None]
+        centroid = np.matmul(valid[:, None, :].astype(np.float64), self.s_pts[r_idx])[:, 0] / cnt[:, None]
         cand = motion.centroid_rotation(self.pose_base[r_idx], centroid, axes, angles)  # [R, C, 4, 4]
         pts = self.s_pts[r_idx][valid].astype(np.float32)
         nrm = self.s_nrm[r_idx][valid].astype(np.float32)
@@ -495,13 +495,13 @@ class _Plan:
         """
         P = self.pose_final[ss].astype(np.float64)
         Tinv = invert_pose(P)
-        Xc = np.einsum("vij,vnj->vni", Tinv[:, :3, :3], self.s_pts[ss]) + Tinv[:, None, :3, 3]
+        Xc = np.matmul(self.s_pts[ss], np.swapaxes(Tinv[:, :3, :3], 1, 2)) + Tinv[:, None, :3, 3]
         z_view = Xc[..., 2]
         ok = self.s_valid[ss] & (z_view > 1e-6)
         f_view = self.K_final[ss, 0, 0].astype(np.float64)[:, None]
         f_src = self.K_src[ss, 0, 0][:, None]
         mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth[ss], 1.0))
-        med = _masked_median(mag, ok)
+        med = masked_median(mag, ok)
         med = np.where(np.isfinite(med), med, 1.0)
         coarse = 2.0 * med <= 2.0
         spacing = np.where(coarse, 2.0 * med, med)
@@ -580,15 +580,3 @@ class _Plan:
 
 def _np(a: Any) -> np.ndarray:
     return a.numpy() if hasattr(a, "numpy") and not isinstance(a, np.ndarray) else np.asarray(a)
-
-
-def _masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``x`` where ``mask`` (NaN for rows without any)."""
-    y = np.where(mask, x, np.nan)
-    with np.errstate(all="ignore"):
-        cnt = mask.sum(axis=-1)
-        med = np.full(x.shape[:-1], np.nan)
-        ok = cnt > 0
-        if np.any(ok):
-            med[ok] = np.nanmedian(y[ok], axis=-1)
-    return med
