@@ -61,7 +61,8 @@ def workloads(frames: dict) -> dict:
     Kview = np.linalg.inv(np.linalg.inv(K[0].astype(np.float64)) @ Hm.astype(np.float64)).astype(np.float32)
     vdepth = kernels.resample(rgb, depth, Hm, np.zeros(8, np.int32), 224, 224, device="cpu")[1]
     return {
-        "frame": dict(depth=depth, K=K, pose=pose, rgb=rgb, pts=pts, valid=valid, centre=np.ascontiguousarray(pose[:, :3, 3])),
+        "frame": dict(depth=depth, K=K, pose=pose, rgb=rgb, pts=pts, valid=valid, centre=np.ascontiguousarray(pose[:, :3, 3]),
+                      planes=kernels.surface_planes(pts, depth, pose, device="cpu")),
         "frames2": dict(depth=frames["depth"][:2], K=frames["K"][:2], pose=frames["camera_pose"][:2]),
         "cloud": dict(points=points, normals=normals, colors=colors, frame=np.zeros(len(flat), np.int32),
                       pixel=flat.astype(np.int32)),
@@ -81,7 +82,7 @@ def calls(w: dict, frames32: dict | None):
 
     def resolve(dev):
         _, zs, _, idx = splat(dev)
-        return kernels.resolve_surface(idx, zs, c["points"], c["normals"], c["frame"], c["pixel"], f["pts"], f["depth"],
+        return kernels.resolve_surface(idx, zs, c["points"], c["normals"], c["frame"], c["pixel"], f["planes"],
                                        f["rgb"], f["K"], f["pose"], v["K"], v["pose"], device=dev)
 
     out = [
@@ -90,7 +91,8 @@ def calls(w: dict, frames32: dict | None):
         ("overlap_matrix", "2 x 640x480", lambda d: kernels.overlap_matrix(
             w["frames2"]["depth"], w["frames2"]["K"], w["frames2"]["pose"], 0.1, device=d)),
         ("splat", f"{len(c['points'])} pts -> 8 x 224x224", splat),
-        ("resolve_surface", "8 x 224x224", resolve),
+        ("resolve_surface", "8 x 224x224 (incl. splat)", resolve),
+        ("surface_planes", "1 x 640x480", lambda d: kernels.surface_planes(f["pts"], f["depth"], f["pose"], device=d)),
         ("resample", "640x480 -> 8 x 224x224", lambda d: kernels.resample(
             f["rgb"], f["depth"], rs["H"], rs["index"], 224, 224, device=d)),
         ("agreement", "8 x 224x224", lambda d: kernels.agreement(
@@ -107,7 +109,7 @@ def calls(w: dict, frames32: dict | None):
 _DTYPES = {
     "depth": wp.float32, "K": wp.mat33, "pose": wp.mat44, "pts": wp.vec3, "valid": wp.bool, "rgb": wp.vec3ub,
     "points": wp.vec3, "normals": wp.vec3, "colors": wp.vec3ub, "frame": wp.int32, "pixel": wp.int32,
-    "ranges": wp.int32, "H": wp.mat33, "index": wp.int32, "vdepth": wp.float32, "vK": wp.mat33, "vpose": wp.mat44, "centre": wp.vec3,
+    "ranges": wp.int32, "H": wp.mat33, "index": wp.int32, "vdepth": wp.float32, "vK": wp.mat33, "vpose": wp.mat44, "centre": wp.vec3, "planes": wp.vec4,
 }
 
 

@@ -21,3 +21,8 @@ esac
 case ",$steps," in *,pipeline,*)
   python3 benchmarks/bench_pipeline.py --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
 esac
+case ",$steps," in *,loadtest,*)
+  python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
+    --frame-size 480 640 --views 8 --resolution 224 224 \
+    --json "$OUT/loadtest.json" 2>&1 | tail -20 | tee "$OUT/loadtest.txt";;
+esac
