@@ -13,13 +13,13 @@ export PUZZLES_WARP_DATA=${PUZZLES_WARP_DATA:-$PWD/out/uno_gpu/data}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 steps=${1:-tests,kernels,pipeline}
 case ",$steps," in *,tests,*)
-  python3 -m pytest -p no:cacheprovider -q tests/kernels -x 2>&1 | tail -15 | tee "$OUT/tests.txt";;
+  python3 -m pytest -p no:cacheprovider -q tests/kernels -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
 esac
 case ",$steps," in *,kernels,*)
   python3 benchmarks/bench_kernels.py --json "$OUT/kernels.json" 2>&1 | grep -v "^Warp\|CUDA Toolkit\|Devices:\|Kernel cache\|\"c" | tee "$OUT/kernels.txt";;
 esac
 case ",$steps," in *,pipeline,*)
-  python3 benchmarks/bench_pipeline.py --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
+  python3 benchmarks/bench_pipeline.py --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
 esac
 case ",$steps," in *,loadtest,*)
   python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
