@@ -88,7 +88,7 @@ class ClipParams(BaseModel):
     """A rendered view with a larger fraction of empty (white) pixels drops its rotation (the paper
     discards it); an unrotated fixed-intrinsics view falls back to varying intrinsics."""
 
-    coverage_samples: Annotated[int, Field(ge=2, le=64)] = 16
+    coverage_samples: Annotated[int, Field(ge=2, le=64)] = 12
     """Patch points used for centroid, pose solve and coverage: a grid of this many per side."""
 
     # --- rendering ----------------------------------------------------------------------------
