@@ -10,6 +10,7 @@ Convention (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v
 
 from ._common import resolve_device
 from .agreement import agreement
+from .assemble import scatter_views
 from .coverage import coverage
 from .normals import normals
 from .overlap import overlap_matrix
@@ -28,6 +29,7 @@ __all__ = [
     "resample",
     "resolve_device",
     "resolve_surface",
+    "scatter_views",
     "splat",
     "surface_planes",
     "unproject",

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import warp as wp
 
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
@@ -389,10 +390,12 @@ class _Plan:
     def render_all(self, device) -> dict[str, np.ndarray]:
         V = self.V
         Hout, Wout = self.res
+        # The views of every pass land in their slots of one device array per output, which then
+        # leaves the device in one copy each (on the CPU, .numpy() is a view: no copy at all).
         out = {
-            "rgb": np.zeros((V, Hout, Wout, 3), np.uint8),
-            "depth": np.zeros((V, Hout, Wout), np.float32),
-            "valid": np.zeros((V, Hout, Wout), bool),
+            "d_rgb": wp.empty((V, Hout, Wout), dtype=wp.vec3ub, device=device),
+            "d_depth": wp.empty((V, Hout, Wout), dtype=wp.float32, device=device),
+            "d_valid": wp.empty((V, Hout, Wout), dtype=wp.bool, device=device),
             "stats": np.zeros((V, 3), np.float64),
             "masked": np.zeros(V, np.int64),
         }
@@ -422,6 +425,9 @@ class _Plan:
             self._finalize(over, self.K_base, self.pose_rot)
             self.hole_fraction[back] = np.nan
             todo = over
+        out["rgb"] = out.pop("d_rgb").numpy().reshape(V, Hout, Wout, 3)
+        out["depth"] = out.pop("d_depth").numpy()
+        out["valid"] = out.pop("d_valid").numpy()
         return out
 
     def _render(self, idx: np.ndarray, out: dict, device) -> None:
@@ -441,9 +447,7 @@ class _Plan:
                 depth, K32[hs], P32[hs], f.astype(np.int32), scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=False, device=device,
             )
-            out["rgb"][hs] = _np(rgb)
-            out["depth"][hs] = _np(depth)
-            out["valid"][hs] = _np(valid)
+            self._place(out, hs, rgb, depth, valid)
             out["stats"][hs] = _np(stats)[:, :3]
             out["masked"][hs] = 0
         if len(ss):
@@ -479,11 +483,16 @@ class _Plan:
             kernels.mask_disagreeing(agree, depth, valid, device=device)
             pre = _np(pre)
             post = np.stack([pre[:, 1], pre[:, 1], pre[:, 3]], axis=1)
-            out["rgb"][ss] = _np(rgb)
-            out["depth"][ss] = _np(depth)
-            out["valid"][ss] = _np(valid)
+            self._place(out, ss, rgb, depth, valid)
             out["stats"][ss] = post
             out["masked"][ss] = (pre[:, 0] - post[:, 0]).astype(np.int64)
+
+    @staticmethod
+    def _place(out: dict, idx: np.ndarray, rgb, depth, valid) -> None:
+        slots = idx.astype(np.int32)
+        kernels.scatter_views(rgb, slots, out["d_rgb"])
+        kernels.scatter_views(depth, slots, out["d_depth"])
+        kernels.scatter_views(valid, slots, out["d_valid"])
 
     def _footprint(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-view splat radius and whether the half-resolution cloud suffices.
@@ -514,46 +523,57 @@ class _Plan:
     def clips(self, out: dict) -> list[Clip]:
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
-        for v in range(self.V):
-            c = int(self.clip_of[v])
-            n_valid = int(out["stats"][v, 0])
-            agree = int(out["stats"][v, 1])
+        V = self.V
+        # Convert every per-view array to Python lists once: a loop of float() calls per field
+        # and view costs more than the rest of the host work on large batches.
+        L = {
+            "index": self.m_of.tolist(), "frame": self.frame_of.tolist(), "box": self.boxes.tolist(),
+            "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(), "iou_range": self.iou_range.tolist(),
+            "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(), "fixed": self.fixed.tolist(),
+            "dolly": self.dolly.tolist(), "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(),
+            "axis": self.rot_axis.tolist(), "centroid": self.centroid.tolist(),
+            "front": np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
+            "img": np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
+            "splat": self.splat.tolist(), "holes": np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
+            "outside": self.aug_outside.tolist(), "n_valid": out["stats"][:, 0].astype(np.int64).tolist(),
+            "n_agree": out["stats"][:, 1].astype(np.int64).tolist(), "worst": out["stats"][:, 2].tolist(),
+            "masked": out["masked"].tolist(), "clip": self.clip_of.tolist(),
+        }
+        for v in range(V):
+            n_valid = L["n_valid"][v]
+            splat = L["splat"][v]
             meta = {
-                "index": int(self.m_of[v]),
-                "source_frame": int(self.frame_of[v]),
-                "box": [float(x) for x in self.boxes[v]],
-                "iou": float(self.iou[v]),
-                "iou_ref": int(self.iou_ref[v]),
-                "iou_range": [float(x) for x in self.iou_range[v]],
-                "iou_in_schedule": bool(self.iou_ok[v]),
-                "box_valid_fraction": float(self.valid_fraction[v]),
-                "calibration": "fixed" if self.fixed[v] else "varying",
+                "index": L["index"][v],
+                "source_frame": L["frame"][v],
+                "box": L["box"][v],
+                "iou": L["iou"][v],
+                "iou_ref": L["iou_ref"][v],
+                "iou_range": L["iou_range"][v],
+                "iou_in_schedule": L["iou_ok"][v],
+                "box_valid_fraction": L["vf"][v],
+                "calibration": "fixed" if L["fixed"][v] else "varying",
                 "calibration_note": self.calib_note[v],
-                "dolly": float(self.dolly[v]) if self.fixed[v] else None,
+                "dolly": L["dolly"][v] if L["fixed"][v] else None,
                 "rotation": None
-                if not self.rotated[v]
-                else {
-                    "angle_deg": float(self.rot_angle[v]),
-                    "axis": [float(x) for x in self.rot_axis[v]],
-                    "centroid": [float(x) for x in self.centroid[v]],
-                },
+                if not L["rotated"][v]
+                else {"angle_deg": L["angle"][v], "axis": L["axis"][v], "centroid": L["centroid"][v]},
                 "rotation_status": str(self.rot_status[v]),
-                "front_cov": None if not np.isfinite(self.front_cov[v]) else float(self.front_cov[v]),
-                "img_cov": None if not np.isfinite(self.img_cov[v]) else float(self.img_cov[v]),
-                "render": "splat" if self.splat[v] else "homography",
-                "hole_fraction": None if not (self.splat[v] and np.isfinite(self.hole_fraction[v])) else float(self.hole_fraction[v]),
-                "outside_fraction_2d": float(self.aug_outside[v]),
+                "front_cov": None if L["front"][v] < 0 else L["front"][v],
+                "img_cov": None if L["img"][v] < 0 else L["img"][v],
+                "render": "splat" if splat else "homography",
+                "hole_fraction": L["holes"][v] if splat and L["holes"][v] >= 0 else None,
+                "outside_fraction_2d": L["outside"][v],
                 "augment_2d": self.aug.meta(v),
                 "agreement": {
-                    "mode": "sampled" if self.splat[v] else "exact",
+                    "mode": "sampled" if splat else "exact",
                     "rel_tol": EXACT_TOL,
                     "valid_pixels": n_valid,
-                    "agree_fraction": 1.0 if n_valid == 0 else agree / n_valid,
-                    "max_rel_err": float(out["stats"][v, 2]),
-                    "masked_pixels": int(out["masked"][v]),
+                    "agree_fraction": 1.0 if n_valid == 0 else L["n_agree"][v] / n_valid,
+                    "max_rel_err": L["worst"][v],
+                    "masked_pixels": L["masked"][v],
                 },
             }
-            clips[c].views.append(
+            clips[L["clip"][v]].views.append(
                 View(
                     rgb=out["rgb"][v],
                     depth=out["depth"][v],
@@ -563,6 +583,12 @@ class _Plan:
                     meta=meta,
                 )
             )
+        # Views of a clip are consecutive in the batch: their stacks are slices, no copy.
+        starts = np.searchsorted(self.clip_of, np.arange(len(self.specs)))
+        for c in range(len(self.specs)):
+            s0, s1 = int(starts[c]), int(starts[c]) + len(clips[c].views)
+            if len(clips[c].views):
+                clips[c]._blocks = {"rgb": out["rgb"][s0:s1], "depth": out["depth"][s0:s1], "valid": out["valid"][s0:s1]}
         for c, spec in enumerate(self.specs):
             clips[c].meta.update(
                 {

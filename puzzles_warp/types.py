@@ -142,12 +142,26 @@ class Clip:
 
     views: list[View]
     meta: dict[str, Any] = field(default_factory=dict)
+    _blocks: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.views)
 
     def stacked(self) -> dict[str, np.ndarray]:
-        """Arrays stacked over views: rgb ``[M,H,W,3]``, depth ``[M,H,W]``, valid, K, camera_pose."""
+        """Arrays stacked over views: rgb ``[M,H,W,3]``, depth ``[M,H,W]``, valid, K, camera_pose.
+
+        Views made by the pipeline are consecutive slices of one batch array; while they still
+        are (no view's array was replaced), their stacks are returned without a copy.
+        """
+        b = self._blocks
+        if b is not None and len(b["rgb"]) == len(self.views) and all(
+            v.rgb.base is b["rgb"].base and v.depth.base is b["depth"].base and v.valid.base is b["valid"].base
+            and v.rgb.__array_interface__["data"][0] == b["rgb"][i].__array_interface__["data"][0]
+            and v.depth.__array_interface__["data"][0] == b["depth"][i].__array_interface__["data"][0]
+            and v.valid.__array_interface__["data"][0] == b["valid"][i].__array_interface__["data"][0]
+            for i, v in enumerate(self.views)
+        ):
+            return {**b, "K": np.stack([v.K for v in self.views]), "camera_pose": np.stack([v.camera_pose for v in self.views])}
         return {
             "rgb": np.stack([v.rgb for v in self.views]),
             "depth": np.stack([v.depth for v in self.views]),

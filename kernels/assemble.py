@@ -1,0 +1,49 @@
+"""Scatter per-subset view outputs into one batch of views on the device.
+
+A pipeline call renders its views in subsets (exact homographies, rendered views, fallback
+passes); each subset's outputs are copied here into their slots of one ``[V, H, W]`` array per
+output, so that the whole batch leaves the device in a single copy per array.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from ._common import to_warp
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
+
+@wp.kernel
+def _scatter_kernel(src: wp.array3d(dtype=Any), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=Any)):
+    v, y, x = wp.tid()
+    dst[slots[v], y, x] = src[v, y, x]
+
+
+def scatter_views(src: wp.array, slots: Any, dst: wp.array) -> None:
+    """``dst[slots[i]] = src[i]`` for every view ``i``, on the device (in place).
+
+    Args:
+        src: ``[n, H, W]`` Warp array (any dtype, e.g. float32, bool, vec3ub).
+        slots: ``[n]`` int destination indices in ``[0, V)``, distinct.
+        dst: ``[V, H, W]`` Warp array of the same dtype and device.
+    """
+    if not (isinstance(src, wp.array) and isinstance(dst, wp.array)):
+        raise ValueError("scatter_views: src and dst must be Warp arrays")
+    if src.dtype != dst.dtype or src.device != dst.device:
+        raise ValueError("scatter_views: src and dst must share dtype and device")
+    if src.ndim != 3 or dst.ndim != 3 or tuple(src.shape[1:]) != tuple(dst.shape[1:]):
+        raise ValueError(f"scatter_views: src {src.shape} and dst {dst.shape} must be [n, H, W] and [V, H, W]")
+    n = src.shape[0]
+    s = np.asarray(slots, dtype=np.int64) if not isinstance(slots, wp.array) else None
+    if s is not None:
+        if s.shape != (n,):
+            raise ValueError(f"slots: expected shape ({n},), got {s.shape}")
+        if s.size and (s.min() < 0 or s.max() >= dst.shape[0] or len(np.unique(s)) != s.size):
+            raise ValueError("slots: indices must be distinct and within [0, V)")
+    if src.size:
+        wp.launch(_scatter_kernel, dim=src.shape, inputs=[src, to_warp(slots, wp.int32, dst.device, "slots"), dst],
+                  device=dst.device)
