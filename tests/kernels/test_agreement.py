@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from puzzles_warp import camera
 from puzzles_warp.kernels.agreement import NEAREST_TIE_PX, NOT_SEEN, agreement, agreement_reference
 from puzzles_warp.kernels.resample import resample, resample_reference
 
@@ -25,9 +26,7 @@ REL_TOL = 1e-4
 
 def rodrigues(axis, angle: float) -> np.ndarray:
     a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * A + (1 - np.cos(angle)) * A @ A
+    return camera.rodrigues(a / np.linalg.norm(a), angle)
 
 
 def make_pose(R, t) -> np.ndarray:
@@ -39,19 +38,14 @@ def make_pose(R, t) -> np.ndarray:
 
 def crop_intrinsics(K, box, size) -> np.ndarray:
     """K of the box (u1, v1, u2, v2) (continuous edges, pixel centres at integers) resized to (W', H')."""
-    u1, v1, u2, v2 = box
     W, H = size
-    sx, sy = W / (u2 - u1), H / (v2 - v1)
-    return np.array(
-        [[K[0, 0] * sx, 0, (K[0, 2] - u1) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] - v1) * sy - 0.5], [0, 0, 1]],
-        dtype=np.float32,
-    )
+    return camera.crop_intrinsics(K, np.asarray(box, np.float64), (H, W)).astype(np.float32)
 
 
 def rotation_homography(Ks, Rs, Ko, Ro) -> np.ndarray:
     """Hm = Ks Rs^T Ro Ko^-1 in float64 from the float32 cameras, then float32 (not rescaled)."""
     f = lambda a: np.asarray(a, dtype=np.float32).astype(np.float64)  # noqa: E731
-    return (f(Ks) @ f(Rs).T @ f(Ro) @ np.linalg.inv(f(Ko))).astype(np.float32)
+    return camera.homography(f(Ks), f(Rs), f(Ko), f(Ro)).astype(np.float32)
 
 
 def source_positions(depth, K, pose, s, src_K, src_pose):
