@@ -127,19 +127,30 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
 
 
-def masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``x`` where ``mask`` is True (NaN for rows without any).
+def masked_quantile(x: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
+    """Quantile ``q`` over the last axis of ``x`` where ``mask`` is True (NaN for rows without any),
+    interpolated between order statistics like ``np.quantile``'s default.
 
-    A sort with masked entries pushed to the end, then the middle of each row's valid count:
-    vectorised, unlike a masked array or ``nanmedian`` over rows.
+    A sort with masked entries pushed to the end, then each row's own valid count: vectorised,
+    unlike a masked array or ``nanquantile`` over rows.
     """
     x = np.asarray(x, np.float64)
     s = np.sort(np.where(mask, x, np.inf), axis=-1)
     n = mask.sum(axis=-1)
-    lo = np.clip((n - 1) // 2, 0, None)[..., None]
-    hi = np.clip(n // 2, 0, None)[..., None]
-    med = 0.5 * (np.take_along_axis(s, lo, -1) + np.take_along_axis(s, hi, -1))[..., 0]
-    return np.where(n > 0, med, np.nan)
+    pos = q * np.clip(n - 1, 0, None)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, np.clip(n - 1, 0, None))
+    a = np.take_along_axis(s, lo[..., None], -1)[..., 0]
+    b = np.take_along_axis(s, hi[..., None], -1)[..., 0]
+    with np.errstate(invalid="ignore"):
+        val = a + (pos - lo) * (b - a)
+    val = np.where(pos == lo, a, val)
+    return np.where(n > 0, val, np.nan)
+
+
+def masked_median(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``x`` where ``mask`` is True (NaN for rows without any)."""
+    return masked_quantile(x, mask, 0.5)
 
 
 def nearest_rotation(M: np.ndarray) -> np.ndarray:

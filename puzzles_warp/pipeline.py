@@ -22,7 +22,7 @@ import warp as wp
 
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
-from .camera import crop_intrinsics, homography, invert_pose, masked_median, pixel_rays
+from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
@@ -497,23 +497,36 @@ class _Plan:
     def _footprint(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-view splat radius and whether the half-resolution cloud suffices.
 
-        With ``m`` the view's median magnification (output pixels per source pixel, from the
-        patch samples), seeds of a cloud of stride ``s`` land ``s m`` pixels apart. The surface pass
-        closes gaps of up to two pixels between seeds (from their neighbours' surfaces), so the
-        half-resolution cloud is used when ``2 m <= 2`` and the radius grows only past that.
+        Each patch sample's magnification (output pixels per source pixel) is the ratio of focal
+        over distance, times the foreshortening the view removes (``cos_view / cos_source`` when
+        the view sees the surface more squarely than the source did). With ``m`` the views' 90th
+        percentile, seeds of a cloud of stride ``s`` land ``s m`` pixels apart; the surface pass
+        closes gaps of up to two pixels (from the neighbours' surfaces), so the half-resolution
+        cloud is used when ``2 m <= 2`` and the radius grows only past that.
         """
         P = self.pose_final[ss].astype(np.float64)
         Tinv = invert_pose(P)
-        Xc = np.matmul(self.s_pts[ss], np.swapaxes(Tinv[:, :3, :3], 1, 2)) + Tinv[:, None, :3, 3]
+        X = self.s_pts[ss]
+        Xc = np.matmul(X, np.swapaxes(Tinv[:, :3, :3], 1, 2)) + Tinv[:, None, :3, 3]
         z_view = Xc[..., 2]
         ok = self.s_valid[ss] & (z_view > 1e-6)
         f_view = self.K_final[ss, 0, 0].astype(np.float64)[:, None]
         f_src = self.K_src[ss, 0, 0][:, None]
         mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth[ss], 1.0))
-        med = masked_median(mag, ok)
-        med = np.where(np.isfinite(med), med, 1.0)
-        coarse = 2.0 * med <= 2.0
-        spacing = np.where(coarse, 2.0 * med, med)
+        n = self.s_nrm[ss].astype(np.float64)
+        has_n = np.sum(n * n, -1) > 0.5
+
+        def cos_to(centre):
+            d = X - centre[:, None, :]
+            return np.abs(np.sum(n * d, -1)) / np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+
+        cos_s = cos_to(self.pose_src[ss, :3, 3])
+        cos_v = cos_to(P[:, :3, 3])
+        mag = mag * np.where(has_n, np.clip(cos_v / np.maximum(cos_s, 0.05), 1.0, 8.0), 1.0)
+        m = masked_quantile(mag, ok, 0.9)
+        m = np.where(np.isfinite(m), m, 1.0)
+        coarse = 2.0 * m <= 2.0
+        spacing = np.where(coarse, 2.0 * m, m)
         radius = np.clip(np.ceil(np.maximum(spacing - 2.0, 0.0) / 2.0), 0, MAX_AUTO_RADIUS).astype(np.int32)
         if self.params.splat_radius is not None:
             radius = np.full(len(ss), self.params.splat_radius, np.int32)
