@@ -17,17 +17,34 @@ from ._common import to_warp
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 
+# One concrete kernel per dtype rather than a generic one: a generic kernel makes its overloads on
+# first use, and two workers' threads doing that at once race inside Warp's module tables.
 @wp.kernel
-def _scatter_kernel(src: wp.array3d(dtype=Any), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=Any)):
+def _scatter_f32(src: wp.array3d(dtype=wp.float32), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.float32)):
     v, y, x = wp.tid()
     dst[slots[v], y, x] = src[v, y, x]
+
+
+@wp.kernel
+def _scatter_bool(src: wp.array3d(dtype=wp.bool), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.bool)):
+    v, y, x = wp.tid()
+    dst[slots[v], y, x] = src[v, y, x]
+
+
+@wp.kernel
+def _scatter_rgb(src: wp.array3d(dtype=wp.vec3ub), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.vec3ub)):
+    v, y, x = wp.tid()
+    dst[slots[v], y, x] = src[v, y, x]
+
+
+_KERNELS = {wp.float32: _scatter_f32, wp.bool: _scatter_bool, wp.vec3ub: _scatter_rgb}
 
 
 def scatter_views(src: wp.array, slots: Any, dst: wp.array) -> None:
     """``dst[slots[i]] = src[i]`` for every view ``i``, on the device (in place).
 
     Args:
-        src: ``[n, H, W]`` Warp array (any dtype, e.g. float32, bool, vec3ub).
+        src: ``[n, H, W]`` Warp array of float32, bool or vec3ub.
         slots: ``[n]`` int destination indices in ``[0, V)``, distinct.
         dst: ``[V, H, W]`` Warp array of the same dtype and device.
     """
@@ -35,6 +52,8 @@ def scatter_views(src: wp.array, slots: Any, dst: wp.array) -> None:
         raise ValueError("scatter_views: src and dst must be Warp arrays")
     if src.dtype != dst.dtype or src.device != dst.device:
         raise ValueError("scatter_views: src and dst must share dtype and device")
+    if src.dtype not in _KERNELS:
+        raise ValueError(f"scatter_views: unsupported dtype {src.dtype.__name__}")
     if src.ndim != 3 or dst.ndim != 3 or tuple(src.shape[1:]) != tuple(dst.shape[1:]):
         raise ValueError(f"scatter_views: src {src.shape} and dst {dst.shape} must be [n, H, W] and [V, H, W]")
     n = src.shape[0]
@@ -45,5 +64,5 @@ def scatter_views(src: wp.array, slots: Any, dst: wp.array) -> None:
         if s.size and (s.min() < 0 or s.max() >= dst.shape[0] or len(np.unique(s)) != s.size):
             raise ValueError("slots: indices must be distinct and within [0, V)")
     if src.size:
-        wp.launch(_scatter_kernel, dim=src.shape, inputs=[src, to_warp(slots, wp.int32, dst.device, "slots"), dst],
+        wp.launch(_KERNELS[src.dtype], dim=src.shape, inputs=[src, to_warp(slots, wp.int32, dst.device, "slots"), dst],
                   device=dst.device)

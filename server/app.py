@@ -7,6 +7,7 @@ import hmac
 import logging
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
+from typing import Callable
 
 from fastapi import Depends, FastAPI, Request
 from starlette.concurrency import run_in_threadpool
@@ -16,6 +17,7 @@ from puzzles_warp.types import MAX_SIDE, Frame
 
 from .errors import ApiError, install_handlers
 from .executor import Executor, ThreadExecutor
+from .multi import MultiExecutor, parse_fail_worker
 from .metrics import Metrics, MetricsMiddleware
 from .settings import Settings
 from .store import SceneStore, is_scene_id
@@ -113,33 +115,44 @@ def _auth_dependency(settings: Settings):
     return require_token
 
 
+def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | None] | None = None) -> Executor:
+    """The executor the settings describe: one :class:`ThreadExecutor` for one device, a
+    :class:`MultiExecutor` (one worker per device, per-device metrics) for several.
+
+    Raises:
+        ValueError: ``fail_worker`` with fewer than two devices, or naming a worker that is not there.
+    """
+    devices = settings.resolved_devices()
+    common = dict(loader=loader, queue_size=settings.queue_size, max_batch=settings.max_batch,
+                  batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
+                  retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0)
+    if len(devices) == 1:
+        if settings.fail_worker:
+            raise ValueError("fail_worker needs two or more devices (--devices)")
+        return ThreadExecutor(devices[0], metrics=Metrics(), **common)
+    if not common.pop("warm"):
+        log.warning("--no-warmup is ignored with several devices: each worker warms up before serving "
+                    "(first launches from several threads at once are not safe in Warp)")
+    return MultiExecutor(devices, metrics=Metrics(devices), replicate_load=settings.replicate_load,
+                         fault_at_batch=parse_fail_worker(settings.fail_worker), **common)
+
+
 def create_app(settings: Settings | None = None, *, executor: Executor | None = None) -> FastAPI:
     """Build the app.
 
     Args:
         settings: service settings (default: from the environment).
-        executor: replaces the default :class:`ThreadExecutor` (it must record into its own
-            ``metrics`` attribute if it has one).
+        executor: replaces the one :func:`build_executor` makes from the settings (it must record
+            into its own ``metrics`` attribute if it has one).
     """
     from .routes import clips, health, scenes
 
     settings = settings if settings is not None else Settings()
     store = SceneStore(settings.store) if settings.store is not None else None
-    metrics = getattr(executor, "metrics", None) or Metrics()
     service_box: list[Service] = []
     if executor is None:
-        executor = ThreadExecutor(
-            settings.resolved_device(),
-            metrics=metrics,
-            loader=lambda sid: service_box[0].load_stored(sid),
-            queue_size=settings.queue_size,
-            max_batch=settings.max_batch,
-            batch_window_s=settings.batch_window_ms / 1000.0,
-            cache_bytes=settings.cache_bytes,
-            retry_after_s=settings.retry_after_s,
-            warm=settings.warmup,
-            delay_s=settings.worker_delay_ms / 1000.0,
-        )
+        executor = build_executor(settings, lambda sid: service_box[0].load_stored(sid))
+    metrics = getattr(executor, "metrics", None) or Metrics()
     service = Service(settings=settings, executor=executor, metrics=metrics, store=store)
     service_box.append(service)
     metrics.bind_executor(executor.queue_depth, executor.resident, lambda: executor.ready)

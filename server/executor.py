@@ -7,8 +7,9 @@ expired and cancelled ones without computing, prepares scenes, groups clip jobs 
 Prepared scenes stay on the device in a byte-bounded LRU owned by the worker.
 
 :class:`Executor` is the interface the routes see; :class:`ThreadExecutor` is the one-device,
-in-process implementation. A multi-process or multi-GPU executor (one worker per device, scenes
-pinned or replicated) implements the same five calls.
+in-process implementation. :class:`~puzzles_warp.server.multi.MultiExecutor` composes one
+ThreadExecutor per device behind the same interface: it routes each job to a worker, and a worker
+whose device fails hands its unanswered jobs back to it (``on_fault``) instead of answering them.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
+
 from puzzles_warp import Augmentor, ClipParams
 from puzzles_warp.errors import InputError
 from puzzles_warp.samples import sample_frames
@@ -29,7 +32,7 @@ from puzzles_warp.scene import Scene
 from puzzles_warp.types import Clip, Frame
 
 from .errors import ApiError, DeadlineExceeded, Draining, QueueFull, SceneNotFound, from_input_error
-from .metrics import Metrics
+from .metrics import Metrics, WorkerMetrics
 
 log = logging.getLogger("puzzles_warp.server")
 
@@ -78,6 +81,10 @@ class ClipResult:
     queue_wait_s: float
     compute_s: float
     batch_size: int
+    device: str = ""
+    """Warp device that made the clip ("" when the executor does not say)."""
+    worker: int | None = None
+    """Index of the worker that made it (multi-device executors)."""
 
 
 @dataclass(frozen=True)
@@ -148,21 +155,49 @@ class Executor(abc.ABC):
     def drop_scene(self, scene_id: str) -> bool:
         """Evict a resident scene; True if it was resident."""
 
+    def workers(self) -> list[WorkerStatus] | None:
+        """Per-worker state of an executor with several workers; ``None`` for a single worker."""
+        return None
+
+
+@dataclass(frozen=True)
+class WorkerStatus:
+    """One worker of a multi-device executor, as /readyz reports it."""
+
+    worker: int
+    device: str
+    healthy: bool
+    ready: bool
+    load: int
+    resident_scenes: int
+    failure: str | None
+
+
+_WARMUP_LOCK = threading.Lock()
+"""Warm-ups of several workers run one at a time (see :func:`warmup`)."""
+
 
 def warmup(aug: Augmentor) -> None:
     """Compile every loaded Warp module on the device and run both code paths once.
 
     Warp compiles a module on its first launch (seconds); doing it here keeps that off the first
     request, and fills the kernel cache when run at image build time.
+
+    Warm-ups are serialised process-wide. Warp 1.19 is not safe against one thread loading a module
+    while another instantiates a generic kernel of it (``scatter_views`` gets one overload per dtype
+    on its first launch, which clears the module's hashes under the other thread's feet). Once one
+    warm-up has made every overload the pipeline uses, later loads and launches from several threads
+    leave those tables alone.
     """
     import warp as wp
 
-    wp.force_load(device=aug.device)
-    frames = sample_frames(3, 48, 64)
-    params = ClipParams(num_views=4, resolution=(32, 32), rotation_prob=1.0, fixed_intrinsics_prob=0.5,
-                        perspective_prob=0.5)
-    aug.scene_clips(aug.scene(frames[:1]), params, [0, 1])
-    aug.scene_clips(aug.scene(frames), params, [0])
+    with _WARMUP_LOCK:
+        wp.force_load(device=aug.device)
+        frames = sample_frames(3, 48, 64)
+        params = ClipParams(num_views=4, resolution=(32, 32), rotation_prob=1.0, fixed_intrinsics_prob=0.5,
+                            perspective_prob=0.5)
+        aug.scene_clips(aug.scene(frames[:1]), params, [0, 1])
+        aug.scene_clips(aug.scene(frames), params, [0])
 
 
 @dataclass(eq=False)
@@ -171,6 +206,28 @@ class _Pending:
     future: asyncio.Future
     loop: asyncio.AbstractEventLoop
     enqueued: float
+    answered: bool = False
+    """Set (on the worker's thread) once a result or error was sent: a worker that loses its
+    device hands back exactly the jobs that are not answered yet."""
+    running: bool = False
+    """In the batch a worker is running (counted in its load until answered)."""
+
+
+def answer(it: _Pending, value: Any = None, error: BaseException | None = None) -> None:
+    """Send a job's result or error to the event loop that awaits it (any thread)."""
+    it.answered = True
+    try:
+        it.loop.call_soon_threadsafe(_settle, it.future, value, error)
+    except RuntimeError:  # the event loop is closed: nobody waits any more
+        pass
+
+
+class WorkerGone(Exception):
+    """The worker takes no more jobs: its device failed, or it stopped after draining."""
+
+
+class _DeviceLost(Exception):
+    """Raised inside a batch when the device itself failed (not the job); unwinds to ``_run``."""
 
 
 def _settle(fut: asyncio.Future, value: Any, error: BaseException | None) -> None:
@@ -187,7 +244,8 @@ class ThreadExecutor(Executor):
 
     Args:
         device: Warp device (``None``: first CUDA device, else CPU).
-        metrics: where to record queue waits, batch sizes and compute times.
+        metrics: where to record queue waits, batch sizes and compute times (a :class:`Metrics`, or
+            the :class:`WorkerMetrics` view of one worker of a multi-device executor).
         loader: ``loader(scene_id) -> frames | None`` for scenes not resident (the disk store).
         queue_size: bound of the queue (429 beyond it).
         max_batch: most jobs per batch.
@@ -196,12 +254,20 @@ class ThreadExecutor(Executor):
         retry_after_s: Retry-After of 429 and 503 answers.
         warm: run :func:`warmup` before serving.
         delay_s: testing aid, sleep before each batch.
+        index: the worker's index in a multi-device executor (0 alone).
+        on_fault: ``on_fault(worker, pending, reason)``, called on the worker's thread when its device
+            fails, with every job it has not answered (in flight and queued). The worker then stops.
+            Without it (one device), those jobs are answered 500, as any other failure.
+        fault_at_batch: testing aid: the device "fails" on this batch (1-based; warm-up is not a
+            batch): the batch raises and the device probe fails from then on.
     """
 
-    def __init__(self, device: Any = None, *, metrics: Metrics | None = None,
+    def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
                  loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
-                 retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0):
+                 retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0, index: int = 0,
+                 on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
+                 fault_at_batch: int | None = None):
         self._device_arg = device
         self.metrics = metrics or Metrics()
         self._loader = loader
@@ -212,9 +278,13 @@ class ThreadExecutor(Executor):
         self.retry_after_s = int(retry_after_s)
         self._warm = warm
         self._delay_s = float(delay_s)
+        self.index = int(index)
+        self._on_fault = on_fault
+        self._fault_at_batch = fault_at_batch
 
         self._cond = threading.Condition()
         self._queue: collections.deque[_Pending] = collections.deque()
+        self._in_flight = 0
         self._cache: collections.OrderedDict[str, Scene] = collections.OrderedDict()
         self._cache_used = 0
         self._retired: list[Scene] = []
@@ -222,6 +292,8 @@ class ThreadExecutor(Executor):
         self._stopping = False
         self._ready = False
         self._failure: str | None = None
+        self._gone = False
+        self._broken = False
         self._thread: threading.Thread | None = None
         self.aug: Augmentor | None = None
 
@@ -231,31 +303,37 @@ class ThreadExecutor(Executor):
             return
         # Resolving the device here (not in the thread) makes a bad --device fail the startup.
         self.aug = Augmentor(self._device_arg)
-        self._thread = threading.Thread(target=self._run, name="puzzles-warp-worker", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"puzzles-warp-worker-{self.index}", daemon=True)
         self._thread.start()
 
     def begin_drain(self) -> None:
         # Called from a signal handler: a plain attribute store, no lock.
         self._draining = True
 
-    async def close(self, timeout: float) -> None:
+    def stop(self) -> None:
+        """Refuse new jobs and let the thread exit once its queue is empty (no waiting)."""
         self._draining = True
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
+
+    async def close(self, timeout: float) -> None:
+        self.stop()
         if self._thread is not None:
             await asyncio.to_thread(self._thread.join, max(timeout, 0.0))
             if self._thread.is_alive():
-                log.warning("worker still busy after %.1f s of draining; leaving it", timeout)
+                log.warning("worker %d still busy after %.1f s of draining; leaving it", self.index, timeout)
         with self._cond:
             left = list(self._queue)
             self._queue.clear()
+            # Jobs handed to this worker from now on (by a multi-device executor) are refused.
+            self._gone = True
         for it in left:
             self._fail(it, Draining(self.retry_after_s))
 
     @property
     def ready(self) -> bool:
-        return self._ready and not self._draining
+        return self._ready and not self._draining and self._failure is None
 
     @property
     def draining(self) -> bool:
@@ -266,6 +344,16 @@ class ThreadExecutor(Executor):
         return self._failure
 
     @property
+    def healthy(self) -> bool:
+        """The worker runs and its device works (warm-up did not fail, no device fault)."""
+        return self._failure is None and not self._gone and self._thread is not None and self._thread.is_alive()
+
+    @property
+    def warmed(self) -> bool:
+        """The warm-up is over, whatever its outcome."""
+        return self._ready or self._failure is not None
+
+    @property
     def device(self) -> str:
         return str(self.aug.device) if self.aug is not None else str(self._device_arg)
 
@@ -274,19 +362,40 @@ class ThreadExecutor(Executor):
         if self._draining:
             raise Draining(self.retry_after_s)
         loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        item = _Pending(job, fut, loop, time.monotonic())
+        item = _Pending(job, loop.create_future(), loop, time.monotonic())
+        try:
+            self.enqueue(item, bounded=True)
+        except WorkerGone:
+            raise ApiError(503, f"the worker on {self.device} has stopped: {self._failure or 'shut down'}",
+                           code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None
+        # If the awaiting request is cancelled, so is the future: the worker then skips the job.
+        return await item.future
+
+    def enqueue(self, item: _Pending, *, bounded: bool) -> None:
+        """Queue a pending job (any thread).
+
+        Args:
+            bounded: refuse with :class:`QueueFull` at ``queue_size``; jobs handed over from a failed
+                worker are not bounded (they were accepted once and must not be lost).
+
+        Raises:
+            WorkerGone: the worker takes no more jobs (device failed, or stopped after draining).
+        """
         with self._cond:
-            if len(self._queue) >= self.queue_size:
+            if self._gone:
+                raise WorkerGone(self.index)
+            if bounded and len(self._queue) >= self.queue_size:
                 raise QueueFull(self.retry_after_s)
             self._queue.append(item)
             self._cond.notify()
-        # If the awaiting request is cancelled, so is the future: the worker then skips the job.
-        return await fut
 
     # --- scene cache --------------------------------------------------------------------------
     def queue_depth(self) -> int:
         return len(self._queue)
+
+    def load(self) -> int:
+        """Jobs queued plus jobs in the batch being run: what routing balances."""
+        return len(self._queue) + self._in_flight
 
     def resident(self) -> tuple[int, int]:
         with self._cond:
@@ -299,6 +408,21 @@ class ThreadExecutor(Executor):
 
     def has_scene(self, scene_id: str) -> bool:
         return scene_id in self._cache
+
+    def host_frames(self, scene_id: str) -> list[Frame] | None:
+        """The host-side frames of a resident scene (to prepare it on another device), or None."""
+        with self._cond:
+            s = self._cache.get(scene_id)
+        return None if s is None else s.frames
+
+    def take_scenes(self) -> dict[str, tuple[list[Frame], SceneInfo]]:
+        """Empty the cache, returning each scene's host frames and summary (a failed worker's scenes
+        are adopted by the others from these)."""
+        with self._cond:
+            scenes = {sid: (s.frames, _info(sid, s)) for sid, s in self._cache.items()}
+            self._cache.clear()
+            self._cache_used = 0
+        return scenes
 
     def drop_scene(self, scene_id: str) -> bool:
         with self._cond:
@@ -336,47 +460,124 @@ class ThreadExecutor(Executor):
         if frames is None:
             raise SceneNotFound(scene_id)
         t0 = time.perf_counter()
-        scene = self.aug.scene(frames)
+        try:
+            scene = self.aug.scene(frames)
+        except (InputError, ApiError):
+            raise
+        except Exception:
+            self._check_device()
+            raise
         self.metrics.prepare.observe(time.perf_counter() - t0)
         if cache:
             self._insert(scene_id, scene)
         return scene
 
+    # --- device health ------------------------------------------------------------------------
+    def _device_ok(self) -> bool:
+        """Probe the device with a round trip that no job can break (upload, download, sync)."""
+        if self._broken:
+            return False
+        import warp as wp
+
+        try:
+            probe = np.arange(4, dtype=np.float32)
+            back = wp.array(probe, dtype=wp.float32, device=self.aug.device).numpy()
+            wp.synchronize_device(self.aug.device)
+            return bool(np.array_equal(back, probe))
+        except Exception:
+            return False
+
+    def _check_device(self) -> None:
+        """After an unexpected failure: raise :class:`_DeviceLost` when the device itself is at fault.
+
+        Only a worker with ``on_fault`` hands jobs over, so only it distinguishes: a failure the probe
+        survives is the job's own (answered 500, the worker carries on).
+        """
+        if self._on_fault is not None and not self._device_ok():
+            raise _DeviceLost("the device failed its probe after an error")
+
+    def _lose_device(self, batch: list[_Pending], reason: str) -> None:
+        """Stop taking jobs and hand every unanswered one over (or answer 500 without ``on_fault``)."""
+        with self._cond:
+            self._failure = f"device failed: {reason}"
+            self._gone = True
+            left = [it for it in batch if not it.answered] + list(self._queue)
+            self._queue.clear()
+            self._in_flight = 0
+            for it in left:
+                it.running = False
+        log.error("worker %d (%s) lost its device (%s); %d unanswered job(s) %s", self.index, self.device, reason,
+                  len(left), "handed over" if self._on_fault is not None else "answered 500")
+        if self._on_fault is not None:
+            self._on_fault(self, left, reason)
+        else:
+            for it in left:
+                self._fail(it, ApiError(500, f"worker failure: {reason}", code="internal"))
+
     # --- worker -------------------------------------------------------------------------------
     def _run(self) -> None:
         import warp as wp
 
-        with wp.ScopedDevice(self.aug.device):
-            if self._warm:
-                try:
-                    t0 = time.perf_counter()
-                    warmup(self.aug)
-                    log.info("warm-up on %s took %.2f s", self.aug.device, time.perf_counter() - t0)
-                except Exception as e:  # the device is unusable: stay unready, say why on /readyz
-                    log.exception("warm-up failed")
-                    self._failure = f"warm-up failed: {e!r}"
-            if self._failure is None:
-                self._ready = True
-            while True:
-                with self._cond:
-                    retired, self._retired = self._retired, []
-                # Scenes dropped by DELETE lose their last reference here, on the device's thread.
-                retired.clear()
-                batch = self._take()
-                if batch is None:
-                    break
-                if not batch:
-                    continue
-                try:
-                    if self._delay_s > 0:
-                        time.sleep(self._delay_s)
-                    self._process(batch)
-                except BaseException as e:  # never leave a request waiting forever
-                    log.exception("worker batch failed")
-                    for it in batch:
-                        self._fail(it, ApiError(500, f"worker failure: {type(e).__name__}", code="internal"))
-        with self._cond:
-            self._retired.clear()
+        clean = False
+        batch: list[_Pending] = []
+        try:
+            # ScopedDevice makes the device's CUDA context current on this thread (per thread in the
+            # driver). The default device it also sets is process-wide, but every allocation and
+            # launch of the pipeline names its device, so workers on other devices are unaffected.
+            with wp.ScopedDevice(self.aug.device):
+                if self._warm:
+                    try:
+                        t0 = time.perf_counter()
+                        warmup(self.aug)
+                        log.info("warm-up on %s took %.2f s", self.aug.device, time.perf_counter() - t0)
+                    except Exception as e:  # the device is unusable: stay unready, say why on /readyz
+                        log.exception("warm-up failed")
+                        self._failure = f"warm-up failed: {e!r}"
+                if self._failure is None:
+                    self._ready = True
+                batches = 0
+                while True:
+                    with self._cond:
+                        retired, self._retired = self._retired, []
+                    # Scenes dropped by DELETE lose their last reference here, on the device's thread.
+                    retired.clear()
+                    batch = self._take()
+                    if batch is None:
+                        clean = True
+                        break
+                    if not batch:
+                        continue
+                    batches += 1
+                    try:
+                        if self._delay_s > 0:
+                            time.sleep(self._delay_s)
+                        if batches == self._fault_at_batch:
+                            self._broken = True
+                            raise RuntimeError(f"injected device fault on batch {batches} (setting fail_worker)")
+                        self._process(batch)
+                    except BaseException as e:  # never leave a request waiting forever
+                        if self._on_fault is not None and (isinstance(e, _DeviceLost) or not self._device_ok()):
+                            self._lose_device(batch, f"{type(e).__name__}: {e}")
+                            return
+                        log.exception("worker batch failed")
+                        for it in batch:
+                            if not it.answered:
+                                self._fail(it, ApiError(500, f"worker failure: {type(e).__name__}", code="internal"))
+                    finally:
+                        with self._cond:
+                            self._in_flight = 0
+                            for it in batch:
+                                it.running = False
+                    batch = []
+        except BaseException as e:
+            # Outside a batch nothing should raise; if something does, the thread is dying: hand over.
+            log.exception("worker %d died", self.index)
+            self._lose_device(batch, f"worker thread died: {type(e).__name__}: {e}")
+        finally:
+            if not clean and not self._gone:
+                self._lose_device(batch, "worker thread exited")
+            with self._cond:
+                self._retired.clear()
 
     def _take(self) -> list[_Pending] | None:
         """The next batch; ``[]`` when woken only to release dropped scenes; ``None`` to stop."""
@@ -384,7 +585,11 @@ class ThreadExecutor(Executor):
             while not self._queue and not self._stopping and not self._retired:
                 self._cond.wait()
             if not self._queue:
-                return None if self._stopping else []
+                if self._stopping:
+                    # Decided under the lock that enqueue checks: nothing is queued after this.
+                    self._gone = True
+                    return None
+                return []
             batch = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
             if self.batch_window_s > 0 and not self._stopping:
                 end = time.monotonic() + self.batch_window_s
@@ -396,6 +601,9 @@ class ThreadExecutor(Executor):
                         self._cond.wait(remaining)
                         continue
                     batch.append(self._queue.popleft())
+            for it in batch:
+                it.running = True
+            self._in_flight = len(batch)
             return batch
 
     def _process(self, batch: list[_Pending]) -> None:
@@ -405,6 +613,8 @@ class ThreadExecutor(Executor):
         for it in batch:
             if it.future.cancelled():
                 self.metrics.jobs.labels("cancelled").inc()
+                self._finish(it)
+                it.answered = True  # nobody waits for it
                 continue
             waited = now - it.enqueued
             self.metrics.queue_wait.observe(waited)
@@ -436,6 +646,8 @@ class ThreadExecutor(Executor):
             self.metrics.jobs.labels("invalid").inc()
             self._fail(it, e)
             return
+        except _DeviceLost:
+            raise
         except Exception as e:
             log.exception("preparing scene %s failed", job.scene_id)
             self.metrics.jobs.labels("error").inc()
@@ -468,6 +680,8 @@ class ThreadExecutor(Executor):
                 self._fail(it, from_input_error(e))
             return
         except Exception as e:
+            # A failed device fails every job: hand them over rather than rerun them one by one here.
+            self._check_device()
             if len(items) > 1:
                 # Rerun one by one so that only the job that fails is answered with an error.
                 for it in items:
@@ -481,23 +695,25 @@ class ThreadExecutor(Executor):
         self.metrics.compute.observe(dt)
         self.metrics.batch_size.observe(len(items))
         self.metrics.jobs.labels("ok").inc(len(items))
+        device = self.device
         for it, clip in zip(items, clips):
             self._resolve(it, ClipResult(clip=clip, sources=scene.frames, queue_wait_s=picked - it.enqueued,
-                                         compute_s=dt, batch_size=len(items)))
+                                         compute_s=dt, batch_size=len(items), device=device, worker=self.index))
 
-    @staticmethod
-    def _resolve(it: _Pending, value: Any) -> None:
-        try:
-            it.loop.call_soon_threadsafe(_settle, it.future, value, None)
-        except RuntimeError:  # the event loop is closed: nobody waits any more
-            pass
+    def _finish(self, it: _Pending) -> None:
+        # Before the answer is scheduled: whoever routes after seeing it sees this load already.
+        with self._cond:
+            if it.running:
+                it.running = False
+                self._in_flight -= 1
 
-    @staticmethod
-    def _fail(it: _Pending, error: BaseException) -> None:
-        try:
-            it.loop.call_soon_threadsafe(_settle, it.future, None, error)
-        except RuntimeError:
-            pass
+    def _resolve(self, it: _Pending, value: Any) -> None:
+        self._finish(it)
+        answer(it, value)
+
+    def _fail(self, it: _Pending, error: BaseException) -> None:
+        self._finish(it)
+        answer(it, None, error)
 
 
 def _info(scene_id: str, s: Scene) -> SceneInfo:

@@ -7,7 +7,7 @@ never by the raw path, so that clients cannot blow up the label cardinality.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
@@ -18,37 +18,103 @@ _APP_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/openapi.json"})
 
 
 class Metrics:
-    """The service's metrics. ``bind_executor`` connects the gauges read at scrape time."""
+    """The service's metrics. ``bind_executor`` connects the gauges read at scrape time.
 
-    def __init__(self) -> None:
+    Args:
+        devices: the device of each worker of a multi-device executor. Given, the per-device
+            metrics (queue depth, queue wait, compute, scene prepare, batch size, jobs, resident
+            scenes and bytes) carry the labels ``worker`` (its index) and ``device``, and
+            ``puzzles_warp_worker_healthy`` is added; record into them through
+            :meth:`for_worker`. ``None`` (one worker): the same names, without those labels.
+    """
+
+    def __init__(self, devices: Sequence[str] | None = None) -> None:
         r = self.registry = CollectorRegistry()
+        self.devices = None if devices is None else [str(d) for d in devices]
+        dev = [] if devices is None else ["worker", "device"]
         self.requests = Counter("puzzles_warp_http_requests", "HTTP requests by route, method and status",
                                 ["route", "method", "status"], registry=r)
         self.request_seconds = Histogram("puzzles_warp_http_request_seconds", "HTTP request duration by route",
                                          ["route"], buckets=_LATENCY_BUCKETS, registry=r)
         self.queue_wait = Histogram("puzzles_warp_queue_wait_seconds", "Time a job waited in the queue",
-                                    buckets=_LATENCY_BUCKETS, registry=r)
+                                    dev, buckets=_LATENCY_BUCKETS, registry=r)
         self.compute = Histogram("puzzles_warp_compute_seconds", "Duration of one pipeline call (one batch group)",
-                                 buckets=_LATENCY_BUCKETS, registry=r)
+                                 dev, buckets=_LATENCY_BUCKETS, registry=r)
         self.prepare = Histogram("puzzles_warp_scene_prepare_seconds", "Time to prepare a scene on the device",
-                                 buckets=_LATENCY_BUCKETS, registry=r)
+                                 dev, buckets=_LATENCY_BUCKETS, registry=r)
         self.encode = Histogram("puzzles_warp_encode_seconds", "Time to encode one response body",
                                 buckets=_LATENCY_BUCKETS, registry=r)
         self.batch_size = Histogram("puzzles_warp_batch_size", "Clips per pipeline call",
-                                    buckets=_BATCH_BUCKETS, registry=r)
-        self.jobs = Counter("puzzles_warp_jobs", "Jobs by outcome (ok, expired, cancelled, invalid, error, missing)",
-                            ["outcome"], registry=r)
-        self.queue_depth = Gauge("puzzles_warp_queue_depth", "Jobs waiting for the worker", registry=r)
-        self.resident_scenes = Gauge("puzzles_warp_resident_scenes", "Scenes resident on the device", registry=r)
-        self.resident_bytes = Gauge("puzzles_warp_resident_scene_bytes", "Device bytes of resident scenes", registry=r)
+                                    dev, buckets=_BATCH_BUCKETS, registry=r)
+        self.jobs = Counter("puzzles_warp_jobs",
+                            "Jobs by outcome (ok, expired, cancelled, invalid, error, missing, rerouted)",
+                            ["outcome", *dev], registry=r)
+        self.queue_depth = Gauge("puzzles_warp_queue_depth", "Jobs waiting for the worker", dev, registry=r)
+        self.resident_scenes = Gauge("puzzles_warp_resident_scenes", "Scenes resident on the device", dev, registry=r)
+        self.resident_bytes = Gauge("puzzles_warp_resident_scene_bytes", "Device bytes of resident scenes", dev,
+                                    registry=r)
         self.ready = Gauge("puzzles_warp_ready", "1 once kernels are compiled and the warm-up clip ran", registry=r)
+        if devices is not None:
+            self.worker_healthy = Gauge("puzzles_warp_worker_healthy",
+                                        "1 while the worker runs and its device works", dev, registry=r)
+            self.replica_jobs = Counter("puzzles_warp_replica_jobs",
+                                        "Clips routed to this worker while only other workers held their scene "
+                                        "(it prepares a replica for the first of them)", dev, registry=r)
+
+    @property
+    def per_device(self) -> bool:
+        return self.devices is not None
+
+    def for_worker(self, index: int) -> WorkerMetrics:
+        """What worker ``index`` records into (metrics built with ``devices`` only)."""
+        if self.devices is None:
+            raise ValueError("per-worker metrics need Metrics(devices=...)")
+        return WorkerMetrics(self, str(index), self.devices[index])
 
     def bind_executor(self, queue_depth: Callable[[], int], resident: Callable[[], tuple[int, int]],
                       ready: Callable[[], bool]) -> None:
-        self.queue_depth.set_function(lambda: float(queue_depth()))
-        self.resident_scenes.set_function(lambda: float(resident()[0]))
-        self.resident_bytes.set_function(lambda: float(resident()[1]))
+        """Read the executor's state at scrape time (the per-device gauges are bound by
+        :meth:`bind_worker` instead, when there are several workers)."""
         self.ready.set_function(lambda: 1.0 if ready() else 0.0)
+        if self.devices is None:
+            self.queue_depth.set_function(lambda: float(queue_depth()))
+            self.resident_scenes.set_function(lambda: float(resident()[0]))
+            self.resident_bytes.set_function(lambda: float(resident()[1]))
+
+    def bind_worker(self, index: int, queue_depth: Callable[[], int], resident: Callable[[], tuple[int, int]],
+                    healthy: Callable[[], bool]) -> None:
+        labels = (str(index), self.devices[index])
+        self.queue_depth.labels(*labels).set_function(lambda: float(queue_depth()))
+        self.resident_scenes.labels(*labels).set_function(lambda: float(resident()[0]))
+        self.resident_bytes.labels(*labels).set_function(lambda: float(resident()[1]))
+        self.worker_healthy.labels(*labels).set_function(lambda: 1.0 if healthy() else 0.0)
+
+
+class _Outcomes:
+    """``jobs.labels(outcome)`` of one worker, as the single-worker counter is called."""
+
+    def __init__(self, jobs: Counter, worker: str, device: str):
+        self._jobs, self._worker, self._device = jobs, worker, device
+
+    def labels(self, outcome: str):
+        return self._jobs.labels(outcome, self._worker, self._device)
+
+
+class WorkerMetrics:
+    """The metrics one worker records into, bound to its ``worker`` and ``device`` labels; it has the
+    attributes of :class:`Metrics` that a worker uses, so a worker records the same way alone or as one
+    of several."""
+
+    def __init__(self, parent: Metrics, worker: str, device: str):
+        self.parent = parent
+        self.registry = parent.registry
+        self.worker, self.device = worker, device
+        self.queue_wait = parent.queue_wait.labels(worker, device)
+        self.compute = parent.compute.labels(worker, device)
+        self.prepare = parent.prepare.labels(worker, device)
+        self.batch_size = parent.batch_size.labels(worker, device)
+        self.replica_jobs = parent.replica_jobs.labels(worker, device)
+        self.jobs = _Outcomes(parent.jobs, worker, device)
 
 
 class MetricsMiddleware:

@@ -70,7 +70,8 @@ class ServerProcess:
                     r = c.get(self.url + "/readyz")
                     if r.status_code == 200:
                         return
-                    if r.status_code == 503 and r.json().get("error", {}).get("code") == "warmup_failed":
+                    if r.status_code == 503 and r.json().get("error", {}).get("code") in ("warmup_failed",
+                                                                                           "no_healthy_worker"):
                         raise RuntimeError(f"server warm-up failed:\n{self.log()}")
                 except (httpx.TransportError, ValueError):
                     pass

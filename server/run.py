@@ -4,7 +4,7 @@ Every :class:`~puzzles_warp.server.settings.Settings` field is a command-line op
 (``max_body_bytes`` -> ``--max-body-bytes``) and an environment variable
 (``PUZZLES_WARP_MAX_BODY_BYTES``); the command line wins. SIGTERM (or Ctrl+C) drains: new requests
 get 503 with Retry-After, /readyz turns 503, requests in flight complete (up to
-``drain_timeout_s``), then the worker finishes its queue and the process exits.
+``drain_timeout_s``), then every worker finishes its queue and the process exits.
 """
 
 from __future__ import annotations
@@ -101,10 +101,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         from .executor import warmup
 
-        aug = Augmentor(settings.resolved_device())
-        t0 = time.perf_counter()
-        warmup(aug)
-        print(f"warm-up on {aug.device} done in {time.perf_counter() - t0:.2f} s")
+        # Each distinct device once (cpu,cpu warms the CPU once).
+        for device in dict.fromkeys(settings.resolved_devices()):
+            aug = Augmentor(device)
+            t0 = time.perf_counter()
+            warmup(aug)
+            print(f"warm-up on {aug.device} done in {time.perf_counter() - t0:.2f} s")
         return 0
 
     if not _is_loopback(settings.host):
@@ -113,7 +115,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
 
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except ValueError as e:  # settings that only the device list can judge (fail_worker)
+        print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
+        return 2
     config = uvicorn.Config(
         app,
         host=settings.host,

@@ -10,8 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+_DEVICE = r"(cpu|cuda(:[0-9]+)?)"
+_DEVICES_PATTERN = rf"^(all|{_DEVICE}(,{_DEVICE})*)$"
 
 MiB = 1 << 20
 GiB = 1 << 30
@@ -46,7 +49,18 @@ class Settings(BaseSettings):
 
     # --- device and scenes --------------------------------------------------------------------
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$")
-    """Warp device of the worker: auto (first CUDA device, else CPU), cpu, cuda or cuda:N."""
+    """Warp device of the worker: auto (first CUDA device, else CPU), cpu, cuda or cuda:N. The
+    one-device form of --devices."""
+
+    devices: str | None = Field(None, pattern=_DEVICES_PATTERN)
+    """Warp devices, one worker each: a comma-separated list (cuda:0,cuda:1; a device may repeat,
+    e.g. cpu,cpu), or all (every CUDA device; the CPU when there is none). It wins over --device; giving
+    both is an error unless --device is auto or names the list's one device."""
+
+    replicate_load: int = Field(4, ge=0)
+    """With several devices: a clip of a resident scene goes to a worker that does not hold it (which
+    prepares a replica) when the least-loaded holder has this many more jobs queued or running than
+    that worker. 0 turns replication off."""
 
     store: Path | None = None
     """Directory keeping uploaded scenes on disk (safetensors, written atomically) so that a restarted
@@ -101,6 +115,11 @@ class Settings(BaseSettings):
     """Testing aid: the worker sleeps this long before each batch (makes queue-full, deadline and
     drain behaviour deterministic in tests). Keep 0 in production."""
 
+    fail_worker: str | None = Field(None, pattern=r"^[0-9]+(:[1-9][0-9]*)?(,[0-9]+(:[1-9][0-9]*)?)*$")
+    """Testing aid, several devices only: K or K:N (comma-separated for several workers) makes worker
+    K's device fail on its N-th batch (default 1; a scene upload is a batch, the warm-up is not). Its
+    unanswered jobs move to the other workers. Keep unset in production."""
+
     @field_validator("token", mode="before")
     @classmethod
     def _empty_token_is_none(cls, v):
@@ -109,6 +128,44 @@ class Settings(BaseSettings):
             return None
         return v
 
+    @field_validator("devices", "fail_worker", mode="before")
+    @classmethod
+    def _lists_without_spaces(cls, v):
+        # "cuda:0, cuda:1" reads naturally in a manifest; an empty variable means unset.
+        if isinstance(v, str):
+            v = "".join(v.split())
+            return v or None
+        return v
+
+    @model_validator(mode="after")
+    def _one_device_choice(self):
+        if self.devices is not None and self.device != "auto":
+            listed = _normalise_list(self.devices)
+            if listed != [_normalise(self.device)]:
+                raise ValueError(f"device={self.device!r} and devices={self.devices!r} disagree: give --devices alone "
+                                 "(--device is its one-device form)")
+        return self
+
     def resolved_device(self) -> str | None:
         """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""
         return None if self.device == "auto" else self.device
+
+    def resolved_devices(self) -> list[str | None]:
+        """One entry per worker: ``devices`` expanded (``all`` asks Warp for the CUDA devices), else
+        ``[resolved_device()]``."""
+        if self.devices is None:
+            return [self.resolved_device()]
+        if self.devices == "all":
+            import warp as wp
+
+            cuda = [str(d) for d in wp.get_cuda_devices()]
+            return cuda or ["cpu"]
+        return _normalise_list(self.devices)
+
+
+def _normalise(device: str) -> str:
+    return "cuda:0" if device == "cuda" else device
+
+
+def _normalise_list(devices: str) -> list[str]:
+    return [_normalise(d) for d in devices.split(",")]

@@ -142,6 +142,10 @@ async def respond(service: Service, scene_id: str, result: ClipResult, req: Clip
         "X-Batch-Size": str(result.batch_size),
         "X-Scene-Id": scene_id,
     }
+    if result.device:
+        headers["X-Device"] = result.device
+    if result.worker is not None:
+        headers["X-Worker"] = str(result.worker)
     return Response(content=body, media_type=PNG if kind == "png" else codec.CLIP_MEDIA_TYPE, headers=headers)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -20,16 +22,23 @@ async def healthz() -> dict:
 
 
 @router.get("/readyz", summary="Readiness: kernels compiled, warm-up clip made, not draining",
-            responses={503: {"description": "warming up, failed or draining (Retry-After)"}})
+            responses={503: {"description": "warming up, failed, no healthy device worker, or draining (Retry-After)"}})
 async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
+    """With several devices: ready while at least one worker is healthy; the answer lists every
+    worker (``workers``) and the indices of those that are not healthy (``unhealthy``)."""
     ex = service.executor
+    workers = ex.workers()
     if ex.ready:
-        return JSONResponse({"status": "ready", "version": __version__, "device": str(getattr(ex, "device", ""))})
+        body = {"status": "ready", "version": __version__, "device": str(getattr(ex, "device", ""))}
+        if workers is not None:
+            body["workers"] = [asdict(w) for w in workers]
+            body["unhealthy"] = [w.worker for w in workers if not w.healthy]
+        return JSONResponse(body)
     retry = {"Retry-After": str(service.settings.retry_after_s)}
     if ex.draining:
         return error_response(503, "draining", "the server is shutting down", None, retry)
     if ex.failure:
-        return error_response(503, "warmup_failed", ex.failure, None, retry)
+        return error_response(503, "warmup_failed" if workers is None else "no_healthy_worker", ex.failure, None, retry)
     return error_response(503, "not_ready", "warming up: compiling kernels and making a warm-up clip", None, retry)
 
 

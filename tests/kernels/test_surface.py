@@ -198,3 +198,20 @@ def test_mask_and_count(device, rng):
 def test_count_index_maps(device):
     source = np.array([[[-1, 0, 2], [1, -1, -1]], [[-1, -1, -1], [-1, -1, 5]]], np.int32)
     np.testing.assert_array_equal(kernels.count_per_view(source, device=device), [3, 1])
+
+
+def test_scatter_views(device, rng):
+    import warp as wp
+
+    for dtype, make in ((wp.float32, lambda s: rng.random(s).astype(np.float32)), (wp.bool, lambda s: rng.random(s) < 0.5),
+                        (wp.vec3ub, lambda s: rng.integers(0, 256, s + (3,), dtype=np.uint8))):
+        src = make((3, 4, 5))
+        dst = np.zeros_like(make((6, 4, 5)))
+        wsrc = wp.array(src, dtype=dtype, device=device)
+        wdst = wp.array(dst, dtype=dtype, device=device)
+        kernels.scatter_views(wsrc, np.array([4, 0, 2], np.int32), wdst)
+        out = wdst.numpy()
+        np.testing.assert_array_equal(out[[4, 0, 2]], src)
+        np.testing.assert_array_equal(out[[1, 3, 5]], dst[[1, 3, 5]])
+    with pytest.raises(ValueError, match="distinct"):
+        kernels.scatter_views(wsrc, np.array([1, 1, 2], np.int32), wdst)
