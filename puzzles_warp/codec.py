@@ -39,8 +39,57 @@ WIRE_VERSION = "1"
 DEPTH_DTYPES = {"float32": np.float32, "float16": np.float16}
 
 
+_ST_DTYPES = {np.dtype(np.uint8): "U8", np.dtype(np.float16): "F16", np.dtype(np.float32): "F32",
+              np.dtype(np.bool_): "BOOL", np.dtype(np.int32): "I32", np.dtype(np.uint16): "U16", np.dtype(np.float64): "F64"}
+
+
+def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str]) -> memoryview:
+    """safetensors bytes built with one copy of each tensor, straight from the (possibly strided)
+    source arrays into one preallocated buffer; keys and metadata in the given order, so equal
+    inputs give equal bytes (the safetensors library writes its metadata in hash order).
+
+    Args:
+        tensors: name -> array, or name -> ``(array, dtype)`` to convert during the copy.
+        metadata: string metadata of the header.
+    """
+    header: dict[str, Any] = {"__metadata__": metadata}
+    items = []
+    offset = 0
+    for name, t in tensors.items():
+        a, dt = (t if isinstance(t, tuple) else (t, t.dtype))
+        dt = np.dtype(dt)
+        nbytes = int(np.prod(a.shape, dtype=np.int64)) * dt.itemsize
+        header[name] = {"dtype": _ST_DTYPES[dt], "shape": list(a.shape), "data_offsets": [offset, offset + nbytes]}
+        items.append((a, dt, nbytes))
+        offset += nbytes
+    head = json.dumps(header, separators=(",", ":")).encode()
+    head += b" " * ((8 - len(head) % 8) % 8)  # data starts 8-byte aligned, as the reference writer pads
+    buf = bytearray(8 + len(head) + offset)
+    buf[:8] = struct.pack("<Q", len(head))
+    buf[8:8 + len(head)] = head
+    mv = memoryview(buf)
+    pos = 8 + len(head)
+    for a, dt, nbytes in items:
+        if nbytes:
+            np.frombuffer(mv[pos:pos + nbytes], dtype=dt).reshape(a.shape)[...] = a
+        pos += nbytes
+    return mv
+
+
+def encode_clip_buffer(
+    clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False
+) -> memoryview:
+    """Serialise a clip into a buffer with one copy of its arrays (the service's hot path)."""
+    tensors, metadata = _clip_tensors(clip, depth_dtype, include_valid, include_pts3d)
+    return write_safetensors(tensors, metadata)
+
+
 def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> bytes:
-    """Serialise a clip (see module docstring)."""
+    """Serialise a clip (see module docstring) as bytes."""
+    return bytes(encode_clip_buffer(clip, depth_dtype=depth_dtype, include_valid=include_valid, include_pts3d=include_pts3d))
+
+
+def _clip_tensors(clip: Clip, depth_dtype: str, include_valid: bool, include_pts3d: bool):
     if depth_dtype not in DEPTH_DTYPES:
         raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
     arrays = clip.stacked()
@@ -51,7 +100,8 @@ def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool
         )
     tensors = {
         "rgb": arrays["rgb"],
-        "depth": arrays["depth"].astype(DEPTH_DTYPES[depth_dtype], copy=False),
+        # float16 is converted during the one copy into the body, not in a temporary.
+        "depth": (arrays["depth"], DEPTH_DTYPES[depth_dtype]),
         "K": arrays["K"].astype(np.float32, copy=False),
         "camera_pose": arrays["camera_pose"].astype(np.float32, copy=False),
     }
@@ -65,7 +115,7 @@ def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool
         "clip": json.dumps(clip.meta, separators=(",", ":")),
         "views": json.dumps([v.meta for v in clip.views], separators=(",", ":")),
     }
-    return stn.save(tensors, metadata=metadata)
+    return tensors, metadata
 
 
 def decode_clip(data: bytes) -> Clip:

@@ -122,12 +122,12 @@ def deadline_of(request: Request, settings: Settings) -> float:
     return time.monotonic() + timeout
 
 
-def _encode(result: ClipResult, req: ClipRequest, kind: str) -> bytes:
+def _encode(result: ClipResult, req: ClipRequest, kind: str) -> bytes | memoryview:
     if kind == "png":
         sources = result.sources if len(result.sources) <= MAX_SHEET_SOURCES else None
         return encode_png(contact_sheet(result.clip, sources))
-    return codec.encode_clip(result.clip, depth_dtype=req.depth_dtype, include_valid=req.include_valid,
-                             include_pts3d=req.include_pts3d)
+    return codec.encode_clip_buffer(result.clip, depth_dtype=req.depth_dtype, include_valid=req.include_valid,
+                                    include_pts3d=req.include_pts3d)
 
 
 async def respond(service: Service, scene_id: str, result: ClipResult, req: ClipRequest, kind: str) -> Response:

@@ -397,3 +397,16 @@ def test_scene_id_content_addressed(rng):
     a = Frame(rgb=np.zeros((2, 6, 3), np.uint8), depth=np.ones((2, 6), np.float32), K=K0)
     b = Frame(rgb=np.zeros((3, 4, 3), np.uint8), depth=np.ones((3, 4), np.float32), K=K0)
     assert scene_id([a]) != scene_id([b])
+
+
+def test_clip_bodies_are_byte_identical_and_strided_sources_ok(rng):
+    clip = make_clip(rng, M=3)
+    a, b = encode_clip(clip), encode_clip(clip)
+    assert a == b  # our writer keeps key order: equal clips give equal bytes (cacheable, ETag-able)
+    from puzzles_warp.codec import write_safetensors
+
+    base = rng.random((4, 6)).astype(np.float32)
+    body = bytes(write_safetensors({"x": base[:, ::2], "y": (base, np.float16)}, {"k": "v"}))
+    back = stn.load(body)
+    np.testing.assert_array_equal(back["x"], base[:, ::2])
+    np.testing.assert_array_equal(back["y"], base.astype(np.float16))
