@@ -121,11 +121,14 @@ def sample_boxes(
     ok = np.ones((B, M), dtype=bool)
     vfrac = np.zeros((B, M))
 
+    # Every random number of every view at once ([B, M, K] each): the loop below only does geometry.
+    U_scale = rng.uniform(view_keys, rng.BOX_SCALE, K)
+    U_x = rng.uniform(view_keys, rng.BOX_POS_X, K)
+    U_y = rng.uniform(view_keys, rng.BOX_POS_Y, K)
+    U_ref = rng.uniform(view_keys, rng.BOX_REF, K)
+    single_frame = len(np.unique(frame_of_clip)) == 1
     for m in range(M):
-        keys = view_keys[:, m]
-        u_scale = rng.uniform(keys, rng.BOX_SCALE, K)
-        u_x = rng.uniform(keys, rng.BOX_POS_X, K)
-        u_y = rng.uniform(keys, rng.BOX_POS_Y, K)
+        u_scale, u_x, u_y = U_scale[:, m], U_x[:, m], U_y[:, m]
         if m == 0:
             scale = np.exp(log_lo + (log_hi - log_lo) * u_scale)
             w = scale * w_max[:, None]
@@ -139,7 +142,7 @@ def sample_boxes(
         else:
             # Reference: the previous box for 3 candidates in 4 (smooth, video-like motion), any
             # earlier box otherwise (clips may come back to an earlier place).
-            u_ref = rng.uniform(keys, rng.BOX_REF, K)
+            u_ref = U_ref[:, m]
             r = np.where(u_ref < 0.75, m - 1, np.minimum((u_ref - 0.75) / 0.25 * m, m - 1).astype(np.int64))
             rbox = np.take_along_axis(boxes[:, :m], r[..., None].repeat(4, -1).astype(np.int64), axis=1)
             rw = rbox[..., 2] - rbox[..., 0]
@@ -171,10 +174,13 @@ def sample_boxes(
             cand_iou = np.take_along_axis(all_iou, cand_ref[..., None], axis=-1)[..., 0]
             cand_miss = np.min(miss, axis=-1)
 
-        cand_vf = np.zeros((B, K))
-        for f in np.unique(frame_of_clip):
-            sel = frame_of_clip == f
-            cand_vf[sel] = box_valid_fraction(sats[f], cand[sel])
+        if single_frame:
+            cand_vf = box_valid_fraction(sats[frame_of_clip[0]], cand)
+        else:
+            cand_vf = np.zeros((B, K))
+            for f in np.unique(frame_of_clip):
+                sel = frame_of_clip == f
+                cand_vf[sel] = box_valid_fraction(sats[f], cand[sel])
         good_depth = cand_vf >= params.min_valid_fraction
         # Lexicographic choice: schedule satisfied, then enough valid depth, then (for misses)
         # the smallest IoU miss, then the most valid depth; ties go to the earliest candidate.
