@@ -279,7 +279,7 @@ class _Plan:
         self.K_crop = crop_intrinsics(K_src, self.boxes, self.res)
         want_fixed = rng.uniform(self.keys, rng.CALIB_MODE) < params.fixed_intrinsics_prob
         self.fixed = want_fixed & (n_valid >= calibration.MIN_POSE_POINTS)
-        self.calib_note = np.where(want_fixed & ~self.fixed, "too few valid points for the pose solve", None).astype(object)
+        self.calib_note = np.where(want_fixed & ~self.fixed, "too few valid depth samples in the patch", None).astype(object)
         self.dolly = np.zeros(V)
         K_base = self.K_crop.copy()
         pose_base = pose_src.copy()
