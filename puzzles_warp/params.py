@@ -53,7 +53,8 @@ class ClipParams(BaseModel):
     # --- patch calibration --------------------------------------------------------------------
     fixed_intrinsics_prob: Prob = 0.7
     """Probability that a view uses fixed intrinsics (principal point at the image centre, focal
-    fixed for the clip, pose solved and the view rendered from it); otherwise varying intrinsics
+    fixed for the clip; the camera turns to the patch and dollies to its scale, and the view is
+    resampled or rendered from that pose); otherwise varying intrinsics
     (crop and scale, paper eq. 2). The paper applies fixed intrinsics "more often" without a value."""
 
     fixed_focal_scale: Annotated[float, Field(gt=0.0, le=100.0)] | None = None
@@ -89,7 +90,7 @@ class ClipParams(BaseModel):
     discards it); an unrotated fixed-intrinsics view falls back to varying intrinsics."""
 
     coverage_samples: Annotated[int, Field(ge=2, le=64)] = 12
-    """Patch points used for centroid, pose solve and coverage: a grid of this many per side."""
+    """Patch points used for the centroid, the dolly depth and coverage: a grid of this many per side."""
 
     # --- rendering ----------------------------------------------------------------------------
     splat_radius: Annotated[int, Field(ge=0, le=8)] | None = None

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -33,9 +34,13 @@ def test_editable_install_imports_outside_the_checkout(tmp_path):
 
 
 def test_built_wheel_imports_the_namespaced_packages(tmp_path):
+    # Build from a copy of the sources: setuptools writes build/ and *.egg-info next to them.
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(
+        ".git", ".venv*", "build", "dist", "*.egg-info", "out", ".w1", ".w2", ".w3", ".whl", "__pycache__", ".pytest_cache"))
     wheels = tmp_path / "wheels"
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(src)],
         capture_output=True, text=True, timeout=600,
     )
     if build.returncode != 0 and "Could not find a version that satisfies" in build.stderr:
