@@ -1,8 +1,9 @@
 """Command line: ``puzzles-warp augment | demo | serve``.
 
-``augment`` makes a clip from RGB-D images on disk, ``demo`` from the built-in procedural scene,
-``serve`` starts the HTTP service (``puzzles_warp.server``, imported only for that command: the
-library itself never depends on the server). Errors print one line ``error: ...`` and exit 2.
+``augment`` makes a clip from RGB-D images on disk, ``demo`` from the built-in procedural scene
+(``--serve``: through the HTTP service and the client), ``serve`` starts the HTTP service
+(``puzzles_warp.server``, imported only by those two commands: the library itself never depends
+on the server). Errors print one line ``error: ...`` and exit 2.
 """
 
 from __future__ import annotations
@@ -208,15 +209,40 @@ def cmd_augment(args) -> int:
     return 0
 
 
+def _demo_via_service(frames, params, args):
+    """Start the service on a free loopback port, upload the frames with the client, fetch a clip."""
+    from .client import Client
+    from .server.process import ServerProcess  # the demo of the service reaches the server package
+
+    server = ServerProcess(["--device", args.device])
+    print(f"starting the service at {server.url} (log: {server.log_path}) ...", flush=True)
+    try:
+        server.start()
+    except (RuntimeError, TimeoutError) as e:
+        raise CliError(f"the service did not start: {str(e).splitlines()[0]}") from None
+    try:
+        with Client(server.url) as client:
+            scene_id = client.upload_scene(frames)
+            print(f"uploaded the scene as {scene_id}")
+            t0 = time.perf_counter()
+            clip = client.clip(scene_id, args.seed, params)
+            return clip, time.perf_counter() - t0
+    finally:
+        server.stop()
+
+
 def cmd_demo(args) -> int:
     from .samples import sample_frames
 
     frames = sample_frames(args.frames, 480, 640, kind="orbit", seed=0)
     params = _params(args)
-    aug = _augmentor(args.device)
-    t0 = time.perf_counter()
-    clip = aug.augment(frames, params, args.seed)
-    elapsed = time.perf_counter() - t0
+    if args.serve:
+        clip, elapsed = _demo_via_service(frames, params, args)
+    else:
+        aug = _augmentor(args.device)
+        t0 = time.perf_counter()
+        clip = aug.augment(frames, params, args.seed)
+        elapsed = time.perf_counter() - t0
     st, png = _write(clip, frames, Path(args.output))
     print(f"built-in sample scene: {len(frames)} frame(s) of 640x480 from a procedural textured room")
     print(_summary(clip, elapsed))
@@ -256,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="make a clip from the built-in procedural scene")
     d.add_argument("--frames", type=int, default=1, help="frames of the sample trajectory (1: Image-to-Clips)")
     d.add_argument("-o", "--output", default="puzzles-warp-demo", help="output folder (default puzzles-warp-demo/)")
+    d.add_argument("--serve", action="store_true",
+                   help="go through the HTTP service: start it on a free loopback port, upload the scene, fetch the clip")
     clip_options(d)
     d.set_defaults(func=cmd_demo)
 

@@ -358,3 +358,16 @@ def test_console_script_demo_and_error(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")] == [f"error: {tmp_path / 'missing.png'}: no such file"]
+
+
+def test_demo_through_the_service(tmp_path, capsys):
+    """`demo --serve` starts the service on a loopback port, uploads with the client, fetches a clip."""
+    from puzzles_warp.codec import decode_clip
+
+    rc, out, err = run_main(["demo", "--size", "48x32", "--views", "3", "--device", "cpu", "--serve",
+                             "-o", str(tmp_path / "o")], capsys)
+    assert rc == 0, err
+    assert "starting the service at http://127.0.0.1:" in out and "uploaded the scene as" in out
+    clip = decode_clip((tmp_path / "o" / "clip.safetensors").read_bytes())
+    assert len(clip.views) == 3 and clip.views[0].rgb.shape == (32, 48, 3)
+    assert all(v.meta["agreement"]["agree_fraction"] == 1.0 for v in clip.views)
