@@ -3,11 +3,13 @@
 Uploads a sample scene, then for each concurrency level runs that many keep-alive workers (one
 connection each) sending ``POST /v1/scenes/{id}/clips`` with distinct seeds for a fixed duration,
 and reports clips/s, body throughput, p50/p95/p99 latency, errors and the server's mean batch size
-per level.
+per level, and how many server processes answered (``X-Worker-Pid``; with ``--http-workers`` each
+connection stays with the child that accepted it).
 
     python benchmarks/loadtest.py --spawn                      # start a server, sweep, stop it
     python benchmarks/loadtest.py --url http://127.0.0.1:8000  # a running server
     python benchmarks/loadtest.py --spawn --views 8 --resolution 224 224 --frame-size 480 640 --json out.json
+    python benchmarks/loadtest.py --spawn --http-workers 4       # a server of 4 HTTP worker processes
 
 Only loopback URLs are accepted: this tool generates load, and must not be pointed at anything
 but the machine it runs on. Every level is bounded in time (``--duration``) and in requests
@@ -72,6 +74,7 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
                     max_requests: int, seeds) -> dict:
     latencies: list[float] = []
     errors: Counter = Counter()
+    pids: set[str] = set()
     sent = 0
     nbytes = 0
     loop = asyncio.get_running_loop()
@@ -92,6 +95,9 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
             if r.status_code == 200:
                 latencies.append(dt)
                 nbytes += len(r.content)
+                pid = r.headers.get("x-worker-pid")
+                if pid is not None:
+                    pids.add(pid)
             else:
                 errors[str(r.status_code)] += 1
 
@@ -115,6 +121,7 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
         "p95_ms": ms(percentile(latencies, 95)),
         "p99_ms": ms(percentile(latencies, 99)),
         "mean_batch": round((after[0] - before[0]) / batches, 2) if batches else None,
+        "processes": len(pids) or None,
     }
 
 
@@ -153,19 +160,21 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
             levels.append(await run_level(client, path, body_of, c, args.duration, args.max_requests, seeds))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
-        return {"url": url, "device": ready.json().get("device"), "scene": scene, "params": params, **extra,
+        return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
+                "scene": scene, "params": params, **extra,
                 "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
 
 
 def _header() -> str:
-    return f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'ok':>7}  errors"
+    return (f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'procs':>5} "
+            f"{'ok':>7}  errors")
 
 
 def _row(r: dict) -> str:
     f = lambda v: "-" if v is None else f"{v:.2f}"
     errors = ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"
     return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
-            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['ok']:>7}  {errors}")
+            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {r['ok']:>7}  {errors}")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -175,6 +184,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     where.add_argument("--spawn", action="store_true", help="start a server on a free loopback port, then stop it")
     p.add_argument("--device", default="auto", help="--spawn: the server's device (auto, cpu, cuda:N)")
     p.add_argument("--server-arg", action="append", default=[], help="--spawn: extra server option (repeatable)")
+    p.add_argument("--http-workers", type=int, default=None,
+                   help="--spawn: the server's --http-workers (HTTP worker processes; default: the server's, 1)")
     p.add_argument("--token", help="bearer token of the server")
     p.add_argument("--levels", default="1,2,4,8,16,32,64", type=lambda s: [int(x) for x in s.split(",") if x],
                    help="comma-separated concurrency levels")
@@ -193,6 +204,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("levels must be between 1 and 1024")
     if not 0 < args.duration <= 600:
         p.error("duration must be in (0, 600] seconds")
+    if args.http_workers is not None and (args.url or not 1 <= args.http_workers <= 256):
+        p.error("--http-workers goes with --spawn, and must be between 1 and 256")
     return args
 
 
@@ -205,7 +218,8 @@ def main(argv=None) -> int:
     if args.spawn:
         from puzzles_warp.server.process import ServerProcess
 
-        server = ServerProcess(["--device", args.device, "--log-level", "warning", *args.server_arg],
+        workers = [] if args.http_workers is None else ["--http-workers", str(args.http_workers)]
+        server = ServerProcess(["--device", args.device, "--log-level", "warning", *workers, *args.server_arg],
                                env={"PUZZLES_WARP_TOKEN": args.token or ""})
         server.start()
         url = server.url

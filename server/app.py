@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import os
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Callable
@@ -35,6 +36,34 @@ class Service:
     store: SceneStore | None
     _loading: dict[str, asyncio.Future] = field(default_factory=dict)
     _upload_locks: dict[str, asyncio.Lock] = field(default_factory=dict)
+    unsaved: set[str] = field(default_factory=set)
+    """Scenes this process has prepared for an upload but not yet written to the store."""
+
+    @property
+    def shared(self) -> bool:
+        """One of several HTTP worker processes sharing the store: the store, not this process's
+        resident cache, decides whether a scene exists (another process may have deleted it)."""
+        return self.settings.http_workers > 1 and self.store is not None
+
+    def holds(self, scene_id: str) -> bool:
+        """Whether this process may serve the scene from its resident copy.
+
+        Alone, that is residency. Sharing the store with other HTTP workers, a resident copy also
+        needs the scene to be still stored (or its upload here still in progress): a DELETE answered
+        by another process removed the file, and the copy here is dropped on this first access after
+        it, so that every process answers 404 from then on. The check is one ``stat`` of a local file,
+        cheap enough for the event loop.
+        """
+        if not self.executor.has_scene(scene_id):
+            return False
+        if not self.shared or scene_id in self.unsaved or self.store.exists(scene_id):
+            return True
+        self._drop_deleted(scene_id)
+        return False
+
+    def _drop_deleted(self, scene_id: str) -> None:
+        if self.executor.drop_scene(scene_id):
+            log.info("scene %s was deleted by another HTTP worker; dropped its resident copy here", scene_id)
 
     def load_stored(self, scene_id: str) -> list[Frame] | None:
         """Frames of a stored scene (blocking: disk read, decode, hash check)."""
@@ -70,6 +99,9 @@ class Service:
         stored file's header)."""
         info = self.executor.scene_info(scene_id)
         stored = self.store is not None and self.store.exists(scene_id)
+        if info is not None and self.shared and not stored and scene_id not in self.unsaved:
+            self._drop_deleted(scene_id)  # see holds()
+            info = None
         if info is not None:
             sizes = {"num_frames": info.num_frames, "height": info.height, "width": info.width}
         elif stored:
@@ -123,18 +155,51 @@ def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | Non
         ValueError: ``fail_worker`` with fewer than two devices, or naming a worker that is not there.
     """
     devices = settings.resolved_devices()
+    multiprocess = multiprocess_metrics(settings)
     common = dict(loader=loader, queue_size=settings.queue_size, max_batch=settings.max_batch,
                   batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
                   retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0)
     if len(devices) == 1:
         if settings.fail_worker:
             raise ValueError("fail_worker needs two or more devices (--devices)")
-        return ThreadExecutor(devices[0], metrics=Metrics(), **common)
+        return ThreadExecutor(devices[0], metrics=Metrics(multiprocess=multiprocess), **common)
     if not common.pop("warm"):
         log.warning("--no-warmup is ignored with several devices: each worker warms up before serving "
                     "(first launches from several threads at once are not safe in Warp)")
-    return MultiExecutor(devices, metrics=Metrics(devices), replicate_load=settings.replicate_load,
+    return MultiExecutor(devices, metrics=Metrics(devices, multiprocess=multiprocess), replicate_load=settings.replicate_load,
                          fault_at_batch=parse_fail_worker(settings.fail_worker), **common)
+
+
+def multiprocess_metrics(settings: Settings) -> bool:
+    """Whether this app's metrics are one process's share of a merged scrape: several HTTP workers,
+    and the supervisor's ``PROMETHEUS_MULTIPROC_DIR`` in the environment (an app built in process with
+    ``http_workers`` > 1 but without it keeps its own registry)."""
+    return settings.http_workers > 1 and bool(os.environ.get("PROMETHEUS_MULTIPROC_DIR"))
+
+
+METRICS_REFRESH_S = 0.5
+"""With several HTTP workers: how often each child writes its queue depth, resident scenes and
+readiness into the shared metric files (a scrape that lands on it writes them first)."""
+
+
+class WorkerPidMiddleware:
+    """Adds ``X-Worker-Pid`` (the answering process) to every response of an HTTP worker child."""
+
+    def __init__(self, app):
+        self.app = app
+        self._header = (b"x-worker-pid", str(os.getpid()).encode("ascii"))
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_pid(message):
+            if message["type"] == "http.response.start":
+                message["headers"] = [*message.get("headers", ()), self._header]
+            await send(message)
+
+        await self.app(scope, receive, send_with_pid)
 
 
 def create_app(settings: Settings | None = None, *, executor: Executor | None = None) -> FastAPI:
@@ -148,7 +213,8 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     from .routes import clips, health, scenes
 
     settings = settings if settings is not None else Settings()
-    store = SceneStore(settings.store) if settings.store is not None else None
+    # HTTP worker children share the store: its leftovers were cleaned once, by the supervisor.
+    store = SceneStore(settings.store, clean=settings.http_workers == 1) if settings.store is not None else None
     service_box: list[Service] = []
     if executor is None:
         executor = build_executor(settings, lambda sid: service_box[0].load_stored(sid))
@@ -160,10 +226,14 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         executor.start()
+        refresher = asyncio.ensure_future(_refresh_metrics(metrics)) if metrics.multiprocess else None
         try:
             yield
         finally:
             await executor.close(settings.drain_timeout_s)
+            if refresher is not None:
+                refresher.cancel()
+                metrics.refresh()  # the last values: drained, not ready
 
     app = FastAPI(
         title="puzzles-warp",
@@ -176,8 +246,19 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     app.state.service = service
     install_handlers(app)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    if settings.http_workers > 1:
+        app.add_middleware(WorkerPidMiddleware)
     auth = [Depends(_auth_dependency(settings))]
     app.include_router(health.router)
     app.include_router(scenes.router, dependencies=auth)
     app.include_router(clips.router, dependencies=auth)
     return app
+
+
+async def _refresh_metrics(metrics: Metrics) -> None:
+    while True:
+        try:
+            metrics.refresh()
+        except Exception:  # a metric must never take the child down
+            log.exception("refreshing the shared metrics failed")
+        await asyncio.sleep(METRICS_REFRESH_S)

@@ -2,14 +2,24 @@
 
 Request metrics are labelled by the matched route *template* (``/v1/scenes/{scene_id}/clips``),
 never by the raw path, so that clients cannot blow up the label cardinality.
+
+With several HTTP worker processes (``http_workers`` > 1) every child records into
+prometheus-client's multiprocess files (``PROMETHEUS_MULTIPROC_DIR``, set by the supervisor before
+the children start), and :meth:`Metrics.exposition` merges the files of every child: counters and
+histograms add up, the queue depth and resident-scene gauges are summed over the live children
+(``livesum``), and ``ready`` / ``worker_healthy`` are the minimum over them (``livemin``: 1 only when
+every live child is ready). Gauges read by callbacks at scrape time cannot see other processes, so
+there each child sets them from the same callbacks (:meth:`Metrics.refresh`, periodically and before
+it answers a scrape).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Callable, Sequence
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
@@ -26,9 +36,15 @@ class Metrics:
             scenes and bytes) carry the labels ``worker`` (its index) and ``device``, and
             ``puzzles_warp_worker_healthy`` is added; record into them through
             :meth:`for_worker`. ``None`` (one worker): the same names, without those labels.
+        multiprocess: record for a scrape merged over several processes (see the module docstring);
+            needs ``PROMETHEUS_MULTIPROC_DIR`` set before ``prometheus_client`` was imported.
     """
 
-    def __init__(self, devices: Sequence[str] | None = None) -> None:
+    def __init__(self, devices: Sequence[str] | None = None, *, multiprocess: bool = False) -> None:
+        if multiprocess and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            raise ValueError("multiprocess metrics need PROMETHEUS_MULTIPROC_DIR (set by the HTTP worker supervisor)")
+        self.multiprocess = bool(multiprocess)
+        self._refreshers: list[Callable[[], None]] = []
         r = self.registry = CollectorRegistry()
         self.devices = None if devices is None else [str(d) for d in devices]
         dev = [] if devices is None else ["worker", "device"]
@@ -49,14 +65,19 @@ class Metrics:
         self.jobs = Counter("puzzles_warp_jobs",
                             "Jobs by outcome (ok, expired, cancelled, invalid, error, missing, rerouted)",
                             ["outcome", *dev], registry=r)
-        self.queue_depth = Gauge("puzzles_warp_queue_depth", "Jobs waiting for the worker", dev, registry=r)
-        self.resident_scenes = Gauge("puzzles_warp_resident_scenes", "Scenes resident on the device", dev, registry=r)
+        # The multiprocess modes only matter with several HTTP workers (one process ignores them).
+        self.queue_depth = Gauge("puzzles_warp_queue_depth", "Jobs waiting for the worker", dev, registry=r,
+                                 multiprocess_mode="livesum")
+        self.resident_scenes = Gauge("puzzles_warp_resident_scenes", "Scenes resident on the device", dev, registry=r,
+                                     multiprocess_mode="livesum")
         self.resident_bytes = Gauge("puzzles_warp_resident_scene_bytes", "Device bytes of resident scenes", dev,
-                                    registry=r)
-        self.ready = Gauge("puzzles_warp_ready", "1 once kernels are compiled and the warm-up clip ran", registry=r)
+                                    registry=r, multiprocess_mode="livesum")
+        self.ready = Gauge("puzzles_warp_ready", "1 once kernels are compiled and the warm-up clip ran", registry=r,
+                           multiprocess_mode="livemin")
         if devices is not None:
             self.worker_healthy = Gauge("puzzles_warp_worker_healthy",
-                                        "1 while the worker runs and its device works", dev, registry=r)
+                                        "1 while the worker runs and its device works", dev, registry=r,
+                                        multiprocess_mode="livemin")
             self.replica_jobs = Counter("puzzles_warp_replica_jobs",
                                         "Clips routed to this worker while only other workers held their scene "
                                         "(it prepares a replica for the first of them)", dev, registry=r)
@@ -75,19 +96,42 @@ class Metrics:
                       ready: Callable[[], bool]) -> None:
         """Read the executor's state at scrape time (the per-device gauges are bound by
         :meth:`bind_worker` instead, when there are several workers)."""
-        self.ready.set_function(lambda: 1.0 if ready() else 0.0)
+        self._bind(self.ready, lambda: 1.0 if ready() else 0.0)
         if self.devices is None:
-            self.queue_depth.set_function(lambda: float(queue_depth()))
-            self.resident_scenes.set_function(lambda: float(resident()[0]))
-            self.resident_bytes.set_function(lambda: float(resident()[1]))
+            self._bind(self.queue_depth, lambda: float(queue_depth()))
+            self._bind(self.resident_scenes, lambda: float(resident()[0]))
+            self._bind(self.resident_bytes, lambda: float(resident()[1]))
 
     def bind_worker(self, index: int, queue_depth: Callable[[], int], resident: Callable[[], tuple[int, int]],
                     healthy: Callable[[], bool]) -> None:
         labels = (str(index), self.devices[index])
-        self.queue_depth.labels(*labels).set_function(lambda: float(queue_depth()))
-        self.resident_scenes.labels(*labels).set_function(lambda: float(resident()[0]))
-        self.resident_bytes.labels(*labels).set_function(lambda: float(resident()[1]))
-        self.worker_healthy.labels(*labels).set_function(lambda: 1.0 if healthy() else 0.0)
+        self._bind(self.queue_depth.labels(*labels), lambda: float(queue_depth()))
+        self._bind(self.resident_scenes.labels(*labels), lambda: float(resident()[0]))
+        self._bind(self.resident_bytes.labels(*labels), lambda: float(resident()[1]))
+        self._bind(self.worker_healthy.labels(*labels), lambda: 1.0 if healthy() else 0.0)
+
+    def _bind(self, gauge: Gauge, value: Callable[[], float]) -> None:
+        if self.multiprocess:
+            self._refreshers.append(lambda: gauge.set(value()))
+        else:
+            gauge.set_function(value)
+
+    def refresh(self) -> None:
+        """Set the bound gauges from their callbacks (multiprocess mode: other processes read the
+        values from this process's files, so they must be written, not computed at scrape time)."""
+        for refresh in self._refreshers:
+            refresh()
+
+    def exposition(self) -> bytes:
+        """The Prometheus text page: this registry, or, in multiprocess mode, every process's files."""
+        if not self.multiprocess:
+            return generate_latest(self.registry)
+        from prometheus_client.multiprocess import MultiProcessCollector
+
+        self.refresh()
+        merged = CollectorRegistry()
+        MultiProcessCollector(merged)
+        return generate_latest(merged)
 
 
 class _Outcomes:

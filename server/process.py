@@ -1,12 +1,14 @@
 """Run the service as a child process on a free loopback port (tests, the load generator).
 
 The child is exactly ``python -m puzzles_warp.server --host 127.0.0.1 --port N ...``; its output
-goes to a log file that :meth:`ServerProcess.log` reads back.
+goes to a log file that :meth:`ServerProcess.log` reads back. With ``port=0`` the server picks the
+port, and it is read back from the ``Uvicorn running on ...`` line of the log.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -26,6 +28,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+_BOUND = re.compile(r"Uvicorn running on https?://(?:\[[^\]]*\]|[^\s:]+):(\d+)")
+
+
+def _http_workers(args: Sequence[str], env: Mapping[str, str]) -> int:
+    """The ``--http-workers`` the server will run with (command line, else environment, else 1)."""
+    value = env.get("PUZZLES_WARP_HTTP_WORKERS") or "1"
+    for i, a in enumerate(args):
+        if a == "--http-workers" and i + 1 < len(args):
+            value = args[i + 1]
+        elif a.startswith("--http-workers="):
+            value = a.split("=", 1)[1]
+    try:
+        return max(1, int(value))
+    except ValueError:
+        return 1
+
+
 class ServerProcess:
     """A server child process.
 
@@ -34,17 +53,26 @@ class ServerProcess:
         env: extra environment variables.
         command: replaces ``[python, -m, puzzles_warp.server, --host, 127.0.0.1, --port, N]``
             entirely (the port then comes from ``env``, e.g. ``PUZZLES_WARP_PORT``).
-        port: the port, when ``command`` is given (default: a free one, put in the URL).
+        port: the port (default: a free one, put in the URL). 0: the server binds a port of its
+            choice, and :meth:`start` reads it from the log (``port`` and ``url`` are set then;
+            uvicorn logs that line at level info, so keep ``--log-level`` at info or debug).
+        workers: HTTP worker processes to wait for: :meth:`wait_ready` returns once this many
+            distinct ``X-Worker-Pid`` have answered /readyz with 200 (default: ``--http-workers``
+            of ``args`` or ``env``, else 1).
     """
 
     def __init__(self, args: Sequence[str] = (), *, env: Mapping[str, str] | None = None,
-                 command: Sequence[str] | None = None, port: int | None = None):
-        self.port = port or free_port()
-        if command is None:
-            command = [sys.executable, "-m", "puzzles_warp.server", "--host", "127.0.0.1", "--port", str(self.port), *args]
-        self.command = list(command)
+                 command: Sequence[str] | None = None, port: int | None = None, workers: int | None = None):
+        self.port: int | None = free_port() if port is None else (port or None)
         self.env = {**os.environ, **(env or {})}
-        self.url = f"http://127.0.0.1:{self.port}"
+        if command is None:
+            command = [sys.executable, "-m", "puzzles_warp.server", "--host", "127.0.0.1", "--port", str(self.port or 0),
+                       *args]
+        self.command = list(command)
+        self.workers = workers if workers is not None else _http_workers(args, self.env)
+        self.url: str | None = None if self.port is None else f"http://127.0.0.1:{self.port}"
+        self.ready_pids: set[int] = set()
+        """The X-Worker-Pid values seen ready by :meth:`wait_ready` (several HTTP workers)."""
         self.proc: subprocess.Popen | None = None
         self._log = tempfile.NamedTemporaryFile(prefix="puzzles-warp-server-", suffix=".log", delete=False)
         self.log_path = Path(self._log.name)
@@ -59,17 +87,36 @@ class ServerProcess:
             raise
         return self
 
+    def bound_port(self) -> int | None:
+        """The port in the server's ``Uvicorn running on ...`` log line, once it is there."""
+        m = _BOUND.search(self.log())
+        return None if m is None else int(m.group(1))
+
     def wait_ready(self, timeout: float) -> None:
-        """Poll /readyz until it answers 200 (raises with the log on timeout or exit)."""
+        """Poll /readyz until it answers 200 (raises with the log on timeout or exit). With several
+        HTTP workers every poll is a new connection, so that it reaches each child in turn, until
+        ``workers`` distinct ones have answered 200."""
         end = time.monotonic() + timeout
-        with httpx.Client(timeout=2.0) as c:
+        # One connection per poll with several children (a kept-alive one stays with one child).
+        kwargs = {"limits": httpx.Limits(max_keepalive_connections=0)} if self.workers > 1 else {}
+        with httpx.Client(timeout=2.0, **kwargs) as c:
             while time.monotonic() < end:
                 if self.proc is not None and self.proc.poll() is not None:
                     raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+                if self.url is None:
+                    self.port = self.bound_port()
+                    if self.port is None:
+                        time.sleep(0.1)
+                        continue
+                    self.url = f"http://127.0.0.1:{self.port}"
                 try:
                     r = c.get(self.url + "/readyz")
                     if r.status_code == 200:
-                        return
+                        if self.workers <= 1:
+                            return
+                        self.ready_pids.add(int(r.headers["x-worker-pid"]))
+                        if len(self.ready_pids) >= self.workers:
+                            return
                     if r.status_code == 503 and r.json().get("error", {}).get("code") in ("warmup_failed",
                                                                                            "no_healthy_worker"):
                         raise RuntimeError(f"server warm-up failed:\n{self.log()}")

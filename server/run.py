@@ -5,6 +5,9 @@ Every :class:`~puzzles_warp.server.settings.Settings` field is a command-line op
 (``PUZZLES_WARP_MAX_BODY_BYTES``); the command line wins. SIGTERM (or Ctrl+C) drains: new requests
 get 503 with Retry-After, /readyz turns 503, requests in flight complete (up to
 ``drain_timeout_s``), then every worker finishes its queue and the process exits.
+
+With ``--http-workers N`` (N > 1) this process becomes the supervisor of N such servers
+(:mod:`puzzles_warp.server.supervisor`); with 1 (the default) it is the server itself.
 """
 
 from __future__ import annotations
@@ -82,6 +85,26 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def configure_logging(settings: Settings) -> None:
+    level = getattr(logging, settings.log_level.upper())
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("puzzles_warp").setLevel(level)
+
+
+def uvicorn_config(app, settings: Settings) -> uvicorn.Config:
+    """uvicorn's configuration of one server process (alone, or one HTTP worker child)."""
+    return uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        access_log=settings.access_log,
+        timeout_keep_alive=settings.timeout_keep_alive_s,
+        timeout_graceful_shutdown=int(math.ceil(settings.drain_timeout_s)),
+        lifespan="on",
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse settings and serve until SIGTERM/SIGINT. Returns the exit status."""
     try:
@@ -90,9 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lines = [f"  {_flag(str(err['loc'][0])) if err.get('loc') else ''}: {err['msg']}" for err in e.errors()]
         print("puzzles-warp serve: invalid settings\n" + "\n".join(lines), file=sys.stderr)
         return 2
-    level = getattr(logging, settings.log_level.upper())
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("puzzles_warp").setLevel(level)
+    configure_logging(settings)
 
     if args.warmup_only:
         import time
@@ -113,6 +134,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("binding %s, which is not a loopback address%s", settings.host,
                     "" if settings.token else "; no token is set, so anyone who can reach it may use it")
 
+    if settings.http_workers > 1:
+        from .supervisor import serve
+
+        return serve(settings)
+
     from .app import create_app
 
     try:
@@ -120,17 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:  # settings that only the device list can judge (fail_worker)
         print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
         return 2
-    config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        access_log=settings.access_log,
-        timeout_keep_alive=settings.timeout_keep_alive_s,
-        timeout_graceful_shutdown=int(math.ceil(settings.drain_timeout_s)),
-        lifespan="on",
-    )
-    server = DrainingServer(config, on_drain=app.state.service.executor.begin_drain)
+    server = DrainingServer(uvicorn_config(app, settings), on_drain=app.state.service.executor.begin_drain)
     server.run()
     return 0 if server.started else 1
 

@@ -47,6 +47,18 @@ class Settings(BaseSettings):
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     """Log level of the server and of uvicorn."""
 
+    http_workers: int = Field(1, ge=1, le=256)
+    """HTTP worker processes. 1: one process does everything. N > 1: a supervisor binds the port and
+    runs N copies of the whole service (each with its own executor on all of --devices, its own
+    --queue-size, --max-batch and --cache-bytes) sharing the port and the scene store (a private
+    temporary one when --store is unset); it forwards SIGTERM/SIGINT and restarts a child that dies."""
+
+    http_reuse_port: bool = True
+    """With several HTTP workers: the supervisor binds one listening socket per child on the port
+    (SO_REUSEPORT), so that the kernel spreads new connections evenly over the children. Off (or
+    where SO_REUSEPORT is missing): one socket shared by all children, as uvicorn's own --workers
+    does, where a burst of new connections tends to land on a single child."""
+
     # --- device and scenes --------------------------------------------------------------------
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$")
     """Warp device of the worker: auto (first CUDA device, else CPU), cpu, cuda or cuda:N. The

@@ -39,14 +39,22 @@ def is_scene_id(scene_id: Any) -> bool:
 class SceneStore:
     """A directory of scenes.
 
+    Several processes may share one store (HTTP worker processes): writes are atomic renames, a
+    reader sees a complete file or none, and a delete by one process is seen by the others' next
+    ``exists``.
+
     Args:
-        root: the directory (created if missing). Leftover temporary files of an interrupted write
-            are removed.
+        root: the directory (created if missing).
+        clean: remove leftover temporary files of an interrupted write. Only the store's single owner
+            may (the supervisor, once, with several HTTP workers): in a shared store another process's
+            write in progress is such a file.
     """
 
-    def __init__(self, root: Path | str):
+    def __init__(self, root: Path | str, *, clean: bool = True):
         self.root = Path(root).expanduser().resolve()
         self.root.mkdir(parents=True, exist_ok=True)
+        if not clean:
+            return
         for p in self.root.glob(_TMP_PREFIX + "*"):
             try:
                 p.unlink()

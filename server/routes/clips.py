@@ -163,7 +163,7 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
     body = await read_body(request, settings.max_json_bytes)
     req, params = parse_clip_request(parse_json(body), settings)
     frames = None
-    if not service.executor.has_scene(scene_id):
+    if not service.holds(scene_id):
         frames = await service.stored_frames(scene_id)
         if frames is None:
             raise SceneNotFound(scene_id)

@@ -6,7 +6,7 @@ from dataclasses import asdict
 
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import JSONResponse
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 
 from puzzles_warp import __version__
 
@@ -44,4 +44,6 @@ async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 async def metrics(service: Service = Depends(get_service)) -> Response:
-    return Response(generate_latest(service.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    """With several HTTP worker processes, any child answers with the metrics of all of them (merged
+    from prometheus-client's multiprocess files)."""
+    return Response(service.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)

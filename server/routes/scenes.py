@@ -82,7 +82,8 @@ def decode_upload(body: bytes, media_type: str, content_type: str, settings: Set
                         201: {"description": "the scene was created"}, **ERROR_RESPONSES})
 async def upload_scene(request: Request, service: Service = Depends(get_service)) -> JSONResponse:
     """201 when this upload created the scene, 200 when it already existed (resident or stored):
-    the same frames always give the same id and the same body."""
+    the same frames always give the same id and the same body. The answer is sent once the scene is
+    in the store (when there is one), so any other HTTP worker process can serve it from then on."""
     settings = service.settings
     if service.executor.draining:
         raise Draining(settings.retry_after_s)
@@ -93,9 +94,14 @@ async def upload_scene(request: Request, service: Service = Depends(get_service)
     lock = service.upload_lock(sid)
     try:
         # Concurrent uploads of one scene: the first creates it (201), the others then find it (200).
+        # (With several HTTP workers this holds within each process; two processes that receive the
+        # same new scene at the same moment may both answer 201.)
         async with lock:
             existed = await run_in_threadpool(service.summary, sid) is not None
             if not service.executor.has_scene(sid):
+                if service.shared:
+                    # Resident before it is stored: holds() must not take it for deleted meanwhile.
+                    service.unsaved.add(sid)
                 await service.executor.submit(PrepareJob(sid, frames, time.monotonic() + settings.request_timeout_s))
             if service.store is not None and not service.store.exists(sid):
                 try:
@@ -106,6 +112,7 @@ async def upload_scene(request: Request, service: Service = Depends(get_service)
                                    code="insufficient_storage") from None
             summary = await run_in_threadpool(service.summary, sid)
     finally:
+        service.unsaved.discard(sid)
         service.release_upload_lock(sid, lock)
     if summary is None:  # evicted and not stored between the two steps: say what happened
         raise ApiError(503, "the scene was evicted right after its upload; retry", None, code="evicted",
@@ -126,9 +133,16 @@ async def get_scene(scene_id: str, service: Service = Depends(get_service)) -> J
 @router.delete("/{scene_id}", status_code=204, summary="Evict the scene and delete it from the store",
                responses={404: {"description": "unknown scene"}, **ERROR_RESPONSES})
 async def delete_scene(scene_id: str, service: Service = Depends(get_service)) -> Response:
+    """With several HTTP worker processes: the file is removed from the shared store and the copy of
+    the answering process is dropped; every other process drops its resident copy on its next access
+    to the scene (it finds the file gone), so each answers 404 from the moment this answers 204."""
     check_scene_id(scene_id)
     dropped = service.executor.drop_scene(scene_id)
     deleted = service.store is not None and await run_in_threadpool(service.store.delete, scene_id)
-    if not (dropped or deleted):
+    known = dropped or deleted
+    if service.shared:
+        # A copy resident here without its file was deleted already, by another process.
+        known = deleted or (dropped and scene_id in service.unsaved)
+    if not known:
         raise ApiError(404, f"unknown scene {scene_id}", "scene_id", code="scene_not_found")
     return Response(status_code=204)

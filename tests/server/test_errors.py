@@ -310,23 +310,19 @@ def test_body_limit_is_enforced_while_reading(server, h):
         chunk = b"y" * 65536
         reply = b""
         sent = 0
-        # Send up to twice the limit, never the final chunk: the answer must come anyway.
-        while sent < 2 * (1 << 20):
+        # Send just past the limit, never the final chunk, then stop sending and wait: the answer
+        # must come although the body never ends. (Sending on after the server has answered and
+        # closed would make the kernel reset the connection and drop the unread answer.)
+        while sent <= (1 << 20):
             try:
                 s.sendall(b"%x\r\n" % len(chunk) + chunk + b"\r\n")
             except (BrokenPipeError, ConnectionResetError):
                 break
             sent += len(chunk)
-            s.settimeout(0.01)
-            try:
-                reply += s.recv(65536)
-            except (socket.timeout, BlockingIOError):
-                pass
-            s.settimeout(10)
-            if reply:
-                break
-        if not reply:
+        try:
             reply = s.recv(65536)
+        except ConnectionResetError:
+            reply = b""
         # The body never ended (no final chunk was sent), so the 413 was decided while reading.
         assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
     with httpx.Client(base_url=server.url, headers=h.AUTH, timeout=30) as c:
