@@ -29,3 +29,10 @@ esac
 case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
+case ",$steps," in *,loadtest-mp,*)
+  # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU.
+  for n in 4 8; do
+    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --levels 16,32,64,128 --duration 8 \
+      --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n.txt"
+  done;;
+esac
