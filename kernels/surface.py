@@ -254,18 +254,8 @@ def _resolve_kernel(
     i = index[v, y, x]
     best = _Hit()
     best.t = -1.0
-    # The nearest of the 8 neighbours' points.
-    zmin = float(0.0)
-    jmin = int(-1)
-    for k in range(9):
-        yy = y + k // 3 - 1
-        xx = x + k % 3 - 1
-        if k != 4 and yy >= 0 and yy < H and xx >= 0 and xx < W:
-            zn = splat_depth[v, yy, xx]
-            if zn > 0.0 and (jmin < 0 or zn < zmin):
-                zmin = zn
-                jmin = index[v, yy, xx]
     suspect = i < 0
+    jmin = int(-1)
     if i >= 0:
         best = _walk(i, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
         if best.t < 0.0:
@@ -296,13 +286,25 @@ def _resolve_kernel(
                     jmin = index[v, ya, xa]
                 else:
                     jmin = index[v, yb, xb]
-    # Suspects (empty pixels, unresolved ones, bleed-through) try the nearest neighbour's surface,
-    # then, while still empty, the others within fill_radius; the nearest hit wins. Gaps between
-    # splats close; a disocclusion stays open (no source triangle spans it).
-    if suspect and fill_radius > 0 and jmin >= 0 and jmin != i:
-        h = _walk(jmin, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
-        if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
-            best = h
+    # Suspects (empty pixels, unresolved ones, bleed-through) try the nearest neighbour's surface
+    # (for bleed-through, the nearer of the pair), then, while still empty, the others within
+    # fill_radius; the nearest hit wins. Gaps between splats close; a disocclusion stays open (no
+    # source triangle spans it). Only suspects pay for the neighbour scan.
+    if suspect and fill_radius > 0:
+        if jmin < 0:
+            zmin = float(0.0)
+            for k in range(9):
+                yy = y + k // 3 - 1
+                xx = x + k % 3 - 1
+                if k != 4 and yy >= 0 and yy < H and xx >= 0 and xx < W:
+                    zn = splat_depth[v, yy, xx]
+                    if zn > 0.0 and (jmin < 0 or zn < zmin):
+                        zmin = zn
+                        jmin = index[v, yy, xx]
+        if jmin >= 0 and jmin != i:
+            h = _walk(jmin, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
+            if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
+                best = h
     if suspect and best.t < 0.0:
         last = jmin
         for r in range(1, fill_radius + 1):
