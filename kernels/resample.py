@@ -107,6 +107,11 @@ def _resample_kernel(
 
     # Colour: mean of n x n bilinear samples on a regular grid inside the output pixel.
     n = wp.clamp(taps[v], 1, _MAX_TAPS_W)
+    if n == 1:
+        # One sample: the pixel centre itself (no second homography).
+        c1 = _bilinear(rgb, f, px, py)
+        out_rgb[v, row, col] = wp.vec3ub(_to_uint8(c1[0]), _to_uint8(c1[1]), _to_uint8(c1[2]))
+        return
     inv_n = 1.0 / float(n)
     acc = wp.vec3(0.0)
     for j in range(n):
