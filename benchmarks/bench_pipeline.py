@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
-import numpy as np
 import warp as wp
 
 from common import device_name, gpu_info, save, table, timeit

@@ -128,3 +128,36 @@ def check_finite(name: str, a: Any) -> None:
     """Reject NaN/inf in small parameter arrays (intrinsics, poses) given as NumPy."""
     if not is_warp(a) and not np.all(np.isfinite(np.asarray(a))):
         raise ValueError(f"{name}: contains NaN or inf")
+
+
+def check_cameras(
+    K: Any, camera_pose: Any | None = None, *, k_name: str = "K", pose_name: str = "camera_pose", rigid: bool = False
+) -> None:
+    """Reject degenerate cameras given as NumPy (Warp inputs stay on the device, unchecked: the
+    kernels guard them instead of paying a host sync).
+
+    Raises ``ValueError`` naming the argument when ``K`` or the pose holds NaN/inf, when an ``fx`` or
+    ``fy`` is not positive, and (``rigid``: for kernels that invert poses as ``R^T (p - t)``) when a
+    pose is not a rigid transform (``|R^T R - I| > 1e-3`` or a bottom row other than ``0 0 0 1``).
+    """
+    if K is not None and not is_warp(K):
+        check_finite(k_name, K)
+        Kn = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
+        bad = np.flatnonzero((Kn[:, 0, 0] <= 0) | (Kn[:, 1, 1] <= 0))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"{k_name}: fx and fy must be > 0 (index {i}: {Kn[i, 0, 0]}, {Kn[i, 1, 1]})")
+    if camera_pose is not None and not is_warp(camera_pose):
+        check_finite(pose_name, camera_pose)
+        T = np.asarray(camera_pose, dtype=np.float64).reshape(-1, 4, 4)
+        if rigid and len(T):
+            R = T[:, :3, :3]
+            err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+            bottom = np.abs(T[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+            bad = np.flatnonzero((err > 1e-3) | (bottom > 1e-6))
+            if bad.size:
+                i = int(bad[0])
+                raise ValueError(
+                    f"{pose_name}[{i}]: not a rigid camera-to-world transform "
+                    f"(max |R^T R - I| = {err[i]:.3g}, bottom row {T[i, 3].tolist()})"
+                )

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
 from .unproject import depth_is_valid, intrinsics_are_valid, unproject_pixel
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
@@ -240,17 +240,6 @@ def _agreement_kernel(
         wp.atomic_max(stats, v, 3, worst_agree)
 
 
-def _check_cameras(k_name: str, K: Any, pose_name: str, pose: Any) -> None:
-    """NaN/inf or non-positive focal lengths in NumPy cameras (Warp ones are guarded in-kernel)."""
-    check_finite(k_name, K)
-    check_finite(pose_name, pose)
-    if not any_warp(K):
-        Kn = np.asarray(K, dtype=np.float64)
-        bad = np.flatnonzero((Kn[..., 0, 0] <= 0) | (Kn[..., 1, 1] <= 0))
-        if bad.size:
-            raise ValueError(f"{k_name}: fx and fy must be > 0 (not so for index {int(bad[0])})")
-
-
 def _check_source_index(source_index: Any, F: int, dims: dict[str, int]) -> bool:
     """Validate ``source_index``; return True when it is per pixel ``[V, H, W]``."""
     ndim = len(np.shape(source_index)) if not any_warp(source_index) else source_index.ndim
@@ -365,8 +354,8 @@ def agreement(
     check_shape("src_pose", src_pose, ["F", 4, 4], dims)
     V, H, W, F = dims["V"], dims["H"], dims["W"], dims["F"]
     per_pixel = _check_source_index(source_index, F, dims)
-    _check_cameras("K", K, "camera_pose", camera_pose)
-    _check_cameras("src_K", src_K, "src_pose", src_pose)
+    check_cameras(K, camera_pose)
+    check_cameras(src_K, src_pose, k_name="src_K", pose_name="src_pose")
     rel_tol = float(rel_tol)
     if not (np.isfinite(rel_tol) and rel_tol >= 0.0):
         raise ValueError(f"rel_tol: expected a finite value >= 0, got {rel_tol}")

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_shape, to_output, to_warp
-from .splat import _check_cameras, _check_ranges, _check_size
+from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
+from .splat import _check_ranges, _check_size
 
 # No FMA contraction: every decision (in front, inside the image, front-facing) is taken on values
 # rounded after each operation, exactly like the NumPy twin.
@@ -183,7 +183,7 @@ def coverage(
     if num_points >= 1 << 31:
         raise ValueError(f"points: at most {(1 << 31) - 1} points, got {num_points}")
     cos_valid = _check_theta(theta_valid_deg)
-    _check_cameras(K, camera_pose)
+    check_cameras(K, camera_pose, rigid=True)
     longest = num_points
     if point_ranges is not None:
         longest = _check_ranges(point_ranges, num_cands, num_points, dims, "C")

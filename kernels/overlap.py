@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_shape, to_output, to_warp
-from .unproject import check_cameras, depth_is_valid, intrinsics_are_valid, unproject_pixel
+from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
+from .unproject import depth_is_valid, intrinsics_are_valid, unproject_pixel
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

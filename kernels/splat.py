@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_finite, check_shape, is_warp, to_output, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, is_warp, to_output, to_warp
 
 # No FMA contraction: the projection must round after every operation, exactly like the NumPy
 # twin, so that kernel and twin pick the same pixel and the same float32 depth, bit for bit.
@@ -118,32 +118,6 @@ def _splat_resolve(
     depth[v, row, col] = wp.cast(wp.uint32(key >> wp.uint64(32)), wp.float32)
     valid[v, row, col] = True
     index[v, row, col] = i
-
-
-def _check_cameras(K: Any, camera_pose: Any) -> None:
-    """Reject degenerate cameras given as NumPy (Warp inputs stay on the device, unchecked)."""
-    if not is_warp(K):
-        check_finite("K", K)
-        Kn = np.asarray(K, dtype=np.float64)
-        bad = np.flatnonzero(~((Kn[:, 0, 0] > 0) & (Kn[:, 1, 1] > 0)))
-        if bad.size:
-            raise ValueError(
-                f"K[{bad[0]}]: focal lengths fx, fy must be > 0, got {Kn[bad[0], 0, 0]}, {Kn[bad[0], 1, 1]}"
-            )
-    if not is_warp(camera_pose):
-        check_finite("camera_pose", camera_pose)
-        T = np.asarray(camera_pose, dtype=np.float64)
-        if T.shape[0]:
-            R = T[:, :3, :3]
-            # The kernels invert the pose as R^T (p - t), which is only right for a rotation.
-            err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
-            bottom = np.abs(T[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-            bad = np.flatnonzero((err > 1e-3) | (bottom > 1e-6))
-            if bad.size:
-                raise ValueError(
-                    f"camera_pose[{bad[0]}]: not a rigid camera-to-world transform "
-                    f"(max |R^T R - I| = {err[bad[0]]:.3g}, bottom row {T[bad[0], 3].tolist()})"
-                )
 
 
 def _check_size(name: str, value: Any) -> int:
@@ -285,7 +259,7 @@ def splat(
     if num_points > _MAX_POINTS:
         raise ValueError(f"points: at most {_MAX_POINTS} points (the index is int32), got {num_points}")
     _check_colors(colors)
-    _check_cameras(K, camera_pose)
+    check_cameras(K, camera_pose, rigid=True)
     bg = _check_background(background)
     longest = num_points
     if point_ranges is not None:

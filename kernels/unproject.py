@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
@@ -60,22 +60,6 @@ def _unproject_kernel(
         if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
             p = wp.vec3(0.0)
     out[b, v, u] = p
-
-
-def check_cameras(K: Any, camera_pose: Any | None) -> None:
-    """Reject degenerate cameras given as NumPy (Warp inputs are guarded inside the kernels).
-
-    Raises ``ValueError`` when ``K`` or ``camera_pose`` holds NaN/inf, or when any ``fx`` or ``fy``
-    is not positive.
-    """
-    check_finite("K", K)
-    if camera_pose is not None:
-        check_finite("camera_pose", camera_pose)
-    if not any_warp(K):
-        Kn = np.asarray(K, dtype=np.float64)
-        bad = np.flatnonzero((Kn[..., 0, 0] <= 0) | (Kn[..., 1, 1] <= 0))
-        if bad.size:
-            raise ValueError(f"K: fx and fy must be > 0 (not so for batch index {int(bad[0])})")
 
 
 def unproject(depth: Any, K: Any, camera_pose: Any | None = None, *, device: Any = None) -> Any:
