@@ -13,13 +13,19 @@ export PUZZLES_WARP_DATA=${PUZZLES_WARP_DATA:-$PWD/out/uno_gpu/data}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 steps=${1:-tests,kernels,pipeline}
 case ",$steps," in *,tests,*)
-  python3 -m pytest -p no:cacheprovider -q tests/kernels -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
+  python3 -m pytest -p no:cacheprovider -q tests/kernels tests/puzzles_warp/test_batch.py tests/puzzles_warp/test_staging.py \
+    -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
 esac
 case ",$steps," in *,kernels,*)
   python3 benchmarks/bench_kernels.py --json "$OUT/kernels.json" 2>&1 | grep -v "^Warp\|CUDA Toolkit\|Devices:\|Kernel cache\|\"c" | tee "$OUT/kernels.txt";;
 esac
 case ",$steps," in *,pipeline,*)
   python3 benchmarks/bench_pipeline.py --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
+esac
+case ",$steps," in *,profile,*)
+  python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches 64 --repeat 3 --profile ${PROFILE:-16,64,256} \
+    --resolve-blocks ${RESOLVE_BLOCKS:-} \
+    --json "$OUT/profile.json" 2>&1 | tail -45 | tee "$OUT/profile.txt";;
 esac
 case ",$steps," in *,loadtest,*)
   python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
@@ -29,10 +35,18 @@ esac
 case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
+case ",$steps," in *,multiproc,*)
+  for fr in ${MP_FRAMES:-1}; do
+    python3 benchmarks/bench_multiproc.py --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch ${BATCH:-32} --duration 5 \
+      --frames $fr --out ${MP_OUT:-device,host} --json "$OUT/multiproc_f$fr.json" 2>&1 | tail -14 | tee "$OUT/multiproc_f$fr.txt"
+  done;;
+esac
 case ",$steps," in *,loadtest-mp,*)
-  # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU.
-  for n in 4 8; do
-    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --levels 16,32,64,128 --duration 8 \
+  # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
+  # and several load-generating processes (one Python process cannot read ~1 GB/s of bodies).
+  for n in ${HTTP_WORKERS:-4 8 12}; do
+    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --client-procs ${CLIENT_PROCS:-4} \
+      --levels ${LEVELS:-16,32,64,128} --duration 6 --depth-dtype ${DEPTH_DTYPE:-float32} \
       --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n.txt"
   done;;
 esac

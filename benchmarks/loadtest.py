@@ -10,6 +10,7 @@ connection stays with the child that accepted it).
     python benchmarks/loadtest.py --url http://127.0.0.1:8000  # a running server
     python benchmarks/loadtest.py --spawn --views 8 --resolution 224 224 --frame-size 480 640 --json out.json
     python benchmarks/loadtest.py --spawn --http-workers 4       # a server of 4 HTTP worker processes
+    python benchmarks/loadtest.py --spawn --http-workers 8 --client-procs 8   # and 8 load processes
 
 Only loopback URLs are accepted: this tool generates load, and must not be pointed at anything
 but the machine it runs on. Every level is bounded in time (``--duration``) and in requests
@@ -70,8 +71,9 @@ def _batch_totals(metrics_text: str) -> tuple[float, float]:
     return total, count
 
 
-async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
-                    max_requests: int, seeds) -> dict:
+async def _drive(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
+                 max_requests: int, seeds) -> dict:
+    """Run ``concurrency`` keep-alive workers for ``duration`` seconds; raw results."""
     latencies: list[float] = []
     errors: Counter = Counter()
     pids: set[str] = set()
@@ -101,16 +103,71 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
             else:
                 errors[str(r.status_code)] += 1
 
+    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    return {"latencies": latencies, "errors": dict(errors), "pids": sorted(pids), "sent": sent, "bytes": nbytes}
+
+
+def _client_process(url: str, headers: dict, timeout: float, path: str, body_extra: dict, concurrency: int,
+                    duration: float, max_requests: int, first_seed: int, start, result) -> None:
+    """One load-generating process (``--client-procs``): its own event loop and connections."""
+
+    def body_of(seed: int) -> bytes:
+        return json.dumps({"seed": seed, **body_extra}, separators=(",", ":")).encode()
+
+    async def go() -> dict:
+        limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+        async with httpx.AsyncClient(base_url=url, headers=headers, limits=limits, timeout=timeout) as client:
+            # Open the connections before the common start, so that the level measures requests.
+            await asyncio.gather(*(client.get("/healthz") for _ in range(concurrency)))
+            await asyncio.get_running_loop().run_in_executor(None, start.wait)
+            return await _drive(client, path, body_of, concurrency, duration, max_requests, itertools.count(first_seed))
+
+    result.put(asyncio.run(go()))
+
+
+async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
+                    max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
+                    timeout: float = 30.0, body_extra: dict | None = None) -> dict:
     before = _batch_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
-    await asyncio.gather(*(worker() for _ in range(concurrency)))
-    elapsed = time.perf_counter() - t0
+    if procs <= 1:
+        raws = [await _drive(client, path, body_of, concurrency, duration, max_requests, seeds)]
+        elapsed = time.perf_counter() - t0
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        start, result = ctx.Event(), ctx.Queue()
+        shares = [concurrency // procs + (i < concurrency % procs) for i in range(procs)]
+        base = next(seeds) * 1_000_000_000  # distinct from every other level's seeds
+        children = [
+            ctx.Process(target=_client_process, args=(url, headers or {}, timeout, path, body_extra or {}, n, duration,
+                                                      max(1, max_requests // procs), base + i * 10_000_000, start, result))
+            for i, n in enumerate(shares) if n
+        ]
+        for ch in children:
+            ch.start()
+        await asyncio.sleep(0.5 + 0.1 * len(children))  # interpreters start and connect
+        t0 = time.perf_counter()
+        start.set()
+        raws = [await asyncio.get_running_loop().run_in_executor(None, result.get, True, duration + timeout + 120)
+                for _ in children]
+        elapsed = time.perf_counter() - t0
+        for ch in children:
+            ch.join(timeout=30)
     after = _batch_totals((await client.get("/metrics")).text)
-    latencies.sort()
+    latencies = sorted(x for r in raws for x in r["latencies"])
+    errors: Counter = Counter()
+    for r in raws:
+        errors.update(r["errors"])
+    pids = {p for r in raws for p in r["pids"]}
+    nbytes = sum(r["bytes"] for r in raws)
+    sent = sum(r["sent"] for r in raws)
     ms = lambda v: None if v is None else round(v * 1e3, 2)
     batches = after[1] - before[1]
     return {
         "concurrency": concurrency,
+        "client_procs": procs,
         "seconds": round(elapsed, 3),
         "requests": sent,
         "ok": len(latencies),
@@ -157,7 +214,10 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         seeds = itertools.count(1)
         levels = []
         for c in args.levels:
-            levels.append(await run_level(client, path, body_of, c, args.duration, args.max_requests, seeds))
+            procs = min(args.client_procs, c)
+            levels.append(await run_level(client, path, body_of, c, args.duration, args.max_requests, seeds, procs=procs,
+                                          url=url, headers=headers, timeout=args.timeout,
+                                          body_extra={"params": params, **extra}))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
         return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
@@ -187,6 +247,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--http-workers", type=int, default=None,
                    help="--spawn: the server's --http-workers (HTTP worker processes; default: the server's, 1)")
     p.add_argument("--token", help="bearer token of the server")
+    p.add_argument("--client-procs", type=int, default=1,
+                   help="load-generating processes (a level's connections are split among them; one Python process "
+                        "cannot read more than a few hundred MB/s of bodies)")
     p.add_argument("--levels", default="1,2,4,8,16,32,64", type=lambda s: [int(x) for x in s.split(",") if x],
                    help="comma-separated concurrency levels")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per level")
@@ -204,6 +267,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("levels must be between 1 and 1024")
     if not 0 < args.duration <= 600:
         p.error("duration must be in (0, 600] seconds")
+    if not 1 <= args.client_procs <= 64:
+        p.error("--client-procs must be between 1 and 64")
     if args.http_workers is not None and (args.url or not 1 <= args.http_workers <= 256):
         p.error("--http-workers goes with --spawn, and must be between 1 and 256")
     return args

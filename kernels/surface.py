@@ -26,6 +26,10 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 # edge of two triangles must hit one of them despite float32 rounding of the projection.
 _EDGE_EPS = wp.constant(1.0e-4)
 
+RESOLVE_BLOCK_DIM = 256
+"""CUDA threads per block of the surface-resolution launch (it is register-heavy; see
+benchmarks/RESULTS.md for the block sizes measured)."""
+
 
 @wp.kernel
 def _planes_kernel(
@@ -573,6 +577,7 @@ def resolve_surface(
             ],
             outputs=[depth, rgb, valid, source],
             device=dev,
+            block_dim=RESOLVE_BLOCK_DIM,
         )
     return tuple(to_output(a, as_warp) for a in (depth, rgb, valid, source))
 

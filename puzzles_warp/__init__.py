@@ -8,10 +8,11 @@ Public API::
 """
 
 from ._version import __version__
+from .batch import ClipBatch
 from .errors import InputError
 from .params import ClipParams
 from .pipeline import Augmentor
 from .scene import Scene
 from .types import Clip, Frame, View
 
-__all__ = ["Augmentor", "Clip", "ClipParams", "Frame", "InputError", "Scene", "View", "__version__"]
+__all__ = ["Augmentor", "Clip", "ClipBatch", "ClipParams", "Frame", "InputError", "Scene", "View", "__version__"]

@@ -22,12 +22,14 @@ import warp as wp
 
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
+from .batch import ClipBatch
 from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
 from .patches import sample_boxes
 from .scene import Scene
+from .staging import PinnedPool
 from .types import Clip, Frame, View
 
 EXACT_TOL = 1e-4
@@ -52,10 +54,14 @@ class Augmentor:
 
     Args:
         device: ``None`` (first CUDA device if any, else CPU), ``"cpu"``, ``"cuda:N"``.
+        pinned: on a CUDA device, copy outputs to the host through reused page-locked memory
+            (faster; the host arrays of returned clips then live in page-locked memory until
+            they are freed). Ignored on the CPU, where outputs are never copied.
     """
 
-    def __init__(self, device: Any = None):
+    def __init__(self, device: Any = None, pinned: bool = True):
         self.device = kernels.resolve_device(device)
+        self.pool = PinnedPool() if pinned and self.device.is_cuda else None
 
     # --- public API ---------------------------------------------------------------------------
     def scene(self, frames: Sequence[Frame] | Frame) -> Scene:
@@ -90,16 +96,7 @@ class Augmentor:
             raise InputError(f"got {len(frames)} frames for {len(seeds)} seeds", "seeds")
         if not seeds:
             return []
-        if all(isinstance(f, Scene) for f in frames) and len({id(f) for f in frames}) == 1 and frames[0].num_frames == 1:
-            scene = frames[0]
-            index = [0] * len(seeds)
-        else:
-            scene, index = self._scene_of(frames)
-        specs = [_Spec(seed=s, groups=[(i, params.num_views)], union=False) for s, i in zip(seeds, index)]
-        clips = self._synthesize(scene, params, specs)
-        for c in clips:
-            c.meta["mode"] = "image_to_clips"
-        return clips
+        return self._image_batch(frames, params, seeds).clips()
 
     def clips_to_clips(self, frames: Sequence[Frame] | Scene, params: ClipParams | dict | None = None, seed: int = 0) -> Clip:
         """One clip from N posed frames (paper 3.2): overlap matrix, keyframes, Image-to-Clips on
@@ -111,6 +108,18 @@ class Augmentor:
         params = ClipParams.parse(params)
         seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
         scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
+        return self._video_batch(scene, params, seeds).clips()
+
+    def _image_batch(self, frames: list, params: ClipParams, seeds: list[int]) -> ClipBatch:
+        if all(isinstance(f, Scene) for f in frames) and len({id(f) for f in frames}) == 1 and frames[0].num_frames == 1:
+            scene = frames[0]
+            index = [0] * len(seeds)
+        else:
+            scene, index = self._scene_of(frames)
+        specs = [_Spec(seed=s, groups=[(i, params.num_views)], union=False) for s, i in zip(seeds, index)]
+        return self._synthesize(scene, params, specs, "image_to_clips")
+
+    def _video_batch(self, scene: Scene, params: ClipParams, seeds: list[int]) -> ClipBatch:
         stride = params.overlap_stride or max(1, int(0.01 * min(scene.height, scene.width)))
         O = scene.overlap_matrix(params.overlap_depth_threshold, stride)
         keys_all = select_keyframes(O, params.eta, params.tau, params.rho)
@@ -128,10 +137,7 @@ class Augmentor:
                           "overlap_matrix": np.round(O.astype(np.float64), 6).tolist()},
                 )
             )
-        clips = self._synthesize(scene, params, specs)
-        for c in clips:
-            c.meta["mode"] = "clips_to_clips"
-        return clips
+        return self._synthesize(scene, params, specs, "clips_to_clips")
 
     def augment(self, frames: Sequence[Frame] | Frame | Scene, params: ClipParams | dict | None = None, seed: int = 0) -> Clip:
         """Image-to-Clips for one frame, Clips-to-Clips for several."""
@@ -147,9 +153,19 @@ class Augmentor:
     def scene_clips(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> list[Clip]:
         """Clips of a prepared scene, one per seed, batched: Image-to-Clips for a single-frame
         scene, Clips-to-Clips otherwise (what the service calls on its hot path)."""
+        return self.render_batch(scene, params, seeds).clips()
+
+    def render_batch(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> ClipBatch:
+        """Like :meth:`scene_clips`, with the images left on the device: a :class:`ClipBatch`
+        whose ``torch()`` hands a trainer on the same GPU its views without a copy, and whose
+        ``clips()`` gives the same clips as :meth:`scene_clips`."""
+        if not isinstance(scene, Scene):
+            raise InputError(f"render_batch takes a Scene, got {type(scene).__name__}", "scene")
+        params = ClipParams.parse(params)
+        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
         if scene.num_frames == 1:
-            return self.image_to_clips(scene, params, seeds)
-        return self.clips_to_clips_many(scene, params, seeds)
+            return self._image_batch([scene], params, seeds)
+        return self._video_batch(scene, params, seeds)
 
     def overlap_matrix(self, frames: Sequence[Frame] | Scene, depth_threshold: float | None = None, stride: int = 1) -> np.ndarray:
         """Overlap matrix (paper eq. 9) of posed frames: float32 ``[N, N]``, diagonal 1."""
@@ -180,10 +196,11 @@ class Augmentor:
             index.append(where[id(f)])
         return Scene(distinct, self.device), index
 
-    def _synthesize(self, scene: Scene, params: ClipParams, specs: list[_Spec]) -> list[Clip]:
+    def _synthesize(self, scene: Scene, params: ClipParams, specs: list[_Spec], mode: str) -> ClipBatch:
+        if not specs:
+            return ClipBatch.empty(self.device, params.resolution, mode)
         plan = _Plan.build(scene, params, specs)
-        out = plan.render_all(self.device)
-        return plan.clips(out)
+        return ClipBatch(plan, plan.render_all(self.device), mode, self.pool)
 
 
 def _check_seed(seed: Any, field_name: str) -> int:
@@ -387,15 +404,17 @@ class _Plan:
         self.aug_outside[idx] = 1.0 - inside.mean(axis=1)
 
     # --- rendering ------------------------------------------------------------------------------
-    def render_all(self, device) -> dict[str, np.ndarray]:
+    def render_all(self, device) -> dict[str, Any]:
+        """Render every view into one device array per output (``rgb``, ``depth``, ``valid``);
+        per-view agreement statistics come back to the host (``stats``, ``masked``)."""
         V = self.V
         Hout, Wout = self.res
         # The views of every pass land in their slots of one device array per output, which then
         # leaves the device in one copy each (on the CPU, .numpy() is a view: no copy at all).
         out = {
-            "d_rgb": wp.empty((V, Hout, Wout), dtype=wp.vec3ub, device=device),
-            "d_depth": wp.empty((V, Hout, Wout), dtype=wp.float32, device=device),
-            "d_valid": wp.empty((V, Hout, Wout), dtype=wp.bool, device=device),
+            "rgb": wp.empty((V, Hout, Wout), dtype=wp.vec3ub, device=device),
+            "depth": wp.empty((V, Hout, Wout), dtype=wp.float32, device=device),
+            "valid": wp.empty((V, Hout, Wout), dtype=wp.bool, device=device),
             "stats": np.zeros((V, 3), np.float64),
             "masked": np.zeros(V, np.int64),
         }
@@ -425,9 +444,6 @@ class _Plan:
             self._finalize(over, self.K_base, self.pose_rot)
             self.hole_fraction[back] = np.nan
             todo = over
-        out["rgb"] = out.pop("d_rgb").numpy().reshape(V, Hout, Wout, 3)
-        out["depth"] = out.pop("d_depth").numpy()
-        out["valid"] = out.pop("d_valid").numpy()
         return out
 
     def _render(self, idx: np.ndarray, out: dict, device) -> None:
@@ -490,9 +506,9 @@ class _Plan:
     @staticmethod
     def _place(out: dict, idx: np.ndarray, rgb, depth, valid) -> None:
         slots = idx.astype(np.int32)
-        kernels.scatter_views(rgb, slots, out["d_rgb"])
-        kernels.scatter_views(depth, slots, out["d_depth"])
-        kernels.scatter_views(valid, slots, out["d_valid"])
+        kernels.scatter_views(rgb, slots, out["rgb"])
+        kernels.scatter_views(depth, slots, out["depth"])
+        kernels.scatter_views(valid, slots, out["valid"])
 
     def _footprint(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-view splat radius and whether the half-resolution cloud suffices.
@@ -534,6 +550,7 @@ class _Plan:
 
     # --- output ---------------------------------------------------------------------------------
     def clips(self, out: dict) -> list[Clip]:
+        """Host clips from ``out`` with ``rgb`` ``[V,H,W,3]``, ``depth``, ``valid`` as NumPy arrays."""
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
         V = self.V

@@ -21,20 +21,32 @@ def loadtest():
     return mod
 
 
-def test_spawned_sweep_reports_every_level(tmp_path):
+def _sweep(tmp_path, *args: str) -> tuple[str, dict]:
+    """Run a short spawned sweep on the CPU; its stdout and JSON result."""
     out = tmp_path / "result.json"
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--spawn", "--device", "cpu", "--levels", "1,3", "--duration", "0.6",
-                           "--views", "2", "--resolution", "32", "32", "--depth-dtype", "float16", "--json", str(out)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--spawn", "--device", "cpu", "--duration", "0.6", "--views", "2",
+                           "--resolution", "32", "32", "--json", str(out), *args], capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "clips/s" in proc.stdout and "p99 ms" in proc.stdout
-    result = json.loads(out.read_text())
+    return proc.stdout, json.loads(out.read_text())
+
+
+def test_spawned_sweep_reports_every_level(tmp_path):
+    stdout, result = _sweep(tmp_path, "--levels", "1,3", "--depth-dtype", "float16")
+    assert "clips/s" in stdout and "p99 ms" in stdout
     assert [lvl["concurrency"] for lvl in result["levels"]] == [1, 3]
     assert result["depth_dtype"] == "float16" and result["params"] == {"num_views": 2, "resolution": [32, 32]}
     for lvl in result["levels"]:
         assert lvl["ok"] > 0 and lvl["errors"] == {} and lvl["clips_per_s"] > 0
         assert lvl["p50_ms"] <= lvl["p95_ms"] <= lvl["p99_ms"]
         assert lvl["requests"] == lvl["ok"] and lvl["mean_batch"] >= 1
+
+
+def test_client_processes_split_the_level(tmp_path):
+    _, result = _sweep(tmp_path, "--levels", "3", "--client-procs", "2")
+    (lvl,) = result["levels"]
+    assert lvl["client_procs"] == 2 and lvl["concurrency"] == 3
+    assert lvl["ok"] > 0 and lvl["errors"] == {} and lvl["requests"] == lvl["ok"]
+    assert lvl["p50_ms"] <= lvl["p99_ms"] and lvl["mean_batch"] >= 1
 
 
 @pytest.mark.parametrize("url", ["http://10.0.0.1:8000", "http://example.com", "http://127.0.0.1.nip.io:8000",

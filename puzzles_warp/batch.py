@@ -1,0 +1,115 @@
+"""Clips of one pipeline call whose images are still on the device.
+
+A trainer on the same GPU takes them as torch tensors without any copy (:meth:`ClipBatch.torch`);
+the service and host users take :class:`~puzzles_warp.types.Clip` objects (:meth:`ClipBatch.clips`),
+made with one device-to-host copy per batch into reused page-locked memory.
+
+Convention:
+    Views of all clips are stacked in clip order: the views of clip ``c`` are rows
+    ``offsets[c]:offsets[c + 1]``. ``K`` ``[V, 3, 3]`` and ``camera_pose`` ``[V, 4, 4]``
+    (camera-to-world) float32; depth z, 0 = invalid; ``valid == depth > 0``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import warp as wp
+
+from .types import Clip
+
+if TYPE_CHECKING:
+    from .pipeline import _Plan
+    from .staging import PinnedPool
+
+
+class ClipBatch:
+    """Views of several clips, images resident on the pipeline's device.
+
+    Attributes:
+        rgb: ``[V, H, W]`` ``wp.vec3ub`` device array (``[V, H, W, 3]`` uint8 as torch/NumPy).
+        depth: ``[V, H, W]`` float32 device array, 0 = invalid.
+        valid: ``[V, H, W]`` bool device array.
+        K: ``[V, 3, 3]`` float32 host array.
+        camera_pose: ``[V, 4, 4]`` float32 host array, camera-to-world.
+        offsets: ``[C + 1]`` int64: clip ``c`` has views ``offsets[c]:offsets[c + 1]``.
+        seeds: the clips' seeds.
+        mode: ``"image_to_clips"`` or ``"clips_to_clips"``.
+    """
+
+    def __init__(self, plan: "_Plan", out: dict[str, Any], mode: str, pool: "PinnedPool | None"):
+        self._plan, self._out, self._pool = plan, out, pool
+        self.rgb, self.depth, self.valid = out["rgb"], out["depth"], out["valid"]
+        self.K = plan.K_final
+        self.camera_pose = plan.pose_final
+        self.offsets = np.searchsorted(plan.clip_of, np.arange(len(plan.specs) + 1)).astype(np.int64)
+        self.seeds = [s.seed for s in plan.specs]
+        self.mode = mode
+
+    @classmethod
+    def empty(cls, device, resolution: tuple[int, int], mode: str) -> "ClipBatch":
+        """A batch of no clips (a call with no seeds)."""
+        self = cls.__new__(cls)
+        H, W = resolution
+        self._plan, self._pool = None, None
+        self.rgb = wp.empty((0, H, W), dtype=wp.vec3ub, device=device)
+        self.depth = wp.empty((0, H, W), dtype=wp.float32, device=device)
+        self.valid = wp.empty((0, H, W), dtype=wp.bool, device=device)
+        self._out = {"rgb": self.rgb, "depth": self.depth, "valid": self.valid}
+        self.K = np.zeros((0, 3, 3), np.float32)
+        self.camera_pose = np.zeros((0, 4, 4), np.float32)
+        self.offsets = np.zeros(1, np.int64)
+        self.seeds = []
+        self.mode = mode
+        return self
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def num_views(self) -> int:
+        """Views over all clips."""
+        return int(self.offsets[-1])
+
+    @property
+    def device(self) -> wp.context.Device:
+        return self.rgb.device
+
+    def torch(self) -> dict[str, Any]:
+        """The batch as torch tensors on its device: ``rgb`` ``[V, H, W, 3]`` uint8, ``depth``,
+        ``valid`` (zero-copy views of the device arrays), ``K``, ``camera_pose`` and ``offsets``
+        (small, copied to the device)."""
+        import torch
+
+        dev = wp.device_to_torch(self.device)
+        V, H, W = self.depth.shape
+        return {
+            "rgb": wp.to_torch(self.rgb, requires_grad=False).reshape(V, H, W, 3),
+            "depth": wp.to_torch(self.depth, requires_grad=False),
+            "valid": wp.to_torch(self.valid, requires_grad=False),
+            "K": torch.from_numpy(self.K).to(dev),
+            "camera_pose": torch.from_numpy(self.camera_pose).to(dev),
+            "offsets": torch.from_numpy(self.offsets).to(dev),
+        }
+
+    def host_arrays(self) -> dict[str, np.ndarray]:
+        """``rgb`` ``[V, H, W, 3]``, ``depth``, ``valid`` on the host: views without a copy on the
+        CPU; one copy into pooled page-locked memory per batch from a CUDA device."""
+        arrays = [self.rgb, self.depth, self.valid]
+        if self.device.is_cuda and self._pool is not None:
+            rgb, depth, valid = self._pool.to_host(arrays)
+        else:
+            rgb, depth, valid = (a.numpy() for a in arrays)
+        V, H, W = self.depth.shape
+        return {"rgb": rgb.reshape(V, H, W, 3), "depth": depth, "valid": valid}
+
+    def clips(self) -> list[Clip]:
+        """Host clips with their metadata; each clip's arrays are slices of the batch's."""
+        if self._plan is None:
+            return []
+        out = {**self._out, **self.host_arrays()}
+        clips = self._plan.clips(out)
+        for c in clips:
+            c.meta["mode"] = self.mode
+        return clips

@@ -1,0 +1,64 @@
+"""ClipBatch: the device-resident form of a pipeline call gives exactly the clips of scene_clips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from puzzles_warp import Augmentor, ClipBatch, ClipParams, InputError
+from puzzles_warp.samples import sample_frames
+
+PARAMS = ClipParams(num_views=4, resolution=(32, 40), rotation_prob=0.7, fixed_intrinsics_prob=0.5, max_hole_fraction=1.0)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return sample_frames(3, 96, 128, seed=3, kind="orbit")
+
+
+@pytest.mark.parametrize("n_frames", [1, 3])
+def test_batch_matches_scene_clips(device, frames, check_view, n_frames):
+    aug = Augmentor(device)
+    scene = aug.scene(frames[:n_frames])
+    seeds = [5, 6, 7]
+    batch = aug.render_batch(scene, PARAMS, seeds)
+    assert isinstance(batch, ClipBatch) and len(batch) == 3 and batch.num_views == 12
+    np.testing.assert_array_equal(batch.offsets, [0, 4, 8, 12])
+    assert batch.seeds == seeds
+    got = batch.clips()
+    want = Augmentor(device, pinned=False).scene_clips(Augmentor(device).scene(frames[:n_frames]), PARAMS, seeds)
+    for g, w in zip(got, want):
+        assert g.meta["mode"] == w.meta["mode"] == ("image_to_clips" if n_frames == 1 else "clips_to_clips")
+        assert g.meta["seed"] == w.meta["seed"]
+        for gv, wv in zip(g.views, w.views):
+            for name in ("rgb", "depth", "valid", "K", "camera_pose"):
+                np.testing.assert_array_equal(getattr(gv, name), getattr(wv, name))
+            assert gv.meta == wv.meta
+            check_view(gv, frames)
+
+
+def test_torch_views_equal_host(device, frames):
+    torch = pytest.importorskip("torch")
+    aug = Augmentor(device)
+    batch = aug.render_batch(aug.scene(frames[0]), PARAMS, [1, 2])
+    t = batch.torch()
+    host = batch.host_arrays()
+    assert t["rgb"].dtype == torch.uint8 and tuple(t["rgb"].shape) == (8, 32, 40, 3)
+    assert t["depth"].dtype == torch.float32 and t["valid"].dtype == torch.bool
+    assert t["rgb"].device.type == ("cuda" if device.startswith("cuda") else "cpu")
+    for name in ("rgb", "depth", "valid"):
+        np.testing.assert_array_equal(t[name].cpu().numpy(), host[name])
+    np.testing.assert_array_equal(t["K"].cpu().numpy(), batch.K)
+    np.testing.assert_array_equal(t["camera_pose"].cpu().numpy(), batch.camera_pose)
+    assert torch.equal(t["valid"], t["depth"] > 0)
+    assert t["offsets"].tolist() == [0, 4, 8]
+
+
+def test_empty_batch_and_bad_input(frames):
+    aug = Augmentor("cpu")
+    batch = aug.render_batch(aug.scene(frames[0]), PARAMS, [])
+    assert len(batch) == 0 and batch.num_views == 0 and batch.clips() == []
+    with pytest.raises(InputError):
+        aug.render_batch(frames[0], PARAMS, [0])
+    with pytest.raises(InputError):
+        aug.render_batch(aug.scene(frames[0]), PARAMS, [-1])
