@@ -27,6 +27,12 @@ case ",$steps," in *,profile,*)
     --resolve-blocks ${RESOLVE_BLOCKS:-} \
     --json "$OUT/profile.json" 2>&1 | tail -45 | tee "$OUT/profile.txt";;
 esac
+case ",$steps," in *,surface,*)
+  for cfg in "--block-dim 256" "--block-dim 128" "--block-dim 64" "--block-dim 256 --max-unroll 1" \
+             "--block-dim 128 --max-unroll 1" "--block-dim 256 --lean"; do
+    python3 benchmarks/bench_surface.py $cfg 2>&1 | tail -1
+  done | tee "$OUT/surface.txt";;
+esac
 case ",$steps," in *,loadtest,*)
   python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
     --frame-size 480 640 --views 8 --resolution 224 224 \
@@ -44,9 +50,10 @@ esac
 case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
   # and several load-generating processes (one Python process cannot read ~1 GB/s of bodies).
+  extra=(); for a in ${SERVER_ARGS:-}; do extra+=("--server-arg=$a"); done
   for n in ${HTTP_WORKERS:-4 8 12}; do
-    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --client-procs ${CLIENT_PROCS:-4} \
+    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --client-procs ${CLIENT_PROCS:-4} "${extra[@]}" \
       --levels ${LEVELS:-16,32,64,128} --duration 6 --depth-dtype ${DEPTH_DTYPE:-float32} \
-      --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n.txt"
+      --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n${TAG:-}.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n${TAG:-}.txt"
   done;;
 esac

@@ -63,6 +63,10 @@ def scatter_views(src: wp.array, slots: Any, dst: wp.array) -> None:
             raise ValueError(f"slots: expected shape ({n},), got {s.shape}")
         if s.size and (s.min() < 0 or s.max() >= dst.shape[0] or len(np.unique(s)) != s.size):
             raise ValueError("slots: indices must be distinct and within [0, V)")
-    if src.size:
+    if src.size and dst.device.is_cpu and s is not None and src.is_contiguous and dst.is_contiguous:
+        # On the CPU both arrays are host memory: one vectorised copy (memory bandwidth) beats a
+        # launch that pays Warp's per-thread index arithmetic for every pixel (~8x slower).
+        dst.numpy()[s] = src.numpy()
+    elif src.size:
         wp.launch(_KERNELS[src.dtype], dim=src.shape, inputs=[src, to_warp(slots, wp.int32, dst.device, "slots"), dst],
                   device=dst.device)

@@ -417,6 +417,9 @@ class _Plan:
             "valid": wp.empty((V, Hout, Wout), dtype=wp.bool, device=device),
             "stats": np.zeros((V, 3), np.float64),
             "masked": np.zeros(V, np.int64),
+            # Agreement statistics stay on the device until the clips are made (no host sync on
+            # the render path for them); later passes override earlier ones, in order.
+            "pending": [],
         }
         todo = np.arange(V)
         for _ in range(3):
@@ -458,14 +461,16 @@ class _Plan:
             Hm = homography(scene.K[f], scene.pose[f, :3, :3], K32[hs], P32[hs, :3, :3]).astype(np.float32)
             ratio = scene.K[f, 0, 0].astype(np.float64) / K32[hs, 0, 0]
             taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
-            rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, Hm, f.astype(np.int32), Hout, Wout, taps=taps, device=device)
+            # Cameras and frame indices go to the device once per pass (the planning validated
+            # them), not once per kernel call.
+            wK, wP, wf = _cameras_on(device, K32[hs], P32[hs], f)
+            rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, Hm, wf, Hout, Wout, taps=taps, device=device)
             _, _, stats = kernels.agreement(
-                depth, K32[hs], P32[hs], f.astype(np.int32), scene.d_depth, scene.d_K, scene.d_pose,
+                depth, wK, wP, wf, scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=False, device=device,
             )
             self._place(out, hs, rgb, depth, valid)
-            out["stats"][hs] = _np(stats)[:, :3]
-            out["masked"][hs] = 0
+            out["pending"].append((hs, stats, "exact"))
         if len(ss):
             f = self.frame_of[ss]
             radius, coarse = self._footprint(ss)
@@ -479,29 +484,42 @@ class _Plan:
             ranges = np.where(self.union[ss][:, None, None], full, own)
             if not self.union[ss].any():
                 ranges = full[rows, f][:, None, :]
+            wK, wP, _ = _cameras_on(device, K32[ss], P32[ss], f)
             _, splat_depth, _, index = kernels.splat(
-                scene.d_points, scene.d_colors, K32[ss], P32[ss], Hout, Wout, radius=radius,
+                scene.d_points, scene.d_colors, wK, wP, Hout, Wout, radius=radius,
                 point_ranges=np.ascontiguousarray(ranges, dtype=np.int32), return_index=True, device=device,
             )
             depth, rgb, valid, source = kernels.resolve_surface(
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
-                scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, K32[ss], P32[ss], device=device,
+                scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, wK, wP, device=device,
             )
             # Holes: pixels that no point covered and no neighbour's surface filled.
             covered = _np(kernels.count_per_view(source, device=device))
             self.hole_fraction[ss] = 1.0 - covered / float(Hout * Wout)
             agree, _, pre = kernels.agreement(
-                depth, K32[ss], P32[ss], source, scene.d_depth, scene.d_K, scene.d_pose,
+                depth, wK, wP, source, scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=True, device=device,
             )
             # Resolved pixels lie on source triangles, so all should agree; any that do not are
             # masked invalid, and the view reports the agreement of what it returns.
             kernels.mask_disagreeing(agree, depth, valid, device=device)
-            pre = _np(pre)
-            post = np.stack([pre[:, 1], pre[:, 1], pre[:, 3]], axis=1)
             self._place(out, ss, rgb, depth, valid)
-            out["stats"][ss] = post
-            out["masked"][ss] = (pre[:, 0] - post[:, 0]).astype(np.int64)
+            out["pending"].append((ss, pre, "surface"))
+
+    @staticmethod
+    def _settle(out: dict) -> None:
+        """Bring the passes' agreement statistics to the host: ``stats`` (valid, agreeing, worst
+        relative error) and ``masked`` (pixels the surface pass masked) per view."""
+        for idx, dev_stats, kind in out.pop("pending", []):
+            st = _np(dev_stats)
+            if kind == "exact":
+                out["stats"][idx] = st[:, :3]
+                out["masked"][idx] = 0
+            else:
+                # Masked pixels are the valid ones that disagreed; what remains all agrees.
+                post = np.stack([st[:, 1], st[:, 1], st[:, 3]], axis=1)
+                out["stats"][idx] = post
+                out["masked"][idx] = (st[:, 0] - post[:, 0]).astype(np.int64)
 
     @staticmethod
     def _place(out: dict, idx: np.ndarray, rgb, depth, valid) -> None:
@@ -551,6 +569,7 @@ class _Plan:
     # --- output ---------------------------------------------------------------------------------
     def clips(self, out: dict) -> list[Clip]:
         """Host clips from ``out`` with ``rgb`` ``[V,H,W,3]``, ``depth``, ``valid`` as NumPy arrays."""
+        self._settle(out)
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
         V = self.V
@@ -632,6 +651,15 @@ class _Plan:
                 }
             )
         return clips
+
+
+def _cameras_on(device, K: np.ndarray, pose: np.ndarray, frames: np.ndarray) -> tuple[wp.array, wp.array, wp.array]:
+    """Views' intrinsics, poses and source frames as device arrays, one copy each."""
+    return (
+        wp.array(np.ascontiguousarray(K, np.float32), dtype=wp.mat33, device=device),
+        wp.array(np.ascontiguousarray(pose, np.float32), dtype=wp.mat44, device=device),
+        wp.array(frames.astype(np.int32), dtype=wp.int32, device=device),
+    )
 
 
 def _np(a: Any) -> np.ndarray:

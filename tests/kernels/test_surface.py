@@ -209,9 +209,12 @@ def test_scatter_views(device, rng):
         dst = np.zeros_like(make((6, 4, 5)))
         wsrc = wp.array(src, dtype=dtype, device=device)
         wdst = wp.array(dst, dtype=dtype, device=device)
-        kernels.scatter_views(wsrc, np.array([4, 0, 2], np.int32), wdst)
-        out = wdst.numpy()
-        np.testing.assert_array_equal(out[[4, 0, 2]], src)
-        np.testing.assert_array_equal(out[[1, 3, 5]], dst[[1, 3, 5]])
+        # Host slots take the vectorised copy on the CPU, device slots always the kernel.
+        for slots in (np.array([4, 0, 2], np.int32), wp.array([4, 0, 2], dtype=wp.int32, device=device)):
+            wdst = wp.array(dst, dtype=dtype, device=device)
+            kernels.scatter_views(wsrc, slots, wdst)
+            out = wdst.numpy()
+            np.testing.assert_array_equal(out[[4, 0, 2]], src)
+            np.testing.assert_array_equal(out[[1, 3, 5]], dst[[1, 3, 5]])
     with pytest.raises(ValueError, match="distinct"):
         kernels.scatter_views(wsrc, np.array([1, 1, 2], np.int32), wdst)

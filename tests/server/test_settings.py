@@ -55,6 +55,20 @@ def test_every_field_is_an_option_with_help():
         assert f"PUZZLES_WARP_{name.upper()}" in options[name].help
 
 
+def test_switch_interval_applies_to_the_serving_process(monkeypatch):
+    from puzzles_warp.server.app import create_app
+
+    before = sys.getswitchinterval()
+    try:
+        s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.5"])
+        create_app(s)
+        assert sys.getswitchinterval() == pytest.approx(0.0005)
+    finally:
+        sys.setswitchinterval(before)
+    with pytest.raises(Exception):
+        run.load_settings(["--switch-interval-ms", "0"])
+
+
 @pytest.mark.parametrize("argv", [["--device", "gpu"], ["--port", "70000"], ["--queue-size", "0"], ["--port", "x"],
                                   ["--log-level", "loud"]])
 def test_invalid_settings_exit_2(argv, capsys):
