@@ -23,15 +23,16 @@ case ",$steps," in *,pipeline,*)
   python3 benchmarks/bench_pipeline.py --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
 esac
 case ",$steps," in *,profile,*)
-  python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches 64 --repeat 3 --profile ${PROFILE:-16,64,256} \
-    --resolve-blocks ${RESOLVE_BLOCKS:-} \
+  python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches ${BATCHES:-64} --repeat 3 --profile ${PROFILE:-16,64,256} \
     --json "$OUT/profile.json" 2>&1 | tail -45 | tee "$OUT/profile.txt";;
 esac
-case ",$steps," in *,surface,*)
-  for cfg in "--block-dim 256" "--block-dim 128" "--block-dim 64" "--block-dim 256 --max-unroll 1" \
-             "--block-dim 128 --max-unroll 1" "--block-dim 256 --lean"; do
-    python3 benchmarks/bench_surface.py $cfg 2>&1 | tail -1
-  done | tee "$OUT/surface.txt";;
+case ",$steps," in *,build-options,*)
+  # Each line: module, kernel-name filter, options (one process per configuration).
+  while read -r mod kern cfg; do
+    python3 benchmarks/bench_build_options.py --module $mod --kernel $kern $cfg 2>&1 | tail -1
+  done <<< "${BUILD_CONFIGS:-surface _resolve_kernel --block-dim 256 --max-unroll 16 --grid-stride on
+surface _resolve_kernel
+surface _resolve_kernel --block-dim 128}" | tee "$OUT/build_options.txt";;
 esac
 case ",$steps," in *,loadtest,*)
   python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \

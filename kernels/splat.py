@@ -18,7 +18,10 @@ from ._common import any_warp, call_device, check_cameras, check_shape, is_warp,
 
 # No FMA contraction: the projection must round after every operation, exactly like the NumPy
 # twin, so that kernel and twin pick the same pixel and the same float32 depth, bit for bit.
-wp.set_module_options({"fuse_fp": False, "enable_backward": False, "optimization_level": 3})
+# No unrolling of fixed loops and no grid-stride loop: 22 % less device time on an H100
+# (benchmarks/RESULTS.md, build options); neither changes any result.
+wp.set_module_options({"fuse_fp": False, "enable_backward": False, "optimization_level": 3, "max_unroll": 1,
+                       "default_grid_stride": False})
 
 # Key of an empty pixel: larger than any key of a point (z bits of a finite positive float are
 # below 0x7F800000).

@@ -20,15 +20,18 @@ import warp as wp
 from ._common import any_warp, call_device, check_shape, to_output, to_warp
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
-wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+# No unrolling of the fixed loops and no grid-stride loop: the surface walk, unrolled (Warp's
+# default unrolls up to 16 iterations), is a large register-hungry kernel; kept as loops it ran
+# 43 % faster on an H100 (benchmarks/RESULTS.md, "Surface pass build options").
+wp.set_module_options({"enable_backward": False, "optimization_level": 3, "max_unroll": 1, "default_grid_stride": False})
 
 # Tolerance, in source pixels, on the cell and triangle bounds of a hit: a ray through the shared
 # edge of two triangles must hit one of them despite float32 rounding of the projection.
 _EDGE_EPS = wp.constant(1.0e-4)
 
-RESOLVE_BLOCK_DIM = 256
-"""CUDA threads per block of the surface-resolution launch (it is register-heavy; see
-benchmarks/RESULTS.md for the block sizes measured)."""
+RESOLVE_BLOCK_DIM = 128
+"""CUDA threads per block of the surface-resolution launch (register-heavy: 128 beat 64 and 256
+on an H100; benchmarks/RESULTS.md)."""
 
 
 @wp.kernel

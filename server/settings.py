@@ -120,10 +120,11 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(30.0, ge=0.0)
     """On SIGTERM: how long in-flight requests may take to finish before connections are closed."""
 
-    switch_interval_ms: float | None = Field(None, gt=0.0, le=100.0)
-    """Python's thread switch interval in each serving process (unset: Python's 5 ms). The worker's
-    planning, the encoding threads and the event loop share one interpreter; a shorter interval
-    lets the loop take and answer requests while a batch is being planned."""
+    switch_interval_ms: float = Field(0.5, gt=0.0, le=100.0)
+    """Python's thread switch interval in each serving process (Python's own default: 5). The
+    worker's planning, the encoding threads and the event loop share one interpreter; a shorter
+    interval lets the loop take and answer requests while a batch is being planned (+30 % clips/s
+    with 8 HTTP processes on an H100 host; benchmarks/RESULTS.md)."""
 
     warmup: bool = True
     """Compile every Warp kernel and make a warm-up clip before /readyz answers 200."""

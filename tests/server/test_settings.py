@@ -60,9 +60,10 @@ def test_switch_interval_applies_to_the_serving_process(monkeypatch):
 
     before = sys.getswitchinterval()
     try:
-        s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.5"])
+        s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.25"])
         create_app(s)
-        assert sys.getswitchinterval() == pytest.approx(0.0005)
+        assert sys.getswitchinterval() == pytest.approx(0.00025)
+        assert Settings().switch_interval_ms == 0.5
     finally:
         sys.setswitchinterval(before)
     with pytest.raises(Exception):
