@@ -34,28 +34,17 @@ _MAX_EXTENT = 1 << 24
 _MAX_POINTS = (1 << 31) - 1
 
 
-@wp.kernel
-def _splat_keys(
+@wp.func
+def _splat_point(
+    v: int,
+    i: int,
     points: wp.array(dtype=wp.vec3),
     K: wp.array(dtype=wp.mat33),
     poses: wp.array(dtype=wp.mat44),
     radius: wp.array(dtype=wp.int32),
-    ranges: wp.array3d(dtype=wp.int32),
-    use_ranges: int,
     zbuf: wp.array3d(dtype=wp.uint64),
 ):
-    v, rr, j = wp.tid()
-    num_points = points.shape[0]
-    start = int(0)
-    end = num_points
-    if use_ranges != 0:
-        # The wrapper validates NumPy ranges; clamping keeps Warp-given ranges memory-safe.
-        start = wp.clamp(ranges[v, rr, 0], 0, num_points)
-        end = wp.clamp(ranges[v, rr, 1], start, num_points)
-    i = start + j
-    if i >= end:
-        return
-
+    """Point i into view v's key buffer (nearest z wins, ties to the lower index)."""
     T = poses[v]
     p = points[i]
     # Camera-to-world pose [R | t]: the camera-frame point is R^T (p - t).
@@ -95,6 +84,55 @@ def _splat_keys(
     for row in range(row0, row1 + 1):
         for col in range(col0, col1 + 1):
             wp.atomic_min(zbuf, v, row, col, key)
+
+
+@wp.kernel
+def _splat_keys(
+    points: wp.array(dtype=wp.vec3),
+    K: wp.array(dtype=wp.mat33),
+    poses: wp.array(dtype=wp.mat44),
+    radius: wp.array(dtype=wp.int32),
+    ranges: wp.array3d(dtype=wp.int32),
+    use_ranges: int,
+    zbuf: wp.array3d(dtype=wp.uint64),
+):
+    v, rr, j = wp.tid()
+    num_points = points.shape[0]
+    start = int(0)
+    end = num_points
+    if use_ranges != 0:
+        # The wrapper validates NumPy ranges; clamping keeps Warp-given ranges memory-safe.
+        start = wp.clamp(ranges[v, rr, 0], 0, num_points)
+        end = wp.clamp(ranges[v, rr, 1], start, num_points)
+    i = start + j
+    if i >= end:
+        return
+    _splat_point(v, i, points, K, poses, radius, zbuf)
+
+
+@wp.kernel
+def _splat_keys_list(
+    points: wp.array(dtype=wp.vec3),
+    K: wp.array(dtype=wp.mat33),
+    poses: wp.array(dtype=wp.mat44),
+    radius: wp.array(dtype=wp.int32),
+    item_view: wp.array(dtype=wp.int32),
+    item_start: wp.array(dtype=wp.int32),
+    item_first: wp.array(dtype=wp.int32),
+    zbuf: wp.array3d(dtype=wp.uint64),
+):
+    # One thread per (view, point) pair of the work list: item k covers threads
+    # item_first[k] .. item_first[k + 1] - 1, points item_start[k] onwards, of view item_view[k].
+    t = wp.tid()
+    lo = int(0)
+    hi = item_view.shape[0] - 1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if item_first[mid] <= t:
+            lo = mid
+        else:
+            hi = mid - 1
+    _splat_point(item_view[lo], item_start[lo] + (t - item_first[lo]), points, K, poses, radius, zbuf)
 
 
 @wp.kernel
@@ -158,6 +196,22 @@ def _check_ranges(
             f"point_ranges[{bad[0]}] = {pr[bad[0]].tolist()}: need 0 <= start <= end <= P = {num_points}"
         )
     return int((pr[:, 1] - pr[:, 0]).max()) if pr.size else 0
+
+
+def _work_list(point_ranges: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """Non-empty ranges of validated NumPy ``point_ranges`` as a work list: each item's view,
+    first point and first thread (cumulative lengths), and the total; None past int32 threads."""
+    pr = np.asarray(point_ranges, np.int64)
+    V = pr.shape[0]
+    pr = pr.reshape(V, -1, 2)
+    lengths = pr[..., 1] - pr[..., 0]
+    view, slot = np.nonzero(lengths > 0)
+    n = lengths[view, slot]
+    total = int(n.sum())
+    if total >= _MAX_POINTS:
+        return None
+    first = np.concatenate([[0], np.cumsum(n)[:-1]]) if len(n) else np.zeros(0, np.int64)
+    return view.astype(np.int32), pr[view, slot, 0].astype(np.int32), first.astype(np.int32), total
 
 
 def _radius_array(radius: Any, num_views: int, height: int, width: int) -> Any:
@@ -294,7 +348,24 @@ def splat(
     valid = wp.empty(shape, dtype=wp.bool, device=dev)
     index = wp.empty(shape, dtype=wp.int32, device=dev)
     if num_views and height and width:
-        if longest and n_ranges:
+        # On the CPU, ranges known on the host become a work list: exactly one thread per (view,
+        # point) pair, however unequal the ranges (an idle thread padding a short range to the
+        # longest costs ~15 ns there). CUDA keeps the padded launch, whose idle threads are nearly
+        # free, until the work list has been measured on a GPU.
+        host_ranges = point_ranges is not None and not is_warp(point_ranges)
+        items = _work_list(point_ranges) if host_ranges and dev.is_cpu else None
+        if items is not None:
+            view_i, start_i, first_i, total = items
+            if total:
+                wp.launch(
+                    _splat_keys_list,
+                    dim=total,
+                    inputs=[pts_w, K_w, T_w, r_w, wp.array(view_i, dtype=wp.int32, device=dev),
+                            wp.array(start_i, dtype=wp.int32, device=dev), wp.array(first_i, dtype=wp.int32, device=dev)],
+                    outputs=[zbuf],
+                    device=dev,
+                )
+        elif longest and n_ranges:
             # Thread (v, r, j) handles point start_vr + j: the launch is as wide as the longest range.
             wp.launch(
                 _splat_keys,

@@ -93,6 +93,47 @@ class ClipBatch:
             "offsets": torch.from_numpy(self.offsets).to(dev),
         }
 
+    def to_dust3r_views(self, dataset: str = "puzzles", label: str | None = None) -> list[list[dict]]:
+        """Per clip, its DUSt3R view dicts as torch tensors on the batch's device (no host copy):
+        the fields of :meth:`Clip.to_dust3r_views` (``img`` ``(3, H, W)`` float32 in ``[-1, 1]``,
+        ``depthmap``, ``camera_intrinsics``, ``camera_pose`` camera-to-world, ``pts3d`` world
+        (computed on the device, float32), ``valid_mask``, ``true_shape`` int32, ``dataset``,
+        ``label``, ``instance``).
+
+        Convention:
+            Pixel ``(u, v)`` centred at ``(u, v)``; ``pts3d = R (z K^-1 [u, v, 1]) + t`` with the
+            view's camera-to-world ``[R | t]``; 0 where depth is invalid.
+        """
+        import torch
+
+        if len(self) == 0:
+            return []
+        t = self.torch()
+        V, H, W = self.depth.shape
+        img = t["rgb"].permute(0, 3, 1, 2).to(torch.float32) / 127.5 - 1.0
+        z = t["depth"]
+        K, T = t["K"], t["camera_pose"]
+        u = torch.arange(W, device=z.device, dtype=torch.float32)[None, None, :]
+        v = torch.arange(H, device=z.device, dtype=torch.float32)[None, :, None]
+        x = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None] * z
+        y = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None] * z
+        cam = torch.stack([x, y, z], dim=-1)
+        pts = torch.einsum("vij,vhwj->vhwi", T[:, :3, :3], cam) + T[:, None, None, :3, 3]
+        pts = torch.where(t["valid"][..., None], pts, torch.zeros((), dtype=pts.dtype, device=pts.device))
+        shape = torch.tensor([H, W], dtype=torch.int32, device=z.device)
+        out = []
+        for c, seed in enumerate(self.seeds):
+            name = label if label is not None else "clip"
+            views = []
+            for i, g in enumerate(range(int(self.offsets[c]), int(self.offsets[c + 1]))):
+                views.append({
+                    "img": img[g], "depthmap": z[g], "camera_intrinsics": K[g], "camera_pose": T[g],
+                    "pts3d": pts[g], "valid_mask": t["valid"][g], "true_shape": shape.clone(),
+                    "dataset": dataset, "label": name, "instance": f"{seed}_{i}",
+                })
+            out.append(views)
+        return out
+
     def host_arrays(self) -> dict[str, np.ndarray]:
         """``rgb`` ``[V, H, W, 3]``, ``depth``, ``valid`` on the host: views without a copy on the
         CPU; one copy into pooled page-locked memory per batch from a CUDA device."""

@@ -37,6 +37,9 @@ EXACT_TOL = 1e-4
 
 MAX_TAPS = 4
 MAX_AUTO_RADIUS = 4
+CULL_SPLAT = True
+"""Splat each rendered view's frames only over the rows that can reach it (:meth:`_Plan._row_bands`);
+switching it off changes no output (a test pins that), only the work."""
 
 
 @dataclass
@@ -474,16 +477,7 @@ class _Plan:
         if len(ss):
             f = self.frame_of[ss]
             radius, coarse = self._footprint(ss)
-            # Each view splats its frame's points, or every frame's (union cloud, Clips-to-Clips);
-            # views that see the source downscaled splat the half-resolution prefix only.
-            full = np.where(coarse[:, None, None], scene.coarse_range[None], scene.point_range[None])  # [S, N, 2]
-            own = np.zeros_like(full)
-            own[:, :, :] = full[:, :, :1]  # empty ranges (start, start)
-            rows = np.arange(len(ss))
-            own[rows, f] = full[rows, f]
-            ranges = np.where(self.union[ss][:, None, None], full, own)
-            if not self.union[ss].any():
-                ranges = full[rows, f][:, None, :]
+            ranges = self._splat_ranges(ss, radius, coarse)
             wK, wP, _ = _cameras_on(device, K32[ss], P32[ss], f)
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, wK, wP, Hout, Wout, radius=radius,
@@ -527,6 +521,81 @@ class _Plan:
         kernels.scatter_views(rgb, slots, out["rgb"])
         kernels.scatter_views(depth, slots, out["depth"])
         kernels.scatter_views(valid, slots, out["valid"])
+
+    def _splat_ranges(self, ss: np.ndarray, radius: np.ndarray, coarse: np.ndarray) -> np.ndarray:
+        """Point ranges ``[S, R, 2]`` that rendered views ``ss`` splat: their frame's points, or
+        every frame's (union cloud, Clips-to-Clips); only the half-resolution prefix for views
+        that see the source downscaled; and of each frame only the band of rows that can reach
+        the view (:meth:`_row_bands`), two ranges a frame (one per segment of the cloud)."""
+        scene = self.scene
+        S, N, H = len(ss), scene.num_frames, scene.height
+        own = self.frame_of[ss]
+        union = self.union[ss]
+        frames = np.arange(N)[None, :] if union.any() else own[:, None]  # [S or 1, F]
+        frames = np.broadcast_to(frames, (S, frames.shape[1]))
+        band = self._row_bands(ss, radius) if CULL_SPLAT else np.tile(np.array([0, H - 1]), (S, N, 1))
+        band = np.take_along_axis(band, frames[..., None], axis=1)  # [S, F, 2]
+        lo = np.clip(band[..., 0], 0, H)
+        hi = np.maximum(np.clip(band[..., 1] + 1, 0, H), lo)
+        rs = scene.row_start[frames]  # [S, F, 2, H + 1]
+        seg_lo = np.take_along_axis(rs, np.broadcast_to(lo[..., None, None], rs.shape[:3] + (1,)), axis=3)[..., 0]
+        seg_hi = np.take_along_axis(rs, np.broadcast_to(hi[..., None, None], rs.shape[:3] + (1,)), axis=3)[..., 0]
+        # Not splatted: the other frames of an Image-to-Clips view; the full-resolution segment
+        # of a view that splats the half-resolution prefix only.
+        keep = union[:, None] | (frames == own[:, None])
+        seg_hi[..., 0] = np.where(keep, seg_hi[..., 0], seg_lo[..., 0])
+        seg_hi[..., 1] = np.where(keep & ~coarse[:, None], seg_hi[..., 1], seg_lo[..., 1])
+        return np.ascontiguousarray(np.stack([seg_lo, seg_hi], -1).reshape(S, -1, 2), dtype=np.int32)
+
+    def _row_bands(self, ss: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """Rows ``[S, N, 2]`` (first, last; inclusive) of each frame whose points can land in each
+        view ``ss``, or all rows where that cannot be bounded.
+
+        The frame's points lie in its frustum between its smallest and largest valid depth (a
+        convex body: 8 corners), so their view depths lie between the corners' view depths
+        ``zlo, zhi``. The points a view can see (inside its pixels widened by the splat radius,
+        depth in ``[zlo, zhi]``) thus lie in a truncated pyramid whose 8 corners, when all in
+        front of the source camera, project to a convex polygon containing their source pixels.
+        Its rows, widened by two for rounding, bound the rows to splat: culling changes nothing
+        a view receives, only how many points are tried.
+        """
+        scene = self.scene
+        N, H, W = scene.num_frames, scene.height, scene.width
+        Hout, Wout = self.res
+        P = self.pose_final[ss].astype(np.float64)
+        Kv = self.K_final[ss].astype(np.float64)
+        S = len(ss)
+        full = np.tile(np.array([0, H - 1]), (S, N, 1))
+        # Source frusta: pixel-grid corners at the smallest and largest valid depth, in the world.
+        Ks = scene.K.astype(np.float64)
+        Ts = scene.pose.astype(np.float64)
+        cu = np.array([-0.5, W - 0.5, -0.5, W - 0.5])
+        cv = np.array([-0.5, -0.5, H - 0.5, H - 0.5])
+        rays = np.stack([(cu[None] - Ks[:, 0, 2:3]) / Ks[:, 0, 0:1], (cv[None] - Ks[:, 1, 2:3]) / Ks[:, 1, 1:2],
+                         np.ones((N, 4))], -1)  # [N, 4, 3]
+        d = scene.depth_range  # [N, 2]
+        cam = np.concatenate([rays * d[:, 0, None, None], rays * d[:, 1, None, None]], axis=1)  # [N, 8, 3]
+        world = cam @ np.swapaxes(Ts[:, :3, :3], 1, 2) + Ts[:, None, :3, 3]
+        # Their depths in each view: the depth range of the frame's points there.
+        zv = np.einsum("snkc,sc->snk", world[None] - P[:, None, None, :3, 3], P[:, :3, 2])  # [S, N, 8]
+        zlo, zhi = zv.min(axis=2), zv.max(axis=2)
+        # The view's truncated pyramid, its pixels widened by radius + 1.
+        m = radius.astype(np.float64) + 1.0
+        uu = np.stack([-0.5 - m, Wout - 0.5 + m, -0.5 - m, Wout - 0.5 + m], -1)  # [S, 4]
+        vv = np.stack([-0.5 - m, -0.5 - m, Hout - 0.5 + m, Hout - 0.5 + m], -1)
+        vr = np.stack([(uu - Kv[:, 0, 2:3]) / Kv[:, 0, 0:1], (vv - Kv[:, 1, 2:3]) / Kv[:, 1, 1:2], np.ones((S, 4))], -1)
+        pyr = np.concatenate([vr[:, None] * zlo[..., None, None], vr[:, None] * zhi[..., None, None]], axis=2)  # [S, N, 8, 3]
+        pw = np.einsum("snkc,sdc->snkd", pyr, P[:, :3, :3]) + P[:, None, None, :3, 3]
+        # Into each source camera.
+        ps = np.einsum("snkc,ncd->snkd", pw - Ts[None, :, None, :3, 3], Ts[:, :3, :3])
+        zs = ps[..., 2]
+        ok = (zlo > 1e-6 * np.maximum(np.abs(zhi), 1e-12)) & (zhi > zlo) & (d[None, :, 1] > 0) & np.all(zs > 1e-9, axis=2)
+        with np.errstate(all="ignore"):
+            v = Ks[None, :, None, 1, 1] * ps[..., 1] / zs + Ks[None, :, None, 1, 2]
+        lo = np.floor(np.nanmin(np.where(ok[..., None], v, 0.0), axis=2)) - 2
+        hi = np.ceil(np.nanmax(np.where(ok[..., None], v, 0.0), axis=2)) + 2
+        band = np.stack([np.clip(lo, -1, H), np.clip(hi, -1, H)], -1).astype(np.int64)
+        return np.where(ok[..., None] & np.isfinite(np.stack([lo, hi], -1)), band, full)
 
     def _footprint(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-view splat radius and whether the half-resolution cloud suffices.

@@ -31,6 +31,9 @@ class Scene:
         point_range: ``[N, 2]`` int32 range of each frame's valid points in the union cloud.
         coarse_range: ``[N, 2]`` the prefix of each frame's range holding its even-row, even-column
             pixels (a half-resolution cloud).
+        row_start: ``[N, 2, H + 1]`` int64: ``row_start[i, s, r]`` is the first point of frame i's
+            segment s (0: the half-resolution prefix, 1: the rest) whose pixel row is >= r.
+        depth_range: ``[N, 2]`` float64 smallest and largest valid depth of each frame.
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
             ``d_pts3d`` vec3 ``[N, H, W]``, ``d_points``, ``d_colors``, ``d_normals``, ``d_point_frame``,
             ``d_point_pixel``: the union cloud of valid points, their frame and flat pixel index).
@@ -93,6 +96,17 @@ class Scene:
         self.point_range = np.stack([starts, starts + counts], axis=1).astype(np.int32)
         self.coarse_range = np.stack([starts, starts + np.array(coarse_counts)], axis=1).astype(np.int32)
         self.num_points = int(len(flat))
+        # Inside each segment (half-resolution prefix, then the rest) a frame's points are in
+        # row-major order: the points of a band of rows are one contiguous range of each segment.
+        rows = (flat % (H * W)) // W
+        grid = np.arange(H + 1)
+        self.row_start = np.zeros((self.num_frames, 2, H + 1), np.int64)
+        for i in range(self.num_frames):
+            s0, c, e = int(starts[i]), int(coarse_counts[i]), int(starts[i] + counts[i])
+            self.row_start[i, 0] = s0 + np.searchsorted(rows[s0:s0 + c], grid, "left")
+            self.row_start[i, 1] = s0 + c + np.searchsorted(rows[s0 + c:e], grid, "left")
+        valid_depth = [f.depth[f.depth > 0] for f in frames]
+        self.depth_range = np.array([(d.min(), d.max()) if d.size else (0.0, 0.0) for d in valid_depth], np.float64)
         point_frame = (flat // (H * W)).astype(np.int32)
         self.d_points = wp.array(self.pts3d.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
         self.d_normals = wp.array(self.normals.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)

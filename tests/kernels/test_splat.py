@@ -305,6 +305,23 @@ def test_point_ranges_match_separate_renders(device, rng):
     np.testing.assert_array_equal(index[3], full[3][0])
 
 
+def test_host_and_device_ranges_agree(device, rng):
+    """On the CPU NumPy ranges go through a work list (one thread per view and point), Warp
+    ranges (and every range on CUDA) through a launch as wide as the longest range: same result,
+    with several ranges a view, empty and overlapping ones included, against the reference."""
+    P, V, H, W = 800, 4, 12, 16
+    pts, colors = random_scene(rng, P)
+    K, T = random_cameras(rng, V, H, W)
+    ranges = np.array([[[0, 300], [250, 400]], [[400, 400], [0, 0]], [[10, 800], [700, 800]], [[5, 6], [799, 800]]],
+                      dtype=np.int32)
+    ref = splat_reference(pts, colors, K, T, H, W, 1, point_ranges=ranges, return_index=True)
+    host = splat(pts, colors, K, T, H, W, 1, point_ranges=ranges, return_index=True, device=device)
+    dev = splat(pts, colors, K, T, H, W, 1, point_ranges=wp.array(ranges, dtype=wp.int32, device=device),
+                return_index=True, device=device)
+    assert_same(host, ref)
+    assert_same(tuple(np.asarray(d.numpy() if hasattr(d, "numpy") else d) for d in dev), ref)
+
+
 @pytest.mark.parametrize("P,V,H,W", [(0, 2, 3, 4), (5, 0, 3, 4), (5, 2, 1, 1), (5, 2, 0, 4), (5, 2, 3, 0)])
 def test_empty_sizes(device, rng, P, V, H, W):
     pts = rng.uniform((-0.5, -0.5, 1), (0.5, 0.5, 2), size=(P, 3)).astype(np.float32)

@@ -62,3 +62,28 @@ def test_empty_batch_and_bad_input(frames):
         aug.render_batch(frames[0], PARAMS, [0])
     with pytest.raises(InputError):
         aug.render_batch(aug.scene(frames[0]), PARAMS, [-1])
+
+
+def test_device_dust3r_views_match_the_host_ones(device, frames):
+    torch = pytest.importorskip("torch")
+    aug = Augmentor(device)
+    batch = aug.render_batch(aug.scene(frames[0]), PARAMS, [3, 4])
+    on_device = batch.to_dust3r_views(label="room")
+    on_host = [c.to_dust3r_views(label="room") for c in batch.clips()]
+    assert len(on_device) == 2 and [len(c) for c in on_device] == [4, 4]
+    for dc, hc in zip(on_device, on_host):
+        for d, h in zip(dc, hc):
+            assert set(d) == set(h)
+            for k in ("dataset", "label", "instance"):
+                assert d[k] == h[k]
+            for k in ("img", "depthmap", "camera_intrinsics", "camera_pose", "valid_mask", "true_shape"):
+                assert d[k].dtype == torch.from_numpy(np.asarray(h[k])).dtype, k
+                np.testing.assert_array_equal(d[k].cpu().numpy(), h[k], err_msg=k)
+            # The host derives pts3d in float64 and rounds once; the device computes in float32.
+            # Metre-scale scenes: 1e-5 m absolute is a few float32 ulps of the coordinates.
+            np.testing.assert_allclose(d["pts3d"].cpu().numpy(), h["pts3d"], rtol=1e-5, atol=1e-5)
+    # Through torch's default collate, as a trainer's loader does.
+    from torch.utils.data import default_collate
+
+    views = default_collate([on_device[0], on_device[1]])
+    assert views[0]["img"].shape == (2, 3, 32, 40)

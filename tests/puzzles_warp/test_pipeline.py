@@ -148,3 +148,56 @@ def test_posed_source_frame(check_clip, aug):
     params = ClipParams(num_views=4, resolution=(32, 40), rotation_prob=0.8)
     for f in frames:
         check_clip(aug.image_to_clip(f, params, seed=7), [f])
+
+
+def _all_arrays_and_meta(clips):
+    return [(v.rgb, v.depth, v.valid, v.K, v.camera_pose, v.meta) for c in clips for v in c.views]
+
+
+@pytest.mark.parametrize("case", ["image_to_clips", "distinct_frames", "clips_to_clips"])
+def test_splat_row_culling_changes_nothing(aug, monkeypatch, case):
+    """Culling each rendered view's splat to the source rows that can reach it is exact: every
+    output and every metadata field is identical with it off."""
+    from puzzles_warp import pipeline as pl
+
+    frames = sample_frames(3, 96, 128, seed=4, kind="orbit")
+    params = ClipParams(num_views=6, resolution=(40, 56), rotation_prob=0.9, fixed_intrinsics_prob=0.6,
+                        max_hole_fraction=1.0)
+    seeds = list(range(10))
+
+    def run():
+        if case == "image_to_clips":
+            return aug.image_to_clips(aug.scene(frames[0]), params, seeds)
+        if case == "distinct_frames":
+            return aug.image_to_clips([frames[i % 3] for i in range(len(seeds))], params, seeds)
+        return aug.clips_to_clips_many(aug.scene(frames), params, seeds)
+
+    monkeypatch.setattr(pl, "CULL_SPLAT", False)
+    want = _all_arrays_and_meta(run())
+    monkeypatch.setattr(pl, "CULL_SPLAT", True)
+    got = _all_arrays_and_meta(run())
+    assert len(got) == len(want) == 60
+    for g, w in zip(got, want):
+        for a, b in zip(g[:5], w[:5]):
+            np.testing.assert_array_equal(a, b)
+        assert g[5] == w[5]
+
+
+def test_splat_row_culling_culls(aug, monkeypatch):
+    """The bands save work: views of patches try fewer points than their frame holds (rotated
+    views, whose pyramid spans the frame's whole depth range, save least)."""
+    from puzzles_warp import pipeline as pl
+
+    scene = aug.scene(sample_frames(1, 120, 160, seed=2, kind="orbit")[0])
+    tried = []
+    real = pl._Plan._splat_ranges
+
+    def spy(self, ss, radius, coarse):
+        r = real(self, ss, radius, coarse)
+        tried.append((r[..., 1] - r[..., 0]).sum(axis=1) / np.where(coarse, scene.coarse_range[0, 1], scene.num_points))
+        return r
+
+    monkeypatch.setattr(pl._Plan, "_splat_ranges", spy)
+    aug.image_to_clips(scene, ClipParams(num_views=8, resolution=(32, 32), rotation_prob=0.9), list(range(8)))
+    frac = np.concatenate(tried)
+    assert frac.size and frac.max() <= 1.0 and frac.mean() < 0.95 and frac.min() < 0.8
