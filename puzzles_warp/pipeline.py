@@ -60,11 +60,12 @@ class Augmentor:
         pinned: on a CUDA device, copy outputs to the host through reused page-locked memory
             (faster; the host arrays of returned clips then live in page-locked memory until
             they are freed). Ignored on the CPU, where outputs are never copied.
+        pinned_idle_bytes: most page-locked bytes kept for reuse while no clip uses them.
     """
 
-    def __init__(self, device: Any = None, pinned: bool = True):
+    def __init__(self, device: Any = None, pinned: bool = True, pinned_idle_bytes: int = 1 << 30):
         self.device = kernels.resolve_device(device)
-        self.pool = PinnedPool() if pinned and self.device.is_cuda else None
+        self.pool = PinnedPool(pinned_idle_bytes) if pinned and self.device.is_cuda else None
 
     # --- public API ---------------------------------------------------------------------------
     def scene(self, frames: Sequence[Frame] | Frame) -> Scene:

@@ -159,7 +159,8 @@ def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | Non
     multiprocess = multiprocess_metrics(settings)
     common = dict(loader=loader, queue_size=settings.queue_size, max_batch=settings.max_batch,
                   batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
-                  retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0)
+                  retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0,
+                  pinned_idle_bytes=settings.pinned_idle_bytes)
     if len(devices) == 1:
         if settings.fail_worker:
             raise ValueError("fail_worker needs two or more devices (--devices)")

@@ -260,6 +260,7 @@ class ThreadExecutor(Executor):
             Without it (one device), those jobs are answered 500, as any other failure.
         fault_at_batch: testing aid: the device "fails" on this batch (1-based; warm-up is not a
             batch): the batch raises and the device probe fails from then on.
+        pinned_idle_bytes: page-locked host memory kept for reuse (CUDA; 0: ordinary memory).
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -267,8 +268,9 @@ class ThreadExecutor(Executor):
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0, index: int = 0,
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
-                 fault_at_batch: int | None = None):
+                 fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20):
         self._device_arg = device
+        self._pinned_idle_bytes = int(pinned_idle_bytes)
         self.metrics = metrics or Metrics()
         self._loader = loader
         self.queue_size = int(queue_size)
@@ -302,7 +304,7 @@ class ThreadExecutor(Executor):
         if self._thread is not None:
             return
         # Resolving the device here (not in the thread) makes a bad --device fail the startup.
-        self.aug = Augmentor(self._device_arg)
+        self.aug = Augmentor(self._device_arg, pinned=self._pinned_idle_bytes > 0, pinned_idle_bytes=self._pinned_idle_bytes)
         self._thread = threading.Thread(target=self._run, name=f"puzzles-warp-worker-{self.index}", daemon=True)
         self._thread.start()
 

@@ -66,7 +66,7 @@ class MultiExecutor(Executor):
             module docstring); 0 disables replication.
         fault_at_batch: testing aid, ``{worker index: batch number}``: that worker's device fails on
             that batch (see :class:`ThreadExecutor`).
-        queue_size, max_batch, batch_window_s, cache_bytes, retry_after_s, delay_s: each worker's, as
+        queue_size, max_batch, batch_window_s, cache_bytes, retry_after_s, delay_s, pinned_idle_bytes: each worker's, as
             in :class:`ThreadExecutor` (``queue_size`` and ``cache_bytes`` per device).
 
     Every worker always warms up (one after the other, :func:`~puzzles_warp.server.executor.warmup`):
@@ -77,7 +77,7 @@ class MultiExecutor(Executor):
     def __init__(self, devices: Sequence[str], *, metrics: Metrics | None = None,
                  loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
-                 retry_after_s: int = 1, delay_s: float = 0.0, replicate_load: int = 4,
+                 retry_after_s: int = 1, delay_s: float = 0.0, replicate_load: int = 4, pinned_idle_bytes: int = 512 << 20,
                  fault_at_batch: dict[int, int] | None = None):
         devices = [str(d) for d in devices]
         if not devices:
@@ -99,7 +99,8 @@ class MultiExecutor(Executor):
             ThreadExecutor(d, metrics=self.metrics.for_worker(i), loader=loader, queue_size=queue_size,
                            max_batch=max_batch, batch_window_s=batch_window_s, cache_bytes=cache_bytes,
                            retry_after_s=retry_after_s, warm=True, delay_s=delay_s, index=i,
-                           on_fault=self._on_fault, fault_at_batch=fault_at_batch.get(i))
+                           on_fault=self._on_fault, fault_at_batch=fault_at_batch.get(i),
+                           pinned_idle_bytes=pinned_idle_bytes)
             for i, d in enumerate(devices)
         ]
         for w in self._workers:

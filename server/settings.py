@@ -120,6 +120,11 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(30.0, ge=0.0)
     """On SIGTERM: how long in-flight requests may take to finish before connections are closed."""
 
+    pinned_idle_bytes: int = Field(512 << 20, ge=0)
+    """Page-locked host memory each device worker keeps for reuse between batches (clips leave a
+    GPU through it; 0: ordinary memory, slower). Page-locked memory cannot be swapped and counts
+    against the container's memory limit: with --http-workers N, up to N times this per GPU."""
+
     switch_interval_ms: float = Field(0.5, gt=0.0, le=100.0)
     """Python's thread switch interval in each serving process (Python's own default: 5). The
     worker's planning, the encoding threads and the event loop share one interpreter; a shorter

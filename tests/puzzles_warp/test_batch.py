@@ -87,3 +87,12 @@ def test_device_dust3r_views_match_the_host_ones(device, frames):
 
     views = default_collate([on_device[0], on_device[1]])
     assert views[0]["img"].shape == (2, 3, 32, 40)
+
+
+def test_staging_pool_only_on_cuda(device):
+    aug = Augmentor(device, pinned_idle_bytes=12345)
+    if device.startswith("cuda"):
+        assert aug.pool is not None and aug.pool.max_idle_bytes == 12345
+        assert Augmentor(device, pinned=False).pool is None
+    else:
+        assert aug.pool is None  # CPU outputs are never copied

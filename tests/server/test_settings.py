@@ -63,7 +63,7 @@ def test_switch_interval_applies_to_the_serving_process(monkeypatch):
         s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.25"])
         create_app(s)
         assert sys.getswitchinterval() == pytest.approx(0.00025)
-        assert Settings().switch_interval_ms == 0.5
+        assert Settings().switch_interval_ms == 0.5 and Settings().pinned_idle_bytes == 512 << 20
     finally:
         sys.setswitchinterval(before)
     with pytest.raises(Exception):
