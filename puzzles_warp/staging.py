@@ -84,7 +84,7 @@ class PinnedPool:
         if not all(a.is_contiguous for a in arrays):
             raise ValueError("to_host takes contiguous arrays")
         device = arrays[0].device
-        sizes = [a.capacity if a.size else 0 for a in arrays]
+        sizes = [a.size * wp.types.type_size_in_bytes(a.dtype) for a in arrays]
         offsets = np.concatenate([[0], np.cumsum([(s + 255) // 256 * 256 for s in sizes])]).astype(int)
         block = self._take(int(offsets[-1]))
         lease = _Lease(self, block, int(offsets[-1]))
