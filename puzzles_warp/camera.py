@@ -95,13 +95,13 @@ def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     n = np.asarray(axis, np.float64)
     theta = np.asarray(angle, np.float64)[..., None, None]
     nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
-    zero = np.zeros_like(nx)
-    skew = np.stack(
-        [np.stack([zero, -nz, ny], -1), np.stack([nz, zero, -nx], -1), np.stack([-ny, nx, zero], -1)], -2
-    )
-    eye = np.broadcast_to(np.eye(3), skew.shape)
+    skew = np.zeros(n.shape[:-1] + (3, 3))
+    skew[..., 0, 1], skew[..., 0, 2] = -nz, ny
+    skew[..., 1, 0], skew[..., 1, 2] = nz, -nx
+    skew[..., 2, 0], skew[..., 2, 1] = -ny, nx
     outer = n[..., :, None] * n[..., None, :]
-    return np.cos(theta) * eye + np.sin(theta) * skew + (1 - np.cos(theta)) * outer
+    ct = np.cos(theta)
+    return ct * np.eye(3) + np.sin(theta) * skew + (1 - ct) * outer
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -53,10 +53,13 @@ def valid_sat(valid: np.ndarray) -> np.ndarray:
 def box_valid_fraction(sat: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Fraction of valid pixels whose centres lie inside ``boxes [..., 4]`` (at least the nearest one)."""
     H, W = sat.shape[0] - 1, sat.shape[1] - 1
-    j0 = np.clip(np.ceil(boxes[..., 0]), 0, W - 1).astype(np.int64)
-    i0 = np.clip(np.ceil(boxes[..., 1]), 0, H - 1).astype(np.int64)
-    j1 = np.clip(np.ceil(boxes[..., 2]), 0, W).astype(np.int64)
-    i1 = np.clip(np.ceil(boxes[..., 3]), 0, H).astype(np.int64)
+    # np.minimum/np.maximum rather than np.clip: same values, a fraction of the call overhead
+    # (planning calls these per view on small arrays).
+    c = np.ceil(boxes)
+    j0 = np.minimum(np.maximum(c[..., 0], 0), W - 1).astype(np.int64)
+    i0 = np.minimum(np.maximum(c[..., 1], 0), H - 1).astype(np.int64)
+    j1 = np.minimum(np.maximum(c[..., 2], 0), W).astype(np.int64)
+    i1 = np.minimum(np.maximum(c[..., 3], 0), H).astype(np.int64)
     j1 = np.maximum(j1, j0 + 1)
     i1 = np.maximum(i1, i0 + 1)
     flat = sat.ravel()
@@ -67,8 +70,8 @@ def box_valid_fraction(sat: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU of boxes broadcast over leading dims (``[..., 4]``)."""
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    iw = np.maximum(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0)
+    ih = np.maximum(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0)
     inter = iw * ih
     area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
     area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
@@ -127,6 +130,9 @@ def sample_boxes(
     U_y = rng.uniform(view_keys, rng.BOX_POS_Y, K)
     U_ref = rng.uniform(view_keys, rng.BOX_REF, K)
     single_frame = len(np.unique(frame_of_clip)) == 1
+    rows = np.arange(B)
+    even = np.arange(K) % 2 == 0
+    cand = np.empty((B, K, 4))
     for m in range(M):
         u_scale, u_x, u_y = U_scale[:, m], U_x[:, m], U_y[:, m]
         if m == 0:
@@ -135,7 +141,7 @@ def sample_boxes(
             h = scale * h_max[:, None]
             u1 = -0.5 + u_x * (Ws[:, None] - w)
             v1 = -0.5 + u_y * (Hs[:, None] - h)
-            cand = np.stack([u1, v1, u1 + w, v1 + h], axis=-1)
+            cand[..., 0], cand[..., 1], cand[..., 2], cand[..., 3] = u1, v1, u1 + w, v1 + h
             cand_ref = np.full((B, K), -1)
             cand_iou = np.ones((B, K))
             cand_ok = np.ones((B, K), dtype=bool)
@@ -144,14 +150,14 @@ def sample_boxes(
             # earlier box otherwise (clips may come back to an earlier place).
             u_ref = U_ref[:, m]
             r = np.where(u_ref < 0.75, m - 1, np.minimum((u_ref - 0.75) / 0.25 * m, m - 1).astype(np.int64))
-            rbox = np.take_along_axis(boxes[:, :m], r[..., None].repeat(4, -1).astype(np.int64), axis=1)
+            rbox = boxes[rows[:, None], r.astype(np.int64)]  # [B, K, 4]
             rw = rbox[..., 2] - rbox[..., 0]
             # Scale near the reference's (large IoUs need similar sizes: IoU <= area ratio), half of
             # the candidates anywhere in the range so that zoom can still change along the clip.
-            ref_log = np.log(np.clip(rw / w_max[:, None], params.box_scale[0], params.box_scale[1]))
-            near = np.clip(ref_log + (u_scale * 2 - 1) * 0.35, log_lo, log_hi)
+            ref_log = np.log(np.minimum(np.maximum(rw / w_max[:, None], params.box_scale[0]), params.box_scale[1]))
+            near = np.minimum(np.maximum(ref_log + (u_scale * 2 - 1) * 0.35, log_lo), log_hi)
             wide = log_lo + (log_hi - log_lo) * u_scale
-            log_s = np.where(np.arange(K) % 2 == 0, near, wide)
+            log_s = np.where(even, near, wide)
             scale = np.exp(log_s)
             w = scale * w_max[:, None]
             h = scale * h_max[:, None]
@@ -161,9 +167,9 @@ def sample_boxes(
             # Centre offsets spanning every intersecting placement, then clamped into the frame.
             cx = rcx + (u_x * 2 - 1) * 0.5 * (rw + w)
             cy = rcy + (u_y * 2 - 1) * 0.5 * (rh + h)
-            cx = np.clip(cx, -0.5 + w / 2, Ws[:, None] - 0.5 - w / 2)
-            cy = np.clip(cy, -0.5 + h / 2, Hs[:, None] - 0.5 - h / 2)
-            cand = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], axis=-1)
+            cx = np.minimum(np.maximum(cx, -0.5 + w / 2), Ws[:, None] - 0.5 - w / 2)
+            cy = np.minimum(np.maximum(cy, -0.5 + h / 2), Hs[:, None] - 0.5 - h / 2)
+            cand[..., 0], cand[..., 1], cand[..., 2], cand[..., 3] = cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
             all_iou = iou(cand[:, :, None, :], boxes[:, None, :m, :])  # [B, K, m]
             lo, hi = schedule[m]
             in_range = (all_iou >= lo) & (all_iou <= hi)
@@ -171,7 +177,7 @@ def sample_boxes(
             # The earlier box that satisfies the schedule (or, failing that, the closest miss).
             miss = np.where(in_range, 0.0, np.minimum(np.abs(all_iou - lo), np.abs(all_iou - hi)))
             cand_ref = np.argmin(miss, axis=-1)
-            cand_iou = np.take_along_axis(all_iou, cand_ref[..., None], axis=-1)[..., 0]
+            cand_iou = all_iou[rows[:, None], np.arange(K)[None, :], cand_ref]
             cand_miss = np.min(miss, axis=-1)
 
         if single_frame:
@@ -189,7 +195,6 @@ def sample_boxes(
         else:
             score = cand_ok * 4.0 + good_depth * 2.0 + np.where(cand_ok, cand_vf, -cand_miss)
         pick = np.argmax(score, axis=-1)
-        rows = np.arange(B)
         boxes[:, m] = cand[rows, pick]
         ref[:, m] = cand_ref[rows, pick]
         ious[:, m] = cand_iou[rows, pick]

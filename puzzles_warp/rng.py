@@ -26,13 +26,23 @@ AFF_GATE, AFF_ROT, AFF_SHIFT, AFF_SCALE, PERSP_GATE, PERSP = 30, 31, 32, 33, 34,
 GROUP_SPLIT = 40
 
 
+_MASK64 = (1 << 64) - 1
+
+
+def _const(v: int) -> np.uint64:
+    return np.uint64(v & _MASK64)
+
+
 def mix64(x: np.ndarray) -> np.ndarray:
     """splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
     x = np.asarray(x, dtype=np.uint64)
-    with np.errstate(over="ignore"):
-        x = (x ^ (x >> _S30)) * _M1
-        x = (x ^ (x >> _S27)) * _M2
-        return x ^ (x >> _S31)
+    shape = x.shape
+    # On arrays of one dimension or more NumPy's integer arithmetic wraps silently; only 0-d
+    # arrays, which compute as scalars, would warn. No np.errstate (its cost dominates here).
+    x = x.reshape(-1)
+    x = (x ^ (x >> _S30)) * _M1
+    x = (x ^ (x >> _S27)) * _M2
+    return (x ^ (x >> _S31)).reshape(shape)
 
 
 def clip_keys(seeds) -> np.ndarray:
@@ -47,20 +57,18 @@ def clip_keys(seeds) -> np.ndarray:
 def view_keys(clip_key: np.ndarray, num_views: int) -> np.ndarray:
     """Keys ``[B, M]`` of the views of each clip."""
     m = np.arange(num_views, dtype=np.uint64) + np.uint64(1)
-    with np.errstate(over="ignore"):
-        return mix64(np.asarray(clip_key, np.uint64)[..., None] ^ (m * _GOLDEN))
+    return mix64(np.asarray(clip_key, np.uint64)[..., None] ^ (m * _GOLDEN))
 
 
 def uniform(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Uniform floats in ``[0, 1)``: shape ``keys.shape`` (n None) or ``keys.shape + (n,)``."""
     keys = np.asarray(keys, np.uint64)
-    with np.errstate(over="ignore"):
-        k = mix64(keys ^ (np.uint64(stream) * _M2))
-        if n is None:
-            h = mix64(k + _GOLDEN)
-        else:
-            c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
-            h = mix64(k[..., None] + c)
+    k = mix64(keys ^ _const(stream * int(_M2)))
+    if n is None:
+        h = mix64((k.reshape(-1) + _GOLDEN).reshape(k.shape))
+    else:
+        c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
+        h = mix64(k[..., None] + c)
     return (h >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
