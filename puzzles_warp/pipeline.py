@@ -38,8 +38,8 @@ EXACT_TOL = 1e-4
 MAX_TAPS = 4
 MAX_AUTO_RADIUS = 4
 CULL_SPLAT = True
-"""Splat each rendered view's frames only over the rows that can reach it (:meth:`_Plan._row_bands`);
-switching it off changes no output (a test pins that), only the work."""
+"""On the CPU, splat each rendered view's frames only over the rows that can reach it
+(:meth:`_Plan._row_bands`); switching it off changes no output (a test pins that), only the work."""
 
 
 @dataclass
@@ -526,15 +526,27 @@ class _Plan:
     def _splat_ranges(self, ss: np.ndarray, radius: np.ndarray, coarse: np.ndarray) -> np.ndarray:
         """Point ranges ``[S, R, 2]`` that rendered views ``ss`` splat: their frame's points, or
         every frame's (union cloud, Clips-to-Clips); only the half-resolution prefix for views
-        that see the source downscaled; and of each frame only the band of rows that can reach
-        the view (:meth:`_row_bands`), two ranges a frame (one per segment of the cloud)."""
+        that see the source downscaled; on the CPU, of each frame only the band of rows that can
+        reach the view (:meth:`_row_bands`), two ranges a frame (one per segment of the cloud)."""
         scene = self.scene
         S, N, H = len(ss), scene.num_frames, scene.height
         own = self.frame_of[ss]
         union = self.union[ss]
+        if not (CULL_SPLAT and scene.device.is_cpu):
+            # Whole frames, one range each. On CUDA the splat is ~5 % of the device time, and the
+            # bands' host work (~0.4 ms a batch) would cost more than the points they save.
+            full = np.where(coarse[:, None, None], scene.coarse_range[None], scene.point_range[None])  # [S, N, 2]
+            rows = np.arange(S)
+            if not union.any():
+                return np.ascontiguousarray(full[rows, own][:, None, :], dtype=np.int32)
+            ranges = full.copy()
+            alone = ~union
+            ranges[alone, :, 1] = ranges[alone, :, 0]  # empty ranges (start, start) ...
+            ranges[rows[alone], own[alone]] = full[rows[alone], own[alone]]  # ... but their own frame
+            return np.ascontiguousarray(ranges, dtype=np.int32)
         frames = np.arange(N)[None, :] if union.any() else own[:, None]  # [S or 1, F]
         frames = np.broadcast_to(frames, (S, frames.shape[1]))
-        band = self._row_bands(ss, radius) if CULL_SPLAT else np.tile(np.array([0, H - 1]), (S, N, 1))
+        band = self._row_bands(ss, radius)
         band = np.take_along_axis(band, frames[..., None], axis=1)  # [S, F, 2]
         lo = np.clip(band[..., 0], 0, H)
         hi = np.maximum(np.clip(band[..., 1] + 1, 0, H), lo)
