@@ -366,8 +366,9 @@ def agreement(
     arrays = (depth, K, camera_pose, source_index, src_depth, src_K, src_pose, neighbourhood)
     dev = call_device(device, *arrays)
     as_warp = any_warp(*arrays)
-    agree_out = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
-    err_out = wp.zeros((V, H, W), dtype=float, device=dev)
+    # The kernel writes every pixel of both: no initialisation (no memset on the hot path).
+    agree_out = wp.empty((V, H, W), dtype=wp.bool, device=dev)
+    err_out = wp.empty((V, H, W), dtype=float, device=dev)
     stats = wp.zeros((V, 4), dtype=float, device=dev)
     if V * H * W > 0:
         if per_pixel:

@@ -254,9 +254,10 @@ def resample(
 
     dev = call_device(device, rgb, depth, homography, frame_index, taps)
     as_warp = any_warp(rgb, depth, homography, frame_index, taps)
-    out_rgb = wp.zeros((V, H, W), dtype=wp.vec3ub, device=dev)
-    out_depth = wp.zeros((V, H, W), dtype=float, device=dev)
-    out_valid = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
+    # The kernel writes every pixel of all three: no initialisation (no memset on the hot path).
+    out_rgb = wp.empty((V, H, W), dtype=wp.vec3ub, device=dev)
+    out_depth = wp.empty((V, H, W), dtype=float, device=dev)
+    out_valid = wp.empty((V, H, W), dtype=wp.bool, device=dev)
     if V * H * W > 0:
         wp.launch(
             _resample_kernel,

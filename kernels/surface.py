@@ -548,16 +548,24 @@ def resolve_surface(
     if tuple(pshape[1:3]) != (max(dims["Hs"] - 1, 0), max(dims["Ws"] - 1, 0)):
         raise ValueError(f"planes: cells {tuple(pshape[1:3])} do not match frames of {dims['Hs']}x{dims['Ws']}")
     bg = wp.vec3ub(*(int(b) for b in background))
-    depth = wp.zeros((V, H, W), dtype=wp.float32, device=dev)
-    # Sources without cells (1-pixel rows or columns) have no surface: everything stays empty.
-    rgb = wp.full((V, H, W), bg, dtype=wp.vec3ub, device=dev)
-    valid = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
-    source = wp.full((V, H, W), -1, dtype=wp.int32, device=dev)
+    launch = V * H * W > 0 and dims["Hs"] > 1 and dims["Ws"] > 1
+    if launch:
+        # The kernel writes every pixel of all four: no initialisation.
+        depth = wp.empty((V, H, W), dtype=wp.float32, device=dev)
+        rgb = wp.empty((V, H, W), dtype=wp.vec3ub, device=dev)
+        valid = wp.empty((V, H, W), dtype=wp.bool, device=dev)
+        source = wp.empty((V, H, W), dtype=wp.int32, device=dev)
+    else:
+        # Sources without cells (1-pixel rows or columns) have no surface: everything is empty.
+        depth = wp.zeros((V, H, W), dtype=wp.float32, device=dev)
+        rgb = wp.full((V, H, W), bg, dtype=wp.vec3ub, device=dev)
+        valid = wp.zeros((V, H, W), dtype=wp.bool, device=dev)
+        source = wp.full((V, H, W), -1, dtype=wp.int32, device=dev)
     if isinstance(planes, wp.array):
         planes_w = planes
     else:
         planes_w = wp.array(np.ascontiguousarray(planes, np.float32), dtype=wp.vec4, device=dev)
-    if V * H * W > 0 and dims["Hs"] > 1 and dims["Ws"] > 1:
+    if launch:
         wp.launch(
             _resolve_kernel,
             dim=(V, H, W),
