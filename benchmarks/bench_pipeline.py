@@ -33,7 +33,6 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--json", default=None)
     ap.add_argument("--profile", default="", help="CUDA only: batch sizes whose per-kernel device time is listed")
-    ap.add_argument("--resolve-blocks", default="", help="CUDA only: block sizes of the surface pass to compare (batch 64)")
     args = ap.parse_args(argv)
     wp.init()
     devices = args.devices.split(",") if args.devices else ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
@@ -89,14 +88,6 @@ def main(argv=None) -> int:
             s1 = aug.scene(frames[0])
             for B in (int(b) for b in args.profile.split(",")):
                 prof += profile(aug, s1, p8, B, seeds)
-            if args.resolve_blocks:
-                from puzzles_warp.kernels import surface
-
-                for bd in (int(b) for b in args.resolve_blocks.split(",")):
-                    surface.RESOLVE_BLOCK_DIM = bd
-                    r = [x for x in profile(aug, s1, p8, 64, seeds) if x["activity"].startswith("forward kernel _resolve")]
-                    prof.append({**r[0], "activity": f"surface pass, block_dim {bd}"})
-                surface.RESOLVE_BLOCK_DIM = 256
     print()
     print("devices:", ", ".join(f"{d} = {device_name(d)}" for d in devices), gpu_info())
     print(table([r for r in rows if "clips/s" in r], ["device", "pipeline", "batch", "clips/s", "ms/clip", "plan ms/clip"]))

@@ -108,7 +108,7 @@ async def _drive(client: httpx.AsyncClient, path: str, body_of, concurrency: int
 
 
 def _client_process(url: str, headers: dict, timeout: float, path: str, body_extra: dict, concurrency: int,
-                    duration: float, max_requests: int, first_seed: int, start, result) -> None:
+                    duration: float, max_requests: int, first_seed: int, start, ready, result) -> None:
     """One load-generating process (``--client-procs``): its own event loop and connections."""
 
     def body_of(seed: int) -> bytes:
@@ -119,10 +119,26 @@ def _client_process(url: str, headers: dict, timeout: float, path: str, body_ext
         async with httpx.AsyncClient(base_url=url, headers=headers, limits=limits, timeout=timeout) as client:
             # Open the connections before the common start, so that the level measures requests.
             await asyncio.gather(*(client.get("/healthz") for _ in range(concurrency)))
+            ready.put(first_seed)
             await asyncio.get_running_loop().run_in_executor(None, start.wait)
             return await _drive(client, path, body_of, concurrency, duration, max_requests, itertools.count(first_seed))
 
     result.put(asyncio.run(go()))
+
+
+def _collect(queue, children, timeout: float) -> list:
+    """One item from each child's queue, failing fast if a child died before sending it."""
+    import queue as q
+
+    out, end = [], time.monotonic() + timeout
+    while len(out) < len(children):
+        try:
+            out.append(queue.get(timeout=0.5))
+        except q.Empty:
+            dead = [ch.exitcode for ch in children if ch.exitcode not in (None, 0)]
+            if dead or time.monotonic() > end:
+                raise SystemExit(f"load-generating processes failed (exit codes {dead}) or timed out")
+    return out
 
 
 async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
@@ -137,24 +153,29 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        start, result = ctx.Event(), ctx.Queue()
+        start, ready, result = ctx.Event(), ctx.Queue(), ctx.Queue()
         shares = [concurrency // procs + (i < concurrency % procs) for i in range(procs)]
         base = next(seeds) * 1_000_000_000  # distinct from every other level's seeds
         children = [
             ctx.Process(target=_client_process, args=(url, headers or {}, timeout, path, body_extra or {}, n, duration,
-                                                      max(1, max_requests // procs), base + i * 10_000_000, start, result))
+                                                      max(1, max_requests // procs), base + i * 10_000_000, start, ready, result))
             for i, n in enumerate(shares) if n
         ]
         for ch in children:
             ch.start()
-        await asyncio.sleep(0.5 + 0.1 * len(children))  # interpreters start and connect
-        t0 = time.perf_counter()
-        start.set()
-        raws = [await asyncio.get_running_loop().run_in_executor(None, result.get, True, duration + timeout + 120)
-                for _ in children]
-        elapsed = time.perf_counter() - t0
-        for ch in children:
-            ch.join(timeout=30)
+        loop = asyncio.get_running_loop()
+        try:
+            # Every child has started and opened its connections before the level's clock starts.
+            await loop.run_in_executor(None, _collect, ready, children, 120)
+            t0 = time.perf_counter()
+            start.set()
+            raws = await loop.run_in_executor(None, _collect, result, children, duration + timeout + 120)
+            elapsed = time.perf_counter() - t0
+        finally:
+            for ch in children:
+                ch.join(timeout=30 if start.is_set() else 0)
+                if ch.is_alive():
+                    ch.terminate()
     after = _batch_totals((await client.get("/metrics")).text)
     latencies = sorted(x for r in raws for x in r["latencies"])
     errors: Counter = Counter()

@@ -79,18 +79,22 @@ class ClipBatch:
     def torch(self) -> dict[str, Any]:
         """The batch as torch tensors on its device: ``rgb`` ``[V, H, W, 3]`` uint8, ``depth``,
         ``valid`` (zero-copy views of the device arrays), ``K``, ``camera_pose`` and ``offsets``
-        (small, copied to the device)."""
+        (small, copied). On CUDA, Warp's work on the batch has finished when this returns, so
+        the tensors may be read on any torch stream."""
         import torch
 
+        if self.device.is_cuda:
+            wp.synchronize_stream(wp.get_stream(self.device))
         dev = wp.device_to_torch(self.device)
         V, H, W = self.depth.shape
         return {
             "rgb": wp.to_torch(self.rgb, requires_grad=False).reshape(V, H, W, 3),
             "depth": wp.to_torch(self.depth, requires_grad=False),
             "valid": wp.to_torch(self.valid, requires_grad=False),
-            "K": torch.from_numpy(self.K).to(dev),
-            "camera_pose": torch.from_numpy(self.camera_pose).to(dev),
-            "offsets": torch.from_numpy(self.offsets).to(dev),
+            # Copies, also on the CPU: the plan keeps using its arrays.
+            "K": torch.tensor(self.K, device=dev),
+            "camera_pose": torch.tensor(self.camera_pose, device=dev),
+            "offsets": torch.tensor(self.offsets, device=dev),
         }
 
     def to_dust3r_views(self, dataset: str = "puzzles", label: str | None = None) -> list[list[dict]]:
@@ -110,7 +114,7 @@ class ClipBatch:
             return []
         t = self.torch()
         V, H, W = self.depth.shape
-        img = t["rgb"].permute(0, 3, 1, 2).to(torch.float32) / 127.5 - 1.0
+        img = (t["rgb"].permute(0, 3, 1, 2).to(torch.float32) / 127.5 - 1.0).contiguous()
         z = t["depth"]
         K, T = t["K"], t["camera_pose"]
         u = torch.arange(W, device=z.device, dtype=torch.float32)[None, None, :]

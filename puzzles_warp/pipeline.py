@@ -550,9 +550,9 @@ class _Plan:
         band = np.take_along_axis(band, frames[..., None], axis=1)  # [S, F, 2]
         lo = np.clip(band[..., 0], 0, H)
         hi = np.maximum(np.clip(band[..., 1] + 1, 0, H), lo)
-        rs = scene.row_start[frames]  # [S, F, 2, H + 1]
-        seg_lo = np.take_along_axis(rs, np.broadcast_to(lo[..., None, None], rs.shape[:3] + (1,)), axis=3)[..., 0]
-        seg_hi = np.take_along_axis(rs, np.broadcast_to(hi[..., None, None], rs.shape[:3] + (1,)), axis=3)[..., 0]
+        seg = np.arange(2)
+        seg_lo = scene.row_start[frames[..., None], seg, lo[..., None]]  # [S, F, 2]
+        seg_hi = scene.row_start[frames[..., None], seg, hi[..., None]]
         # Not splatted: the other frames of an Image-to-Clips view; the full-resolution segment
         # of a view that splats the half-resolution prefix only.
         keep = union[:, None] | (frames == own[:, None])

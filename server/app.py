@@ -6,7 +6,6 @@ import asyncio
 import hmac
 import logging
 import os
-import sys
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Callable
@@ -215,7 +214,6 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     from .routes import clips, health, scenes
 
     settings = settings if settings is not None else Settings()
-    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     # HTTP worker children share the store: its leftovers were cleaned once, by the supervisor.
     store = SceneStore(settings.store, clean=settings.http_workers == 1) if settings.store is not None else None
     service_box: list[Service] = []

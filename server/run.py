@@ -141,6 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
 
+    # A serving process's setting (not create_app's: an app embedded elsewhere keeps its host's).
+    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     try:
         app = create_app(settings)
     except ValueError as e:  # settings that only the device list can judge (fail_worker)

@@ -94,6 +94,7 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, index:
     from .run import DrainingServer, configure_logging, uvicorn_config
 
     configure_logging(settings)
+    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     try:
         app = create_app(settings)
     except ValueError as e:  # settings that only the device list can judge (fail_worker)

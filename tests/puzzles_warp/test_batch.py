@@ -71,6 +71,7 @@ def test_device_dust3r_views_match_the_host_ones(device, frames):
     on_device = batch.to_dust3r_views(label="room")
     on_host = [c.to_dust3r_views(label="room") for c in batch.clips()]
     assert len(on_device) == 2 and [len(c) for c in on_device] == [4, 4]
+    assert all(v["img"].is_contiguous() for c in on_device for v in c)
     for dc, hc in zip(on_device, on_host):
         for d, h in zip(dc, hc):
             assert set(d) == set(h)

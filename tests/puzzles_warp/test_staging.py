@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import threading
 
 import numpy as np
 import pytest
@@ -38,31 +39,55 @@ def test_empty_and_no_arrays(device):
     assert e.shape == (0, 4) and e.dtype == np.float32
 
 
-def test_block_reused_only_after_release(arrays):
+def test_block_reused_only_after_release(arrays, device):
     host, dev = arrays
     pool = PinnedPool()
     first = pool.to_host(dev)
     keep = first[0][1:2]  # a view of a view keeps the block leased
     del first
     gc.collect()
-    second = pool.to_host(dev)
+    other = [wp.array(h[::-1].copy(), dtype=d.dtype, device=device) for h, d in zip(host, dev)]
+    second = pool.to_host(other)  # different data: a reused block would overwrite `keep`
     assert pool.allocated == 2
     np.testing.assert_array_equal(keep, host[0][1:2])
+    np.testing.assert_array_equal(second[0], host[0][::-1])
     del keep, second
     gc.collect()
     for _ in range(3):
         again = pool.to_host(dev)
         np.testing.assert_array_equal(again[1], host[1])
         del again
-    assert pool.allocated == 2
+    assert pool.allocated == 2 and pool.idle_bytes > 0
 
 
-def test_idle_limit(arrays):
-    _, dev = arrays
+def test_over_the_idle_cap_copies_into_ordinary_memory(arrays):
+    host, dev = arrays
     pool = PinnedPool(max_idle_bytes=0)
     for _ in range(3):
-        pool.to_host(dev)
-    assert pool.allocated == 3
+        out = pool.to_host(dev)
+        for want, got in zip(host, out):
+            np.testing.assert_array_equal(got, want)
+    assert pool.allocated == 0 and pool.idle_bytes == 0
+
+
+def test_release_never_blocks(arrays):
+    """A lease may be freed while the pool's lock is held (a garbage collection run inside the
+    pool's critical section): the release must not wait for the lock."""
+    _, dev = arrays
+    pool = PinnedPool()
+    out = pool.to_host(dev)
+    done = threading.Event()
+
+    def release_under_lock():
+        with pool._lock:
+            out.clear()  # drops the last references: the lease's __del__ runs here
+            done.set()
+
+    t = threading.Thread(target=release_under_lock, daemon=True)
+    t.start()
+    t.join(timeout=10)
+    assert done.is_set(), "releasing a lease under the pool's lock deadlocked"
+    assert pool.idle_bytes > 0  # the block came back on the next use of the pool
 
 
 def test_non_contiguous_rejected(device):

@@ -55,19 +55,23 @@ def test_every_field_is_an_option_with_help():
         assert f"PUZZLES_WARP_{name.upper()}" in options[name].help
 
 
-def test_switch_interval_applies_to_the_serving_process(monkeypatch):
+def test_switch_interval_is_the_serving_process_setting():
+    """The serving entry points set it (checked in a real server process); building an app in
+    process leaves the host's interpreter alone."""
     from puzzles_warp.server.app import create_app
 
     before = sys.getswitchinterval()
-    try:
-        s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.25"])
-        create_app(s)
-        assert sys.getswitchinterval() == pytest.approx(0.00025)
-        assert Settings().switch_interval_ms == 0.5 and Settings().pinned_idle_bytes == 512 << 20
-    finally:
-        sys.setswitchinterval(before)
+    s, _ = run.load_settings(["--device", "cpu", "--no-warmup", "--switch-interval-ms", "0.25"])
+    create_app(s)
+    assert sys.getswitchinterval() == before
+    assert Settings().switch_interval_ms == 0.5 and Settings().pinned_idle_bytes == 512 << 20
     with pytest.raises(Exception):
         run.load_settings(["--switch-interval-ms", "0"])
+    code = ("import sys; from puzzles_warp.server import run; "
+            "run.uvicorn_config = lambda app, s: (_ for _ in ()).throw(SystemExit(int(sys.getswitchinterval() * 1e6)))\n"
+            "run.main(['--device', 'cpu', '--no-warmup', '--switch-interval-ms', '0.25'])")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 250, proc.stderr[-2000:]
 
 
 @pytest.mark.parametrize("argv", [["--device", "gpu"], ["--port", "70000"], ["--queue-size", "0"], ["--port", "x"],
