@@ -122,8 +122,10 @@ class Settings(BaseSettings):
 
     pinned_idle_bytes: int = Field(512 << 20, ge=0)
     """Page-locked host memory each device worker keeps for reuse between batches (clips leave a
-    GPU through it; 0: ordinary memory, slower). Page-locked memory cannot be swapped and counts
-    against the container's memory limit: with --http-workers N, up to N times this per GPU."""
+    GPU through it; 0: ordinary memory, slower). A batch whose outputs need a larger block is
+    copied into ordinary memory. Page-locked memory cannot be swapped and counts against the
+    container's memory limit: besides what is kept, the batches whose clips are still being
+    encoded hold theirs; with --http-workers N, all of it N times per GPU."""
 
     switch_interval_ms: float = Field(0.5, gt=0.0, le=100.0)
     """Python's thread switch interval in each serving process (Python's own default: 5). The
