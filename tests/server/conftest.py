@@ -136,6 +136,31 @@ def same_clip(a: bytes, b: bytes) -> bool:
     return True
 
 
+def read_response(sock) -> bytes:
+    """One HTTP/1.1 response with a Content-Length body, read to its end (headers and body may
+    arrive in separate segments; a reset connection ends it)."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        try:
+            chunk = sock.recv(65536)
+        except ConnectionResetError:
+            break
+        if not chunk:
+            return data
+        data += chunk
+    head, _, rest = data.partition(b"\r\n\r\n")
+    length = next((int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")), 0)
+    while len(rest) < length:
+        try:
+            chunk = sock.recv(65536)
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        rest += chunk
+    return head + b"\r\n\r\n" + rest
+
+
 @pytest.fixture(scope="session")
 def h():
     """The helpers above, for test modules (conftest is not importable under --import-mode=importlib)."""
@@ -144,4 +169,4 @@ def h():
     return types.SimpleNamespace(TOKEN=TOKEN, AUTH=AUTH, PARAMS=PARAMS, LIMITS=LIMITS, upload=upload,
                                  clip_request=clip_request, assert_error=assert_error, request_counts=request_counts, server_errors=server_errors, faults=faults,
                                  metric=metric, views_consistent=views_consistent,
-                                 same_clip=same_clip)
+                                 same_clip=same_clip, read_response=read_response)

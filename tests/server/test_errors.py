@@ -301,7 +301,7 @@ def test_body_limit_is_enforced_while_reading(server, h):
     with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
         t0 = time.monotonic()
         s.sendall(head + b"\r\nContent-Length: 1000000000\r\n\r\n" + b"x" * 1000)
-        reply = s.recv(65536)
+        reply = h.read_response(s)
         assert reply.startswith(b"HTTP/1.1 413"), reply[:200]
         assert time.monotonic() - t0 < 5
         assert b'"code":"body_too_large"' in reply

@@ -93,24 +93,6 @@ def test_client_retries_through_429_and_gets_the_same_clips(slow, slow_scene, fr
         assert h.faults(c.get("/metrics").text) == {}
 
 
-def _read_response(sock: socket.socket) -> bytes:
-    """One HTTP/1.1 response with a Content-Length body, read to its end."""
-    data = b""
-    while b"\r\n\r\n" not in data:
-        chunk = sock.recv(65536)
-        if not chunk:
-            return data
-        data += chunk
-    head, _, rest = data.partition(b"\r\n\r\n")
-    length = next((int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:")), 0)
-    while len(rest) < length:
-        chunk = sock.recv(65536)
-        if not chunk:
-            break
-        rest += chunk
-    return head + b"\r\n\r\n" + rest
-
-
 def test_sigterm_drains_in_flight_and_queued_requests(frames1, h):
     proc = ServerProcess(SLOW + ["--drain-timeout-s", "20"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}).start()
     try:
@@ -139,7 +121,7 @@ def test_sigterm_drains_in_flight_and_queued_requests(frames1, h):
         proc.signal()
         time.sleep(0.3)
         partial.sendall(body[10:])
-        reply = _read_response(partial)
+        reply = h.read_response(partial)
         partial.close()
         assert reply.startswith(b"HTTP/1.1 503"), reply[:300]
         assert b"retry-after: 1" in reply.lower() and b'"code":"draining"' in reply
