@@ -129,16 +129,18 @@ class Augmentor:
         keys_all = select_keyframes(O, params.eta, params.tau, params.rho)
         keys = subsample_keys(keys_all, params.num_views)
         specs = []
-        for s in seeds:
-            u = rng.uniform(rng.clip_keys([s]), rng.GROUP_SPLIT, len(keys))[0]
+        splits = rng.uniform(rng.clip_keys(seeds), rng.GROUP_SPLIT, len(keys)) if seeds else []
+        overlap = np.round(O.astype(np.float64), 6).tolist()
+        for s, u in zip(seeds, splits):
             sizes = split_views(params.num_views, len(keys), u)
             specs.append(
                 _Spec(
                     seed=s,
                     groups=list(zip(keys, sizes)),
                     union=scene.num_frames > 1,
+                    # Each clip its own lists: a caller editing one clip's metadata edits only it.
                     meta={"keyframes": [int(k) for k in keys], "keyframes_selected": [int(k) for k in keys_all],
-                          "overlap_matrix": np.round(O.astype(np.float64), 6).tolist()},
+                          "overlap_matrix": [row[:] for row in overlap]},
                 )
             )
         return self._synthesize(scene, params, specs, "clips_to_clips")
@@ -229,9 +231,11 @@ class _Plan:
         # Views of all clips, flattened; keys depend only on (seed, view index in its clip).
         clip_of, m_of, frame_of, keys, group_slices = [], [], [], [], []
         offset = 0
+        sizes = [sum(n for _, n in spec.groups) for spec in specs]
+        # One draw for every clip: a view's key depends on its clip's seed and its index only.
+        clip_view_keys = rng.view_keys(rng.clip_keys([spec.seed for spec in specs]), max(sizes))
         for c, spec in enumerate(specs):
-            M = sum(n for _, n in spec.groups)
-            vk = rng.view_keys(rng.clip_keys([spec.seed]), M)[0]
+            vk = clip_view_keys[c]
             m = 0
             for f, n in spec.groups:
                 group_slices.append((offset, n, f))
@@ -479,7 +483,7 @@ class _Plan:
             f = self.frame_of[ss]
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
-            wK, wP, _ = _cameras_on(device, K32[ss], P32[ss], f)
+            wK, wP = _cameras_on(device, K32[ss], P32[ss])
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, wK, wP, Hout, Wout, radius=radius,
                 point_ranges=np.ascontiguousarray(ranges, dtype=np.int32), return_index=True, device=device,
@@ -735,13 +739,13 @@ class _Plan:
         return clips
 
 
-def _cameras_on(device, K: np.ndarray, pose: np.ndarray, frames: np.ndarray) -> tuple[wp.array, wp.array, wp.array]:
-    """Views' intrinsics, poses and source frames as device arrays, one copy each."""
-    return (
+def _cameras_on(device, K: np.ndarray, pose: np.ndarray, frames: np.ndarray | None = None) -> tuple[wp.array, ...]:
+    """Views' intrinsics and poses (and source frames, when given) as device arrays, one copy each."""
+    out = (
         wp.array(np.ascontiguousarray(K, np.float32), dtype=wp.mat33, device=device),
         wp.array(np.ascontiguousarray(pose, np.float32), dtype=wp.mat44, device=device),
-        wp.array(frames.astype(np.int32), dtype=wp.int32, device=device),
     )
+    return out if frames is None else out + (wp.array(frames.astype(np.int32), dtype=wp.int32, device=device),)
 
 
 def _np(a: Any) -> np.ndarray:
