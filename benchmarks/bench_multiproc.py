@@ -18,6 +18,7 @@ import multiprocessing as mp
 import sys
 import time
 
+from children import collect
 from common import device_name, gpu_info, save, table
 
 
@@ -56,22 +57,6 @@ def _child(device: str, out: str, frames: int, batch: int, duration: float, inde
     result.put((index, n, time.perf_counter() - t0))
 
 
-def _collect(queue, procs, n: int, timeout: float) -> list:
-    """n items from the children's queue, failing fast (not after the timeout) if one died."""
-    import queue as q
-    import time as t
-
-    out, end = [], t.monotonic() + timeout
-    while len(out) < n:
-        try:
-            out.append(queue.get(timeout=1.0))
-        except q.Empty:
-            dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
-            if dead or t.monotonic() > end:
-                raise RuntimeError(f"benchmark processes failed (exit codes {dead}) or timed out")
-    return out
-
-
 def run(device: str, out: str, frames: int, procs: int, batch: int, duration: float) -> dict:
     ctx = mp.get_context("spawn")
     ready, result, start = ctx.Queue(), ctx.Queue(), ctx.Event()
@@ -79,9 +64,9 @@ def run(device: str, out: str, frames: int, procs: int, batch: int, duration: fl
     for p in ps:
         p.start()
     try:
-        _collect(ready, ps, len(ps), 600)
+        collect(ready, ps, 600)
         start.set()
-        res = _collect(result, ps, len(ps), 600 + duration)
+        res = collect(result, ps, 600 + duration)
     finally:
         for p in ps:
             if p.is_alive() and not start.is_set():

@@ -107,12 +107,17 @@ async def _drive(client: httpx.AsyncClient, path: str, body_of, concurrency: int
     return {"latencies": latencies, "errors": dict(errors), "pids": sorted(pids), "sent": sent, "bytes": nbytes}
 
 
+def clip_body(seed: int, fields: dict) -> bytes:
+    """JSON body of one clip request: the seed and the level's fixed fields (params, depth dtype)."""
+    return json.dumps({"seed": seed, **fields}, separators=(",", ":")).encode()
+
+
 def _client_process(url: str, headers: dict, timeout: float, path: str, body_extra: dict, concurrency: int,
                     duration: float, max_requests: int, first_seed: int, start, ready, result) -> None:
     """One load-generating process (``--client-procs``): its own event loop and connections."""
 
     def body_of(seed: int) -> bytes:
-        return json.dumps({"seed": seed, **body_extra}, separators=(",", ":")).encode()
+        return clip_body(seed, body_extra)
 
     async def go() -> dict:
         limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
@@ -126,21 +131,6 @@ def _client_process(url: str, headers: dict, timeout: float, path: str, body_ext
     result.put(asyncio.run(go()))
 
 
-def _collect(queue, children, timeout: float) -> list:
-    """One item from each child's queue, failing fast if a child died before sending it."""
-    import queue as q
-
-    out, end = [], time.monotonic() + timeout
-    while len(out) < len(children):
-        try:
-            out.append(queue.get(timeout=0.5))
-        except q.Empty:
-            dead = [ch.exitcode for ch in children if ch.exitcode not in (None, 0)]
-            if dead or time.monotonic() > end:
-                raise SystemExit(f"load-generating processes failed (exit codes {dead}) or timed out")
-    return out
-
-
 async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
                     max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
                     timeout: float = 30.0, body_extra: dict | None = None) -> dict:
@@ -151,6 +141,8 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
         elapsed = time.perf_counter() - t0
     else:
         import multiprocessing as mp
+
+        from children import collect  # beside this script (run as one, its folder is on sys.path)
 
         ctx = mp.get_context("spawn")
         start, ready, result = ctx.Event(), ctx.Queue(), ctx.Queue()
@@ -166,10 +158,10 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
         loop = asyncio.get_running_loop()
         try:
             # Every child has started and opened its connections before the level's clock starts.
-            await loop.run_in_executor(None, _collect, ready, children, 120)
+            await loop.run_in_executor(None, collect, ready, children, 120)
             t0 = time.perf_counter()
             start.set()
-            raws = await loop.run_in_executor(None, _collect, result, children, duration + timeout + 120)
+            raws = await loop.run_in_executor(None, collect, result, children, duration + timeout + 120)
             elapsed = time.perf_counter() - t0
         finally:
             for ch in children:
@@ -227,7 +219,7 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         path = f"/v1/scenes/{scene['id']}/clips"
 
         def body_of(seed: int) -> bytes:
-            return json.dumps({"seed": seed, "params": params, **extra}, separators=(",", ":")).encode()
+            return clip_body(seed, {"params": params, **extra})
 
         probe = await client.post(path, content=body_of(0))
         if probe.status_code != 200:

@@ -161,6 +161,20 @@ def read_response(sock) -> bytes:
     return head + b"\r\n\r\n" + rest
 
 
+def run_executor(ex, coro_fn):
+    """Start an executor, await ``coro_fn()`` on a fresh event loop, then close it (drain 30 s)."""
+    import asyncio
+
+    async def main():
+        ex.start()
+        try:
+            return await coro_fn()
+        finally:
+            await ex.close(30)
+
+    return asyncio.run(main())
+
+
 @pytest.fixture(scope="session")
 def h():
     """The helpers above, for test modules (conftest is not importable under --import-mode=importlib)."""
@@ -169,4 +183,4 @@ def h():
     return types.SimpleNamespace(TOKEN=TOKEN, AUTH=AUTH, PARAMS=PARAMS, LIMITS=LIMITS, upload=upload,
                                  clip_request=clip_request, assert_error=assert_error, request_counts=request_counts, server_errors=server_errors, faults=faults,
                                  metric=metric, views_consistent=views_consistent,
-                                 same_clip=same_clip, read_response=read_response)
+                                 same_clip=same_clip, read_response=read_response, run_executor=run_executor)

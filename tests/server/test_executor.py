@@ -26,23 +26,12 @@ def _sample(ex: ThreadExecutor, name: str, **labels) -> float:
     return ex.metrics.registry.get_sample_value(name, labels) or 0.0
 
 
-def _run(ex: ThreadExecutor, coro_fn):
-    async def main():
-        ex.start()
-        try:
-            return await coro_fn()
-        finally:
-            await ex.close(30)
-
-    return asyncio.run(main())
-
-
 @pytest.fixture(scope="module")
 def scenes():
     return {"a" * 32: sample_frames(1, 60, 80, seed=1), "b" * 32: sample_frames(1, 60, 80, seed=2)}
 
 
-def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes):
+def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes, h):
     # The delay holds the worker on a first, lone job while the others queue up behind it.
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0)
     a, b = "a" * 32, "b" * 32
@@ -57,7 +46,7 @@ def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes):
         results = await asyncio.gather(*(ex.submit(j) for j in jobs))
         return await first, jobs, results
 
-    first, jobs, results = _run(ex, go)
+    first, jobs, results = h.run_executor(ex, go)
     assert first.batch_size == 1
     sizes = [r.batch_size for r in results]
     assert sizes == [5] * 5 + [2] * 2 + [3] * 3, sizes
@@ -73,7 +62,7 @@ def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes):
     assert _sample(ex, "puzzles_warp_batch_size_sum") == 1 + 5 + 2 + 3
 
 
-def test_expired_and_cancelled_jobs_are_not_computed(scenes):
+def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0)
     a = "a" * 32
 
@@ -93,13 +82,13 @@ def test_expired_and_cancelled_jobs_are_not_computed(scenes):
             await cancelled
         return computed_before
 
-    batches_before = _run(ex, go)
+    batches_before = h.run_executor(ex, go)
     assert _sample(ex, "puzzles_warp_batch_size_sum") - batches_before == 1, "only the held job was computed"
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="expired") == 1
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="cancelled") == 1
 
 
-def test_queue_bound_raises_queue_full_and_drain_refuses_new_jobs(scenes):
+def test_queue_bound_raises_queue_full_and_drain_refuses_new_jobs(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, queue_size=1, retry_after_s=3)
     a = "a" * 32
 
@@ -121,11 +110,11 @@ def test_queue_bound_raises_queue_full_and_drain_refuses_new_jobs(scenes):
         # Work accepted before the drain still completes.
         return await running, await queued
 
-    r0, r1 = _run(ex, go)
+    r0, r1 = h.run_executor(ex, go)
     assert r0.clip.meta["seed"] == 0 and r1.clip.meta["seed"] == 1
 
 
-def test_lru_is_byte_bounded_and_reloads_through_the_loader(scenes):
+def test_lru_is_byte_bounded_and_reloads_through_the_loader(scenes, h):
     a, b = "a" * 32, "b" * 32
     loads = []
 
@@ -152,10 +141,10 @@ def test_lru_is_byte_bounded_and_reloads_through_the_loader(scenes):
         assert ex.resident() == (0, 0)
         return r
 
-    assert _run(ex, go).clip.meta["seed"] == 0
+    assert h.run_executor(ex, go).clip.meta["seed"] == 0
 
 
-def test_scene_larger_than_the_cache_is_refused(scenes):
+def test_scene_larger_than_the_cache_is_refused(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, cache_bytes=1000)
 
     async def go():
@@ -163,11 +152,11 @@ def test_scene_larger_than_the_cache_is_refused(scenes):
             await ex.submit(PrepareJob("a" * 32, scenes["a" * 32], _far()))
         return e.value
 
-    err = _run(ex, go)
+    err = h.run_executor(ex, go)
     assert err.status == 422 and err.code == "scene_too_large"
 
 
-def test_warmup_sets_ready_and_a_bad_device_fails_at_start():
+def test_warmup_sets_ready_and_a_bad_device_fails_at_start(h):
     ex = ThreadExecutor("cpu", warm=True)
 
     async def go():
@@ -177,6 +166,6 @@ def test_warmup_sets_ready_and_a_bad_device_fails_at_start():
             await asyncio.sleep(0.05)
         return False
 
-    assert _run(ex, go)
+    assert h.run_executor(ex, go)
     with pytest.raises(Exception):
         ThreadExecutor("cuda:7", warm=False).start()

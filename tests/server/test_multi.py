@@ -50,17 +50,6 @@ def aug():
     return Augmentor("cpu")
 
 
-def _run(ex: MultiExecutor, coro_fn):
-    async def main():
-        ex.start()
-        try:
-            return await coro_fn()
-        finally:
-            await ex.close(30)
-
-    return asyncio.run(main())
-
-
 def _same(a, b) -> bool:
     return a.meta == b.meta and all(
         x.meta == y.meta and all(np.array_equal(getattr(x, k), getattr(y, k)) for k in ("rgb", "depth", "K", "camera_pose"))
@@ -78,7 +67,7 @@ def _sample(ex: MultiExecutor, name: str, **labels) -> float:
 
 
 # --- in process -------------------------------------------------------------------------------
-def test_uploads_spread_over_idle_workers_and_clips_follow_their_scene(scenes, aug):
+def test_uploads_spread_over_idle_workers_and_clips_follow_their_scene(scenes, aug, h):
     ex = MultiExecutor(["cpu", "cpu"], replicate_load=0)
 
     async def go():
@@ -102,7 +91,7 @@ def test_uploads_spread_over_idle_workers_and_clips_follow_their_scene(scenes, a
         assert ex.drop_scene(C) and not ex.has_scene(C) and not ex.drop_scene(C)
         return ra, rb, rc, resident, fewer
 
-    ra, rb, rc, resident, fewer = _run(ex, go)
+    ra, rb, rc, resident, fewer = h.run_executor(ex, go)
     assert [r.worker for r in ra] == [0, 0, 0] and [r.worker for r in rb] == [1, 1, 1] and rc.worker == fewer
     assert resident == ((2, 1) if fewer == 0 else (1, 2))
     assert all(isinstance(r, ClipResult) and r.device == "cpu" for r in ra + rb)
@@ -112,7 +101,7 @@ def test_uploads_spread_over_idle_workers_and_clips_follow_their_scene(scenes, a
     assert _sample(ex, "puzzles_warp_batch_size_sum", worker="1", device="cpu") == 3 + (fewer == 1)
 
 
-def test_hot_scene_replicates_and_the_same_seed_gives_the_same_clip_on_either_worker(scenes, aug):
+def test_hot_scene_replicates_and_the_same_seed_gives_the_same_clip_on_either_worker(scenes, aug, h):
     # Each worker holds a batch of one for 0.3 s, so the loads seen by routing are the jobs submitted.
     ex = MultiExecutor(["cpu", "cpu"], replicate_load=2, delay_s=0.3, max_batch=1, batch_window_s=0.0)
 
@@ -120,7 +109,7 @@ def test_hot_scene_replicates_and_the_same_seed_gives_the_same_clip_on_either_wo
         await ex.submit(PrepareJob(A, scenes[A], _far()))
         return await asyncio.gather(*(ex.submit(ClipJob(A, P2, 7, _far())) for _ in range(6)))
 
-    results = _run(ex, go)
+    results = h.run_executor(ex, go)
     # Loads (holder w0 - other w1) at each routing: 0-0, 1-0, 2-0 -> replicate, 2-1, 3-1 -> replicate, 3-2.
     assert [r.worker for r in results] == [0, 0, 1, 0, 1, 0]
     assert _sample(ex, "puzzles_warp_replica_jobs_total", worker="1", device="cpu") == 2
@@ -129,7 +118,7 @@ def test_hot_scene_replicates_and_the_same_seed_gives_the_same_clip_on_either_wo
     assert all(_same(r.clip, want) for r in results)
 
 
-def test_failed_worker_hands_over_in_flight_and_queued_jobs(scenes, aug):
+def test_failed_worker_hands_over_in_flight_and_queued_jobs(scenes, aug, h):
     ex = MultiExecutor(["cpu", "cpu"], replicate_load=0, delay_s=0.2, max_batch=1, batch_window_s=0.0,
                        fault_at_batch={1: 2})
 
@@ -149,7 +138,7 @@ def test_failed_worker_hands_over_in_flight_and_queued_jobs(scenes, aug):
         new = await ex.submit(PrepareJob(C, scenes[C], _far()))
         return results, status, again, new
 
-    results, status, again, new = _run(ex, go)
+    results, status, again, new = h.run_executor(ex, go)
     assert [r.worker for r in results] == [0, 0, 0, 0] and again.worker == 0 and new.num_frames == 2
     assert not status[1].healthy and "injected device fault" in status[1].failure and status[0].healthy
     ref = aug.scene_clips(aug.scene(scenes[B]), P2, [0, 1, 2, 3])
@@ -159,7 +148,7 @@ def test_failed_worker_hands_over_in_flight_and_queued_jobs(scenes, aug):
     assert _sample(ex, "puzzles_warp_worker_healthy", worker="1", device="cpu") == 0
 
 
-def test_orphaned_scene_is_served_without_upload_and_no_healthy_worker_is_503(scenes):
+def test_orphaned_scene_is_served_without_upload_and_no_healthy_worker_is_503(scenes, h):
     # Both devices fail on their second batch: A's clip fails worker 0, moves to worker 1 (which
     # prepares A from worker 0's host frames), fails it too, and is answered 503 once.
     ex = MultiExecutor(["cpu", "cpu"], fault_at_batch=parse_fail_worker("0:2,1:2"))
@@ -176,12 +165,12 @@ def test_orphaned_scene_is_served_without_upload_and_no_healthy_worker_is_503(sc
         with pytest.raises(NoHealthyWorker):
             await ex.submit(ClipJob(B, P2, 0, _far()))
 
-    _run(ex, go)
+    h.run_executor(ex, go)
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="rerouted", worker="0", device="cpu") == 1
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="rerouted", worker="1", device="cpu") == 1
 
 
-def test_a_job_that_fails_on_a_working_device_is_answered_500_and_the_worker_stays(scenes):
+def test_a_job_that_fails_on_a_working_device_is_answered_500_and_the_worker_stays(scenes, h):
     ex = MultiExecutor(["cpu", "cpu"])
 
     async def go():
@@ -199,13 +188,13 @@ def test_a_job_that_fails_on_a_working_device_is_answered_500_and_the_worker_sta
                                        return_exceptions=True)
         return results, [w.healthy for w in ex.workers()]
 
-    (ok1, bad, ok2), healthy = _run(ex, go)
+    (ok1, bad, ok2), healthy = h.run_executor(ex, go)
     assert isinstance(bad, ApiError) and bad.status == 500 and bad.code == "internal"
     assert ok1.clip.meta["seed"] == 12 and ok2.clip.meta["seed"] == 14
     assert healthy == [True, True], "the probe found the device working: not a device failure"
 
 
-def test_drain_refuses_new_jobs_and_finishes_every_workers_queue(scenes):
+def test_drain_refuses_new_jobs_and_finishes_every_workers_queue(scenes, h):
     ex = MultiExecutor(["cpu", "cpu"], replicate_load=0, delay_s=0.2, max_batch=1, batch_window_s=0.0)
 
     async def go():
@@ -220,7 +209,7 @@ def test_drain_refuses_new_jobs_and_finishes_every_workers_queue(scenes):
         await ex.close(30)
         return await asyncio.gather(*jobs)
 
-    results = _run(ex, go)
+    results = h.run_executor(ex, go)
     assert [r.worker for r in results] == [0, 1, 0, 1]
 
 
