@@ -112,18 +112,16 @@ class ClipBatch:
 
         if len(self) == 0:
             return []
-        t = self.torch()
+        from . import kernels
+
         V, H, W = self.depth.shape
+        # World points by the project's unproject kernel, on the device (0 where depth is invalid).
+        pts_w = kernels.unproject(self.depth, self.K, self.camera_pose, device=self.device)
+        t = self.torch()
         img = (t["rgb"].permute(0, 3, 1, 2).to(torch.float32) / 127.5 - 1.0).contiguous()
         z = t["depth"]
         K, T = t["K"], t["camera_pose"]
-        u = torch.arange(W, device=z.device, dtype=torch.float32)[None, None, :]
-        v = torch.arange(H, device=z.device, dtype=torch.float32)[None, :, None]
-        x = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None] * z
-        y = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None] * z
-        cam = torch.stack([x, y, z], dim=-1)
-        pts = torch.einsum("vij,vhwj->vhwi", T[:, :3, :3], cam) + T[:, None, None, :3, 3]
-        pts = torch.where(t["valid"][..., None], pts, torch.zeros((), dtype=pts.dtype, device=pts.device))
+        pts = wp.to_torch(pts_w, requires_grad=False).reshape(V, H, W, 3)
         shape = torch.tensor([H, W], dtype=torch.int32, device=z.device)
         out = []
         for c, seed in enumerate(self.seeds):
