@@ -20,7 +20,7 @@ import warp as wp
 
 from common import device_name, gpu_info, save, table, timeit
 
-from puzzles_warp import Augmentor, ClipBatch, ClipParams
+from puzzles_warp import Augmentor, ClipBatch, ClipParams, kernels
 from puzzles_warp import pipeline as pl
 from puzzles_warp.samples import sample_frames
 
@@ -33,8 +33,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--json", default=None)
     ap.add_argument("--profile", default="", help="CUDA only: batch sizes whose per-kernel device time is listed")
+    ap.add_argument("--cpu-threads", type=int, default=None,
+                    help="threads CPU launches are split over (default: the usable cores); 1 for one-core figures")
     args = ap.parse_args(argv)
     wp.init()
+    if args.cpu_threads is not None:
+        kernels.set_cpu_threads(args.cpu_threads)
+    print(f"CPU launch threads: {kernels.cpu_threads()}")
     devices = args.devices.split(",") if args.devices else ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
     frames = sample_frames(5, 480, 640, kind="orbit")
     p8 = ClipParams(num_views=8, resolution=(224, 224))

@@ -8,7 +8,7 @@ Convention (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v
 ``(u, v)``, ``K`` 3x3 intrinsics, ``camera_pose`` 4x4 camera-to-world, depth is z with 0 = invalid.
 """
 
-from ._common import resolve_device
+from ._common import cpu_threads, resolve_device, set_cpu_threads
 from .agreement import agreement
 from .assemble import scatter_views
 from .coverage import coverage
@@ -23,6 +23,7 @@ __all__ = [
     "agreement",
     "count_per_view",
     "coverage",
+    "cpu_threads",
     "mask_disagreeing",
     "normals",
     "overlap_matrix",
@@ -30,6 +31,7 @@ __all__ = [
     "resolve_device",
     "resolve_surface",
     "scatter_views",
+    "set_cpu_threads",
     "splat",
     "surface_planes",
     "unproject",

@@ -12,6 +12,9 @@ Every public kernel wrapper follows the same contract:
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Sequence
 
 import numpy as np
@@ -161,3 +164,154 @@ def check_cameras(
                     f"{pose_name}[{i}]: not a rigid camera-to-world transform "
                     f"(max |R^T R - I| = {err[i]:.3g}, bottom row {T[i, 3].tolist()})"
                 )
+
+
+# --- CPU launches over several cores ------------------------------------------------------------
+# Warp runs a CPU launch on the calling thread, and releases the GIL while it runs; launches from
+# several threads run side by side. The per-view kernels are therefore split by view over a
+# thread pool: a view is always made whole by one thread, so the results do not depend on the
+# number of threads (atomics only ever meet within one view).
+
+
+def _default_cpu_threads() -> int:
+    env = os.environ.get("PUZZLES_WARP_CPU_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"PUZZLES_WARP_CPU_THREADS: expected a positive integer, got {env!r}") from None
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_cpu_threads = _default_cpu_threads()
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+_loaded: set[tuple[int, str, int | None]] = set()
+
+
+def set_cpu_threads(threads: int | None) -> None:
+    """Threads that CPU launches of per-view kernels are split over (``None``: the usable cores, or
+    ``PUZZLES_WARP_CPU_THREADS``). Process-wide; outputs are the same for any value."""
+    global _cpu_threads, _pool
+    n = _default_cpu_threads() if threads is None else int(threads)
+    if n < 1:
+        raise ValueError(f"threads: expected >= 1, got {threads}")
+    with _pool_lock:
+        if n != _cpu_threads and _pool is not None:
+            _pool.shutdown(wait=True)
+            _pool = None
+        _cpu_threads = n
+
+
+def cpu_threads() -> int:
+    """The current number of CPU launch threads (see :func:`set_cpu_threads`)."""
+    return _cpu_threads
+
+
+def _thread_pool() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=_cpu_threads, thread_name_prefix="puzzles-warp-cpu")
+        return _pool
+
+
+def split_bounds(weights: np.ndarray, parts: int) -> list[tuple[int, int]]:
+    """At most ``parts`` contiguous, non-empty ``[lo, hi)`` runs of ``len(weights)`` items with
+    nearly equal sums of ``weights`` (>= 0)."""
+    n = len(weights)
+    parts = max(1, min(parts, n))
+    if parts == 1:
+        return [(0, n)] if n else []
+    c = np.cumsum(np.asarray(weights, np.float64))
+    total = c[-1]
+    if total <= 0:
+        cuts = np.linspace(0, n, parts + 1).round().astype(int)
+    else:
+        cuts = np.concatenate([[0], np.searchsorted(c, total * np.arange(1, parts) / parts, side="left") + 1, [n]])
+    cuts = np.unique(np.clip(cuts, 0, n))
+    return [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+
+def launch_by_view(
+    kernel: Any,
+    dim: Sequence[int],
+    args: Sequence[Any],
+    per_view: Sequence[int],
+    device: wp.context.Device,
+    *,
+    num_inputs: int,
+    weights: np.ndarray | None = None,
+    block_dim: int | None = None,
+) -> None:
+    """``wp.launch(kernel, dim, args)``; on the CPU, split over :func:`cpu_threads` threads along
+    ``dim[0]`` (the view axis).
+
+    Args:
+        kernel: a Warp kernel whose first ``tid`` coordinate indexes views.
+        dim: launch dimensions, ``dim[0]`` the views.
+        args: every kernel argument in order (inputs then outputs).
+        per_view: positions in ``args`` of the arrays whose axis 0 is the view axis: each thread
+            gets its views' slice of them (views are renumbered from 0 within a slice, so every
+            other argument must not depend on the view).
+        num_inputs: how many of ``args`` are inputs (the rest are outputs).
+        weights: ``[dim[0]]`` relative cost of each view, to balance the threads (default equal).
+        block_dim: CUDA threads per block (ignored on the CPU).
+    """
+    dim = tuple(int(d) for d in dim)
+    n_in = num_inputs
+    V = dim[0]
+    threads = _cpu_threads if device.is_cpu else 1
+    if threads <= 1 or V <= 1:
+        kw = {} if block_dim is None or device.is_cpu else {"block_dim": block_dim}
+        wp.launch(kernel, dim=dim if len(dim) > 1 else dim[0], inputs=list(args[:n_in]), outputs=list(args[n_in:]),
+                  device=device, **kw)
+        return
+    w = np.ones(V) if weights is None else np.asarray(weights, np.float64)
+    bounds = split_bounds(w, threads)
+    ensure_loaded(kernel, device)
+    slots = set(per_view)
+
+    def run(lo_hi: tuple[int, int]) -> None:
+        lo, hi = lo_hi
+        a = [x[lo:hi] if i in slots else x for i, x in enumerate(args)]
+        sub = (hi - lo, *dim[1:])
+        wp.launch(kernel, dim=sub if len(sub) > 1 else sub[0], inputs=a[:n_in], outputs=a[n_in:], device=device)
+
+    run_all(run, bounds)
+
+
+def run_all(fn: Any, items: Sequence[Any]) -> None:
+    """``fn(item)`` for every item: the first on the calling thread, the rest on the CPU pool;
+    re-raises the first failure after all have finished."""
+    if len(items) <= 1:
+        for it in items:
+            fn(it)
+        return
+    futures = [_thread_pool().submit(fn, it) for it in items[1:]]
+    error: BaseException | None = None
+    try:
+        fn(items[0])
+    except BaseException as e:  # noqa: BLE001 - re-raised below, after the others finish
+        error = e
+    for f in futures:
+        try:
+            f.result()
+        except BaseException as e:  # noqa: BLE001
+            error = error or e
+    if error is not None:
+        raise error
+
+
+def ensure_loaded(kernel: Any, device: wp.context.Device) -> None:
+    """Load (compile) a kernel's module once before threads launch it side by side."""
+    key = (id(kernel.module), str(device), None)
+    if key in _loaded:
+        return
+    with _pool_lock:
+        if key not in _loaded:
+            wp.load_module(kernel.module, device=device)
+            _loaded.add(key)

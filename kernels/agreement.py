@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, launch_by_view, to_output, to_warp
 from .unproject import depth_is_valid, intrinsics_are_valid, unproject_pixel
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
@@ -378,10 +378,13 @@ def agreement(
             view_src = to_warp(source_index, wp.int32, dev, "source_index")
             pixel_src = wp.zeros((1, 1, 1), dtype=wp.int32, device=dev)
         n_chunks = (W + _ROW_CHUNK - 1) // _ROW_CHUNK
-        wp.launch(
+        # Per view: depth, K, camera_pose, the view sources, the pixel sources (when given per
+        # pixel), neighbourhood and the three outputs.
+        per_view = (0, 1, 2, 3, *((4,) if per_pixel else ()), 10, 12, 13, 14)
+        launch_by_view(
             _agreement_kernel,
-            dim=(V, H, n_chunks),
-            inputs=[
+            (V, H, n_chunks),
+            [
                 to_warp(depth, wp.float32, dev, "depth"),
                 to_warp(K, wp.mat33, dev, "K"),
                 to_warp(camera_pose, wp.mat44, dev, "camera_pose"),
@@ -394,9 +397,13 @@ def agreement(
                 rel_tol,
                 to_warp(nb, wp.bool, dev, "neighbourhood"),
                 _ROW_CHUNK,
+                agree_out,
+                err_out,
+                stats,
             ],
-            outputs=[agree_out, err_out, stats],
-            device=dev,
+            per_view,
+            dev,
+            num_inputs=12,
         )
     return to_output(agree_out, as_warp), to_output(err_out, as_warp), to_output(stats, as_warp)
 

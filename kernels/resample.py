@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_finite, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_finite, check_shape, launch_by_view, to_output, to_warp
 from .unproject import depth_is_valid
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
@@ -259,19 +259,27 @@ def resample(
     out_depth = wp.empty((V, H, W), dtype=float, device=dev)
     out_valid = wp.empty((V, H, W), dtype=wp.bool, device=dev)
     if V * H * W > 0:
-        wp.launch(
+        taps_w = to_warp(taps_a, wp.int32, dev, "taps")
+        # Per view: homography, frame index, taps and the three outputs; a view costs ~taps^2.
+        weights = None if any_warp(taps_a) else np.asarray(taps_a, np.float64) ** 2
+        launch_by_view(
             _resample_kernel,
-            dim=(V, H, W),
-            inputs=[
+            (V, H, W),
+            [
                 to_warp(rgb, wp.vec3ub, dev, "rgb"),
                 to_warp(depth, wp.float32, dev, "depth"),
                 to_warp(homography, wp.mat33, dev, "homography"),
                 to_warp(frame_index, wp.int32, dev, "frame_index"),
-                to_warp(taps_a, wp.int32, dev, "taps"),
+                taps_w,
                 wp.vec3ub(*(int(c) for c in fill_c)),
+                out_rgb,
+                out_depth,
+                out_valid,
             ],
-            outputs=[out_rgb, out_depth, out_valid],
-            device=dev,
+            (2, 3, 4, 6, 7, 8),
+            dev,
+            num_inputs=6,
+            weights=weights,
         )
     return to_output(out_rgb, as_warp), to_output(out_depth, as_warp), to_output(out_valid, as_warp)
 

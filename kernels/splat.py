@@ -14,7 +14,10 @@ from typing import Any, Sequence
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_cameras, check_shape, is_warp, to_output, to_warp
+from ._common import (
+    any_warp, call_device, check_cameras, check_shape, cpu_threads, ensure_loaded, is_warp, launch_by_view, run_all,
+    split_bounds, to_output, to_warp,
+)
 
 # No FMA contraction: the projection must round after every operation, exactly like the NumPy
 # twin, so that kernel and twin pick the same pixel and the same float32 depth, bit for bit.
@@ -214,6 +217,36 @@ def _work_list(point_ranges: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, i
     return view.astype(np.int32), pr[view, slot, 0].astype(np.int32), first.astype(np.int32), total
 
 
+def _launch_work_list(items, pts_w, K_w, T_w, r_w, zbuf, num_views: int, dev) -> None:
+    """Splat a work list; on the CPU split over threads at view boundaries, balanced by points
+    (each view's pixels are written by one thread only, so the atomics never race)."""
+    view_i, start_i, first_i, total = items
+    if not total:
+        return
+    ends = np.append(first_i[1:], total).astype(np.int64)
+    per_view = np.bincount(view_i, weights=ends - first_i, minlength=num_views)
+    groups = split_bounds(per_view, cpu_threads()) if dev.is_cpu else [(0, num_views)]
+
+    def run(lo_hi):
+        a, b = np.searchsorted(view_i, lo_hi, side="left")
+        if b <= a:
+            return
+        n = int(ends[b - 1] - first_i[a])
+        wp.launch(
+            _splat_keys_list,
+            dim=n,
+            inputs=[pts_w, K_w, T_w, r_w, wp.array(view_i[a:b], dtype=wp.int32, device=dev),
+                    wp.array(start_i[a:b], dtype=wp.int32, device=dev),
+                    wp.array(first_i[a:b] - first_i[a], dtype=wp.int32, device=dev)],
+            outputs=[zbuf],
+            device=dev,
+        )
+
+    if len(groups) > 1:
+        ensure_loaded(_splat_keys_list, dev)
+    run_all(run, groups)
+
+
 def _radius_array(radius: Any, num_views: int, height: int, width: int) -> Any:
     """Radius as a per-view int32 array (NumPy, or a Warp int32 [V] array passed through)."""
     if is_warp(radius):
@@ -355,32 +388,20 @@ def splat(
         host_ranges = point_ranges is not None and not is_warp(point_ranges)
         items = _work_list(point_ranges) if host_ranges and dev.is_cpu else None
         if items is not None:
-            view_i, start_i, first_i, total = items
-            if total:
-                wp.launch(
-                    _splat_keys_list,
-                    dim=total,
-                    inputs=[pts_w, K_w, T_w, r_w, wp.array(view_i, dtype=wp.int32, device=dev),
-                            wp.array(start_i, dtype=wp.int32, device=dev), wp.array(first_i, dtype=wp.int32, device=dev)],
-                    outputs=[zbuf],
-                    device=dev,
-                )
+            _launch_work_list(items, pts_w, K_w, T_w, r_w, zbuf, num_views, dev)
         elif longest and n_ranges:
             # Thread (v, r, j) handles point start_vr + j: the launch is as wide as the longest range.
-            wp.launch(
+            use_ranges = point_ranges is not None
+            launch_by_view(
                 _splat_keys,
-                dim=(num_views, n_ranges, longest),
-                inputs=[pts_w, K_w, T_w, r_w, ranges_w, int(point_ranges is not None)],
-                outputs=[zbuf],
-                device=dev,
+                (num_views, n_ranges, longest),
+                [pts_w, K_w, T_w, r_w, ranges_w, int(use_ranges), zbuf],
+                (1, 2, 3, *((4,) if use_ranges else ()), 6),
+                dev,
+                num_inputs=6,
             )
-        wp.launch(
-            _splat_resolve,
-            dim=shape,
-            inputs=[zbuf, col_w, wp.vec3ub(*bg)],
-            outputs=[rgb, depth, valid, index],
-            device=dev,
-        )
+        launch_by_view(_splat_resolve, shape, [zbuf, col_w, wp.vec3ub(*bg), rgb, depth, valid, index], (0, 3, 4, 5, 6), dev,
+                       num_inputs=3)
     out = [to_output(rgb, as_warp), to_output(depth, as_warp), to_output(valid, as_warp)]
     if return_index:
         out.append(to_output(index, as_warp))

@@ -17,7 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_shape, launch_by_view, to_output, to_warp
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
 # No unrolling of the fixed loops and no grid-stride loop: the surface walk, unrolled (Warp's
@@ -225,8 +225,11 @@ def _walk(
     return hit
 
 
-@wp.kernel
-def _resolve_kernel(
+@wp.func
+def _resolve_pixel(
+    v: int,
+    y: int,
+    x: int,
     index: wp.array3d(dtype=wp.int32),
     splat_depth: wp.array3d(dtype=wp.float32),
     points: wp.array(dtype=wp.vec3),
@@ -246,8 +249,10 @@ def _resolve_kernel(
     rgb: wp.array3d(dtype=wp.vec3ub),
     valid: wp.array3d(dtype=wp.bool),
     source: wp.array3d(dtype=wp.int32),
-):
-    v, y, x = wp.tid()
+    defer: bool,
+) -> bool:
+    """Resolve pixel (v, y, x) and write its outputs; with ``defer``, a suspect that would scan its
+    neighbourhood is left unwritten and True is returned (the deferred pass resolves it)."""
     H = index.shape[1]
     W = index.shape[2]
     Ws = src_rgb.shape[2]
@@ -293,6 +298,8 @@ def _resolve_kernel(
                     jmin = index[v, ya, xa]
                 else:
                     jmin = index[v, yb, xb]
+    if defer and suspect and fill_radius > 0:
+        return True
     # Suspects (empty pixels, unresolved ones, bleed-through) try the nearest neighbour's surface
     # (for bleed-through, the nearer of the pair), then, while still empty, the others within
     # fill_radius; the nearest hit wins. Gaps between splats close; a disocclusion stays open (no
@@ -371,6 +378,52 @@ def _resolve_kernel(
         depth[v, y, x] = 0.0
         valid[v, y, x] = False
         source[v, y, x] = -1
+    return False
+
+
+@wp.kernel
+def _resolve_kernel(
+    index: wp.array3d(dtype=wp.int32),
+    splat_depth: wp.array3d(dtype=wp.float32),
+    points: wp.array(dtype=wp.vec3),
+    normals: wp.array(dtype=wp.vec3),
+    point_frame: wp.array(dtype=wp.int32),
+    point_pixel: wp.array(dtype=wp.int32),
+    planes: wp.array4d(dtype=wp.vec4),
+    src_rgb: wp.array3d(dtype=wp.vec3ub),
+    src_K: wp.array(dtype=wp.mat33),
+    src_pose: wp.array(dtype=wp.mat44),
+    K: wp.array(dtype=wp.mat33),
+    pose: wp.array(dtype=wp.mat44),
+    edge_rel: float,
+    fill_radius: int,
+    background: wp.vec3ub,
+    depth: wp.array3d(dtype=wp.float32),
+    rgb: wp.array3d(dtype=wp.vec3ub),
+    valid: wp.array3d(dtype=wp.bool),
+    source: wp.array3d(dtype=wp.int32),
+    phase: int,
+    queue: wp.array(dtype=wp.int32),
+    queued: wp.array(dtype=wp.int32),
+):
+    # phase 0: every pixel in one pass. 1: every pixel, suspects that would scan their neighbours
+    # queued instead. 2: thread t (in launch order) resolves queued pixel t, if there is one.
+    v, y, x = wp.tid()
+    H = index.shape[1]
+    W = index.shape[2]
+    if phase == 2:
+        t = (v * H + y) * W + x
+        if t >= queued[0]:
+            return
+        q = queue[t]
+        v = q // (H * W)
+        y = (q // W) % H
+        x = q % W
+    if _resolve_pixel(
+        v, y, x, index, splat_depth, points, normals, point_frame, point_pixel, planes, src_rgb, src_K, src_pose,
+        K, pose, edge_rel, fill_radius, background, depth, rgb, valid, source, phase == 1
+    ):
+        queue[wp.atomic_add(queued, 0, 1)] = (v * H + y) * W + x
 
 
 @wp.kernel
@@ -492,6 +545,7 @@ def resolve_surface(
     edge_rel: float = 0.05,
     fill_radius: int = 1,
     background: Sequence[int] = (255, 255, 255),
+    deferred: bool | None = None,
     device: Any = None,
 ) -> tuple[Any, Any, Any, Any]:
     """Depth and colour of splatted pixels on the source surface their winning points came from.
@@ -520,6 +574,9 @@ def resolve_surface(
         edge_rel: relative depth margin of the bleed-through test.
         fill_radius: neighbourhood (pixels) searched by suspects; 0 disables the search.
         background: colour of empty pixels.
+        deferred: resolve suspects in a second launch (the first queues them), so that the
+            neighbour scans of the few do not hold up the many; the same outputs either way.
+            None (default): on CUDA, where a warp runs at the pace of its slowest thread.
 
     Returns:
         ``(depth [V, H, W] float32, rgb [V, H, W, 3] uint8, valid [V, H, W] bool,
@@ -566,30 +623,41 @@ def resolve_surface(
     else:
         planes_w = wp.array(np.ascontiguousarray(planes, np.float32), dtype=wp.vec4, device=dev)
     if launch:
-        wp.launch(
-            _resolve_kernel,
-            dim=(V, H, W),
-            inputs=[
-                to_warp(index, wp.int32, dev, "index"),
-                to_warp(splat_depth, wp.float32, dev, "splat_depth"),
-                to_warp(points, wp.vec3, dev, "points"),
-                to_warp(normals, wp.vec3, dev, "normals"),
-                to_warp(point_frame, wp.int32, dev, "point_frame"),
-                to_warp(point_pixel, wp.int32, dev, "point_pixel"),
-                planes_w,
-                to_warp(src_rgb, wp.vec3ub, dev, "src_rgb"),
-                to_warp(src_K, wp.mat33, dev, "src_K"),
-                to_warp(src_pose, wp.mat44, dev, "src_pose"),
-                to_warp(K, wp.mat33, dev, "K"),
-                to_warp(camera_pose, wp.mat44, dev, "camera_pose"),
-                float(edge_rel),
-                int(fill_radius),
-                bg,
-            ],
-            outputs=[depth, rgb, valid, source],
-            device=dev,
-            block_dim=RESOLVE_BLOCK_DIM,
-        )
+        inputs = [
+            to_warp(index, wp.int32, dev, "index"),
+            to_warp(splat_depth, wp.float32, dev, "splat_depth"),
+            to_warp(points, wp.vec3, dev, "points"),
+            to_warp(normals, wp.vec3, dev, "normals"),
+            to_warp(point_frame, wp.int32, dev, "point_frame"),
+            to_warp(point_pixel, wp.int32, dev, "point_pixel"),
+            planes_w,
+            to_warp(src_rgb, wp.vec3ub, dev, "src_rgb"),
+            to_warp(src_K, wp.mat33, dev, "src_K"),
+            to_warp(src_pose, wp.mat44, dev, "src_pose"),
+            to_warp(K, wp.mat33, dev, "K"),
+            to_warp(camera_pose, wp.mat44, dev, "camera_pose"),
+            float(edge_rel),
+            int(fill_radius),
+            bg,
+        ]
+        outputs = [depth, rgb, valid, source]
+        if deferred is None:
+            deferred = dev.is_cuda
+        if deferred and fill_radius > 0:
+            # A suspect scans up to (2r+1)^2 neighbours' surfaces; in a single pass every CUDA warp
+            # holding one (nearly all: gaps between splats are common) waits for its scan. Pass 1
+            # resolves the others and queues the suspects, pass 2 resolves only them; the second
+            # launch is as large as the first so that the count never comes back to the host.
+            queue = wp.empty(V * H * W, dtype=wp.int32, device=dev)
+            queued = wp.zeros(1, dtype=wp.int32, device=dev)
+            for phase in (1, 2):
+                wp.launch(_resolve_kernel, dim=(V, H, W), inputs=[*inputs, *outputs, phase, queue, queued], device=dev,
+                          block_dim=RESOLVE_BLOCK_DIM)
+        else:
+            # Per view: index, splat_depth, K, camera_pose and the four outputs (the queue is unused).
+            none = wp.zeros(1, dtype=wp.int32, device=dev)
+            launch_by_view(_resolve_kernel, (V, H, W), [*inputs, *outputs, 0, none, none], (0, 1, 10, 11, 15, 16, 17, 18),
+                           dev, num_inputs=len(inputs) + len(outputs) + 3, block_dim=RESOLVE_BLOCK_DIM)
     return tuple(to_output(a, as_warp) for a in (depth, rgb, valid, source))
 
 

@@ -141,8 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
 
-    # A serving process's setting (not create_app's: an app embedded elsewhere keeps its host's).
-    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
+    apply_process_settings(settings)
     try:
         app = create_app(settings)
     except ValueError as e:  # settings that only the device list can judge (fail_worker)
@@ -151,6 +150,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     server = DrainingServer(uvicorn_config(app, settings), on_drain=app.state.service.executor.begin_drain)
     server.run()
     return 0 if server.started else 1
+
+
+def apply_process_settings(settings: Settings) -> None:
+    """Settings of a serving process, not of the app (an app embedded elsewhere keeps its host's):
+    Python's switch interval and the CPU launch threads."""
+    from puzzles_warp import kernels
+
+    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
+    kernels.set_cpu_threads(settings.resolved_cpu_threads())
 
 
 if __name__ == "__main__":

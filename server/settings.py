@@ -7,6 +7,8 @@ environment (``PUZZLES_WARP_MAX_BODY_BYTES``). Command-line values win over the 
 
 from __future__ import annotations
 
+import os
+
 from pathlib import Path
 from typing import Literal
 
@@ -133,6 +135,10 @@ class Settings(BaseSettings):
     interval lets the loop take and answer requests while a batch is being planned (+30 % clips/s
     with 8 HTTP processes on an H100 host; benchmarks/RESULTS.md)."""
 
+    cpu_threads: int | None = Field(None, ge=1, le=1024)
+    """CPU devices only: threads each serving process splits a CPU kernel launch over (by view; the
+    clips are the same for any value). Unset: the usable cores divided by --http-workers."""
+
     warmup: bool = True
     """Compile every Warp kernel and make a warm-up clip before /readyz answers 200."""
 
@@ -170,6 +176,16 @@ class Settings(BaseSettings):
                 raise ValueError(f"device={self.device!r} and devices={self.devices!r} disagree: give --devices alone "
                                  "(--device is its one-device form)")
         return self
+
+    def resolved_cpu_threads(self) -> int:
+        """CPU launch threads of one serving process (see ``cpu_threads``)."""
+        if self.cpu_threads is not None:
+            return self.cpu_threads
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except AttributeError:  # not on Linux
+            cores = os.cpu_count() or 1
+        return max(1, cores // self.http_workers)
 
     def resolved_device(self) -> str | None:
         """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""

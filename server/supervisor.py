@@ -91,10 +91,10 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, index:
     drains itself if the supervisor's end of ``conn`` closes (the supervisor died).
     """
     from .app import create_app
-    from .run import DrainingServer, configure_logging, uvicorn_config
+    from .run import DrainingServer, apply_process_settings, configure_logging, uvicorn_config
 
     configure_logging(settings)
-    sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
+    apply_process_settings(settings)
     try:
         app = create_app(settings)
     except ValueError as e:  # settings that only the device list can judge (fail_worker)

@@ -120,6 +120,33 @@ def test_real_frame_agrees_everywhere(tum_frame, device):
     assert v[0].sum() >= 0.95 * (depth > 0).sum() - 4 * (120 + 160)
 
 
+@pytest.mark.parametrize("data", ["sample", "tum"])
+def test_deferred_suspects_give_the_same_pixels(small_scene, tum_frame, device, data):
+    # Two launches (suspects queued, then resolved) must give exactly what one launch gives, on
+    # every device: each pixel is the same pure function of the splat, whichever pass makes it.
+    if data == "sample":
+        _, rgb, depth, K, pose = small_scene
+        H, W = 36, 48
+    else:
+        rgb = np.ascontiguousarray(tum_frame["rgb"][::4, ::4])
+        depth = np.ascontiguousarray(tum_frame["depth"][::4, ::4])
+        K = tum_frame["K"].copy()
+        K[:2] /= 4
+        pose = np.eye(4, dtype=np.float32)
+        H, W = 120, 160
+    inp = _scene_inputs(rgb, depth, K, pose)
+    centre = inp["points"].mean(0)
+    Pv = np.stack([_orbit(pose, centre, a, ax) for a, ax in ((10, (0, 1, 0)), (35, (0, 1, 0)), (-30, (1, 0, 0)))])
+    # Magnified views: gaps between splats make many suspects.
+    Kv = np.stack([K * np.array([[z, 1, z], [1, z, z], [1, 1, 1]], np.float32) for z in (1.0, 1.7, 2.5)])
+    args, _ = _render(inp, Kv, Pv, H, W, device)
+    assert (args[0] < 0).mean() > 0.1, "the test needs suspects"
+    one = kernels.resolve_surface(*args, deferred=False, device=device)
+    two = kernels.resolve_surface(*args, deferred=True, device=device)
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
     # A near plane (z = 1) in front of a far one (z = 4); the view moves 0.5 forward, so the near
     # plane is magnified 2x (its splats land on every other pixel) while the far plane only grows

@@ -183,6 +183,33 @@ def test_splat_row_culling_changes_nothing(aug, monkeypatch, case):
         assert g[5] == w[5]
 
 
+@pytest.mark.parametrize("case", ["image_to_clips", "clips_to_clips"])
+def test_cpu_threads_change_nothing(aug, case):
+    """CPU launches split over threads by view: every output and metadata field is identical on
+    one thread and on several."""
+    from puzzles_warp import kernels
+
+    frames = sample_frames(3, 96, 128, seed=5, kind="orbit")
+    params = ClipParams(num_views=6, resolution=(40, 56), rotation_prob=0.9, fixed_intrinsics_prob=0.6,
+                        max_hole_fraction=1.0)
+    seeds = list(range(6))
+    scene = aug.scene(frames[0] if case == "image_to_clips" else frames)
+    make = aug.image_to_clips if case == "image_to_clips" else aug.clips_to_clips_many
+    before = kernels.cpu_threads()
+    try:
+        kernels.set_cpu_threads(1)
+        want = _all_arrays_and_meta(make(scene, params, seeds))
+        kernels.set_cpu_threads(3)
+        got = _all_arrays_and_meta(make(scene, params, seeds))
+    finally:
+        kernels.set_cpu_threads(before)
+    assert len(got) == len(want) == 36
+    for g, w in zip(got, want):
+        for a, b in zip(g[:5], w[:5]):
+            np.testing.assert_array_equal(a, b)
+        assert g[5] == w[5]
+
+
 def test_splat_row_culling_culls(aug, monkeypatch):
     """The bands save work: views of patches try fewer points than their frame holds (rotated
     views, whose pyramid spans the frame's whole depth range, save least)."""

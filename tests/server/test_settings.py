@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -95,3 +96,19 @@ def test_module_entry_point_help():
     out = subprocess.run([sys.executable, "-m", "puzzles_warp.server", "--help"], capture_output=True, text=True,
                          timeout=60, cwd=Path(__file__).parent)
     assert out.returncode == 0 and "--max-body-bytes" in out.stdout and "PUZZLES_WARP_STORE" in out.stdout
+
+
+def test_cpu_threads_default_to_the_cores_shared_by_the_http_workers(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)), raising=False)
+    assert Settings().resolved_cpu_threads() == 8
+    assert Settings(http_workers=3).resolved_cpu_threads() == 2
+    assert Settings(http_workers=16).resolved_cpu_threads() == 1
+    assert Settings(http_workers=16, cpu_threads=4).resolved_cpu_threads() == 4
+    with pytest.raises(Exception):
+        Settings(cpu_threads=0)
+    # The serving entry point applies it (in a real process: it is process-wide).
+    code = ("import sys; from puzzles_warp import kernels; from puzzles_warp.server import run; "
+            "run.uvicorn_config = lambda app, s: (_ for _ in ()).throw(SystemExit(kernels.cpu_threads()))\n"
+            "run.main(['--device', 'cpu', '--no-warmup', '--cpu-threads', '3'])")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3, proc.stderr[-2000:]
