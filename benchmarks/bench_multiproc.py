@@ -22,11 +22,15 @@ from children import collect
 from common import device_name, gpu_info, save, table
 
 
-def _child(device: str, out: str, frames: int, batch: int, duration: float, index: int, ready, start, result) -> None:
+def _child(device: str, out: str, frames: int, batch: int, duration: float, index: int, ready, start, result,
+           single_pass: bool = False) -> None:
     import warp as wp
 
     wp.config.quiet = True
     from puzzles_warp import Augmentor, ClipParams
+    from puzzles_warp.kernels import surface
+
+    surface.DEFER_SUSPECTS_ON_CUDA = not single_pass
     from puzzles_warp.samples import sample_frames
 
     aug = Augmentor(device)
@@ -57,10 +61,10 @@ def _child(device: str, out: str, frames: int, batch: int, duration: float, inde
     result.put((index, n, time.perf_counter() - t0))
 
 
-def run(device: str, out: str, frames: int, procs: int, batch: int, duration: float) -> dict:
+def run(device: str, out: str, frames: int, procs: int, batch: int, duration: float, single_pass: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     ready, result, start = ctx.Queue(), ctx.Queue(), ctx.Event()
-    ps = [ctx.Process(target=_child, args=(device, out, frames, batch, duration, i, ready, start, result)) for i in range(procs)]
+    ps = [ctx.Process(target=_child, args=(device, out, frames, batch, duration, i, ready, start, result, single_pass)) for i in range(procs)]
     for p in ps:
         p.start()
     try:
@@ -76,7 +80,8 @@ def run(device: str, out: str, frames: int, procs: int, batch: int, duration: fl
     clips = sum(n for _, n, _ in res)
     wall = max(t for _, _, t in res)
     mode = "image_to_clips" if frames == 1 else f"clips_to_clips {frames} frames"
-    return {"mode": mode, "out": out, "procs": procs, "batch": batch, "clips/s": clips / wall, "clips": clips, "s": wall}
+    return {"mode": mode, "out": out, "surface": "1 pass" if single_pass else "default", "procs": procs, "batch": batch,
+            "clips/s": clips / wall, "clips": clips, "s": wall}
 
 
 def main(argv=None) -> int:
@@ -87,19 +92,21 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--out", default="device,host", help="device, host or both")
     ap.add_argument("--frames", type=int, default=1, help="frames of the scene: 1 = Image-to-Clips, more = Clips-to-Clips")
+    ap.add_argument("--single-pass-surface", action="store_true",
+                    help="CUDA: resolve surfaces in one launch (the form before suspects were deferred)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     rows = []
     for out in args.out.split(","):
         for p in (int(x) for x in args.procs.split(",")):
-            rows.append(run(args.device, out, args.frames, p, args.batch, args.duration))
+            rows.append(run(args.device, out, args.frames, p, args.batch, args.duration, args.single_pass_surface))
             print(rows[-1], flush=True)
     import warp as wp
 
     wp.config.quiet = True
     print()
     print("device:", device_name(args.device), gpu_info())
-    print(table(rows, ["mode", "out", "procs", "batch", "clips/s", "clips", "s"]))
+    print(table(rows, ["mode", "out", "surface", "procs", "batch", "clips/s", "clips", "s"]))
     save(args.json, {"device": device_name(args.device), "gpu": gpu_info(), "rows": rows})
     return 0
 

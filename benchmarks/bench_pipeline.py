@@ -35,8 +35,14 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="", help="CUDA only: batch sizes whose per-kernel device time is listed")
     ap.add_argument("--cpu-threads", type=int, default=None,
                     help="threads CPU launches are split over (default: the usable cores); 1 for one-core figures")
+    ap.add_argument("--single-pass-surface", action="store_true",
+                    help="CUDA: resolve surfaces in one launch (the form before suspects were deferred)")
     args = ap.parse_args(argv)
     wp.init()
+    if args.single_pass_surface:
+        from puzzles_warp.kernels import surface
+
+        surface.DEFER_SUSPECTS_ON_CUDA = False
     if args.cpu_threads is not None:
         kernels.set_cpu_threads(args.cpu_threads)
     print(f"CPU launch threads: {kernels.cpu_threads()}")

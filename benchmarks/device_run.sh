@@ -24,7 +24,7 @@ case ",$steps," in *,pipeline,*)
 esac
 case ",$steps," in *,profile,*)
   python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches ${BATCHES:-64} --repeat 3 --profile ${PROFILE:-16,64,256} \
-    --json "$OUT/profile.json" 2>&1 | tail -45 | tee "$OUT/profile.txt";;
+    ${BENCH_ARGS:-} --json "$OUT/profile${TAG:-}.json" 2>&1 | tail -45 | tee "$OUT/profile${TAG:-}.txt";;
 esac
 case ",$steps," in *,build-options,*)
   # Each line: module, kernel-name filter, options (one process per configuration).
@@ -45,7 +45,8 @@ esac
 case ",$steps," in *,multiproc,*)
   for fr in ${MP_FRAMES:-1}; do
     python3 benchmarks/bench_multiproc.py --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch ${BATCH:-32} --duration 5 \
-      --frames $fr --out ${MP_OUT:-device,host} --json "$OUT/multiproc_f$fr.json" 2>&1 | tail -14 | tee "$OUT/multiproc_f$fr.txt"
+      --frames $fr --out ${MP_OUT:-device,host} ${BENCH_ARGS:-} --json "$OUT/multiproc_f$fr${TAG:-}.json" 2>&1 | tail -14 \
+      | tee "$OUT/multiproc_f$fr${TAG:-}.txt"
   done;;
 esac
 case ",$steps," in *,loadtest-mp,*)

@@ -29,6 +29,10 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3, "max_u
 # edge of two triangles must hit one of them despite float32 rounding of the projection.
 _EDGE_EPS = wp.constant(1.0e-4)
 
+DEFER_SUSPECTS_ON_CUDA = True
+"""Default of ``resolve_surface(deferred=None)`` on CUDA: resolve suspects in a second launch (the
+benchmarks switch it off to measure the one-launch form on the same card)."""
+
 RESOLVE_BLOCK_DIM = 128
 """CUDA threads per block of the surface-resolution launch (register-heavy: 128 beat 64 and 256
 on an H100; benchmarks/RESULTS.md)."""
@@ -642,7 +646,7 @@ def resolve_surface(
         ]
         outputs = [depth, rgb, valid, source]
         if deferred is None:
-            deferred = dev.is_cuda
+            deferred = dev.is_cuda and DEFER_SUSPECTS_ON_CUDA
         if deferred and fill_radius > 0:
             # A suspect scans up to (2r+1)^2 neighbours' surfaces; in a single pass every CUDA warp
             # holding one (nearly all: gaps between splats are common) waits for its scan. Pass 1
