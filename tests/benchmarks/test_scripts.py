@@ -25,7 +25,8 @@ def test_multiproc_sums_processes(tmp_path):
     assert [(r["out"], r["procs"]) for r in rows] == [("device", 1), ("device", 2), ("host", 1), ("host", 2)]
     for r in rows:
         assert r["clips"] >= r["procs"] and r["clips/s"] > 0 and r["mode"] == "image_to_clips"
-    assert "| out | procs |" in proc.stdout.replace("| mode | out | procs |", "| out | procs |")
+        assert r["surface"] == "default"
+    assert "| mode | out | surface | procs |" in proc.stdout
 
 
 def test_pipeline_stages_add_up(tmp_path):
