@@ -192,6 +192,18 @@ _pool_lock = threading.Lock()
 _loaded: set[tuple[int, str, int | None]] = set()
 
 
+def _after_fork_in_child() -> None:
+    # A forked child has none of the parent's pool threads (a pool inherited as it is would queue
+    # work that never runs) and may have inherited the lock held: start both afresh.
+    global _pool, _pool_lock
+    _pool = None
+    _pool_lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 def set_cpu_threads(threads: int | None) -> None:
     """Threads that CPU launches of per-view kernels are split over (``None``: the usable cores, or
     ``PUZZLES_WARP_CPU_THREADS``). Process-wide; outputs are the same for any value."""

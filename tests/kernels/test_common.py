@@ -3,6 +3,8 @@ number of threads, balanced splits, failures re-raised."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import warp as wp
@@ -133,3 +135,32 @@ def test_split_launch_uses_several_threads(threads, monkeypatch):
     _, zs, _, idx = kernels.splat(d["pts"].reshape(-1, 3)[d["flat"]], d["rgb"].reshape(-1, 3)[d["flat"]], d["Kv"],
                                   d["Pv"], d["H"], d["W"], return_index=True, device="cpu")
     assert len(seen) == 3
+
+
+def _split_kernels_in_child(conn):
+    d = _render_inputs()
+    out = _all_kernels(d)
+    conn.send(np.asarray(out["surface"][0]).sum())
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="fork only")
+def test_a_forked_child_gets_its_own_pool(threads):
+    # DataLoader workers fork: the pool threads of the parent do not exist in the child, which must
+    # start its own instead of queueing work that never runs.
+    import multiprocessing as mp
+
+    threads(3)
+    d = _render_inputs()
+    want = np.asarray(_all_kernels(d)["surface"][0]).sum()  # the parent's pool now exists
+    ctx = mp.get_context("fork")
+    a, b = ctx.Pipe()
+    p = ctx.Process(target=_split_kernels_in_child, args=(b,))
+    p.start()
+    try:
+        assert a.poll(120), "the forked child hung"
+        assert a.recv() == want
+        p.join(30)
+        assert p.exitcode == 0
+    finally:
+        if p.is_alive():
+            p.kill()
