@@ -265,11 +265,12 @@ def launch_by_view(
     Args:
         kernel: a Warp kernel whose first ``tid`` coordinate indexes views.
         dim: launch dimensions, ``dim[0]`` the views.
-        args: every kernel argument in order (inputs then outputs).
+        args: every kernel argument, in the kernel's order.
         per_view: positions in ``args`` of the arrays whose axis 0 is the view axis: each thread
             gets its views' slice of them (views are renumbered from 0 within a slice, so every
             other argument must not depend on the view).
-        num_inputs: how many of ``args`` are inputs (the rest are outputs).
+        num_inputs: how many of ``args`` go to ``wp.launch`` as inputs, the rest as outputs (Warp
+            passes both in order: only adjoints would tell them apart).
         weights: ``[dim[0]]`` relative cost of each view, to balance the threads (default equal).
         block_dim: CUDA threads per block (ignored on the CPU).
     """
