@@ -118,7 +118,11 @@ class ClipBatch:
         # World points by the project's unproject kernel, on the device (0 where depth is invalid).
         pts_w = kernels.unproject(self.depth, self.K, self.camera_pose, device=self.device)
         t = self.torch()
-        img = (t["rgb"].permute(0, 3, 1, 2).to(torch.float32) / 127.5 - 1.0).contiguous()
+        rgb = t["rgb"].permute(0, 3, 1, 2).to(torch.float32)
+        # A divisor given as a Python number is applied as a multiplication by its reciprocal on
+        # CUDA (1 ulp off NumPy's division); a 0-d tensor on the device is a true division, so the
+        # images equal the host views' bit for bit.
+        img = (rgb / torch.tensor(127.5, dtype=torch.float32, device=rgb.device) - 1.0).contiguous()
         z = t["depth"]
         K, T = t["K"], t["camera_pose"]
         pts = wp.to_torch(pts_w, requires_grad=False).reshape(V, H, W, 3)

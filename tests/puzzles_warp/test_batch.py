@@ -79,7 +79,13 @@ def test_device_dust3r_views_match_the_host_ones(device, frames):
                 assert d[k] == h[k]
             for k in ("img", "depthmap", "camera_intrinsics", "camera_pose", "valid_mask", "true_shape"):
                 assert d[k].dtype == torch.from_numpy(np.asarray(h[k])).dtype, k
-                np.testing.assert_array_equal(d[k].cpu().numpy(), h[k], err_msg=k)
+                if k == "img":
+                    # One float32 rounding of uint8 / 127.5 - 1: a CUDA build of torch may round
+                    # the division differently from NumPy (seen on an H100 with a plain scalar
+                    # divisor: 1 ulp, <= 1.2e-7 in [-1, 1]); the values are otherwise the same.
+                    np.testing.assert_allclose(d[k].cpu().numpy(), h[k], rtol=0, atol=1.2e-7, err_msg=k)
+                else:
+                    np.testing.assert_array_equal(d[k].cpu().numpy(), h[k], err_msg=k)
             # The host derives pts3d in float64 and rounds once; the device computes in float32.
             # Metre-scale scenes: 1e-5 m absolute is a few float32 ulps of the coordinates.
             np.testing.assert_allclose(d["pts3d"].cpu().numpy(), h["pts3d"], rtol=1e-5, atol=1e-5)
