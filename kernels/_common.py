@@ -173,6 +173,14 @@ def check_cameras(
 # number of threads (atomics only ever meet within one view).
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _default_cpu_threads() -> int:
     env = os.environ.get("PUZZLES_WARP_CPU_THREADS", "").strip()
     if env:
@@ -180,16 +188,13 @@ def _default_cpu_threads() -> int:
             return max(1, int(env))
         except ValueError:
             raise ValueError(f"PUZZLES_WARP_CPU_THREADS: expected a positive integer, got {env!r}") from None
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+    return usable_cores()
 
 
 _cpu_threads = _default_cpu_threads()
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
-_loaded: set[tuple[int, str, int | None]] = set()
+_loaded: set[tuple[int, str]] = set()
 
 
 def _after_fork_in_child() -> None:
@@ -227,7 +232,8 @@ def _thread_pool() -> ThreadPoolExecutor:
     global _pool
     with _pool_lock:
         if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=_cpu_threads, thread_name_prefix="puzzles-warp-cpu")
+            # The calling thread makes one share itself (run_all).
+            _pool = ThreadPoolExecutor(max_workers=max(1, _cpu_threads - 1), thread_name_prefix="puzzles-warp-cpu")
         return _pool
 
 
@@ -255,7 +261,6 @@ def launch_by_view(
     per_view: Sequence[int],
     device: wp.context.Device,
     *,
-    num_inputs: int,
     weights: np.ndarray | None = None,
     block_dim: int | None = None,
 ) -> None:
@@ -265,34 +270,29 @@ def launch_by_view(
     Args:
         kernel: a Warp kernel whose first ``tid`` coordinate indexes views.
         dim: launch dimensions, ``dim[0]`` the views.
-        args: every kernel argument, in the kernel's order.
+        args: every kernel argument, in the kernel's order (Warp takes inputs and outputs as one
+            sequence; only adjoints would tell them apart, and these kernels have none).
         per_view: positions in ``args`` of the arrays whose axis 0 is the view axis: each thread
             gets its views' slice of them (views are renumbered from 0 within a slice, so every
             other argument must not depend on the view).
-        num_inputs: how many of ``args`` go to ``wp.launch`` as inputs, the rest as outputs (Warp
-            passes both in order: only adjoints would tell them apart).
         weights: ``[dim[0]]`` relative cost of each view, to balance the threads (default equal).
         block_dim: CUDA threads per block (ignored on the CPU).
     """
     dim = tuple(int(d) for d in dim)
-    n_in = num_inputs
     V = dim[0]
     threads = _cpu_threads if device.is_cpu else 1
     if threads <= 1 or V <= 1:
         kw = {} if block_dim is None or device.is_cpu else {"block_dim": block_dim}
-        wp.launch(kernel, dim=dim if len(dim) > 1 else dim[0], inputs=list(args[:n_in]), outputs=list(args[n_in:]),
-                  device=device, **kw)
+        wp.launch(kernel, dim=dim, inputs=list(args), device=device, **kw)
         return
-    w = np.ones(V) if weights is None else np.asarray(weights, np.float64)
-    bounds = split_bounds(w, threads)
+    bounds = split_bounds(np.ones(V) if weights is None else np.asarray(weights, np.float64), threads)
     ensure_loaded(kernel, device)
     slots = set(per_view)
 
     def run(lo_hi: tuple[int, int]) -> None:
         lo, hi = lo_hi
-        a = [x[lo:hi] if i in slots else x for i, x in enumerate(args)]
-        sub = (hi - lo, *dim[1:])
-        wp.launch(kernel, dim=sub if len(sub) > 1 else sub[0], inputs=a[:n_in], outputs=a[n_in:], device=device)
+        sliced = [x[lo:hi] if i in slots else x for i, x in enumerate(args)]
+        wp.launch(kernel, dim=(hi - lo, *dim[1:]), inputs=sliced, device=device)
 
     run_all(run, bounds)
 
@@ -321,7 +321,7 @@ def run_all(fn: Any, items: Sequence[Any]) -> None:
 
 def ensure_loaded(kernel: Any, device: wp.context.Device) -> None:
     """Load (compile) a kernel's module once before threads launch it side by side."""
-    key = (id(kernel.module), str(device), None)
+    key = (id(kernel.module), str(device))
     if key in _loaded:
         return
     with _pool_lock:

@@ -403,7 +403,6 @@ def agreement(
             ],
             per_view,
             dev,
-            num_inputs=12,
         )
     return to_output(agree_out, as_warp), to_output(err_out, as_warp), to_output(stats, as_warp)
 

@@ -259,7 +259,6 @@ def resample(
     out_depth = wp.empty((V, H, W), dtype=float, device=dev)
     out_valid = wp.empty((V, H, W), dtype=wp.bool, device=dev)
     if V * H * W > 0:
-        taps_w = to_warp(taps_a, wp.int32, dev, "taps")
         # Per view: homography, frame index, taps and the three outputs; a view costs ~taps^2.
         weights = None if any_warp(taps_a) else np.asarray(taps_a, np.float64) ** 2
         launch_by_view(
@@ -270,7 +269,7 @@ def resample(
                 to_warp(depth, wp.float32, dev, "depth"),
                 to_warp(homography, wp.mat33, dev, "homography"),
                 to_warp(frame_index, wp.int32, dev, "frame_index"),
-                taps_w,
+                to_warp(taps_a, wp.int32, dev, "taps"),
                 wp.vec3ub(*(int(c) for c in fill_c)),
                 out_rgb,
                 out_depth,
@@ -278,7 +277,6 @@ def resample(
             ],
             (2, 3, 4, 6, 7, 8),
             dev,
-            num_inputs=6,
             weights=weights,
         )
     return to_output(out_rgb, as_warp), to_output(out_depth, as_warp), to_output(out_valid, as_warp)

@@ -201,44 +201,40 @@ def _check_ranges(
     return int((pr[:, 1] - pr[:, 0]).max()) if pr.size else 0
 
 
-def _work_list(point_ranges: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
-    """Non-empty ranges of validated NumPy ``point_ranges`` as a work list: each item's view,
-    first point and first thread (cumulative lengths), and the total; None past int32 threads."""
+def _work_list(point_ranges: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Non-empty ranges of validated NumPy ``point_ranges`` as a work list: each item's view (in
+    increasing order), first point, first thread (cumulative lengths) and length; None past int32
+    threads."""
     pr = np.asarray(point_ranges, np.int64)
     V = pr.shape[0]
     pr = pr.reshape(V, -1, 2)
     lengths = pr[..., 1] - pr[..., 0]
     view, slot = np.nonzero(lengths > 0)
     n = lengths[view, slot]
-    total = int(n.sum())
-    if total >= _MAX_POINTS:
+    if int(n.sum()) >= _MAX_POINTS:
         return None
-    first = np.concatenate([[0], np.cumsum(n)[:-1]]) if len(n) else np.zeros(0, np.int64)
-    return view.astype(np.int32), pr[view, slot, 0].astype(np.int32), first.astype(np.int32), total
+    first = np.cumsum(n) - n
+    return view.astype(np.int32), pr[view, slot, 0].astype(np.int32), first.astype(np.int32), n
 
 
 def _launch_work_list(items, pts_w, K_w, T_w, r_w, zbuf, num_views: int, dev) -> None:
-    """Splat a work list; on the CPU split over threads at view boundaries, balanced by points
-    (each view's pixels are written by one thread only, so the atomics never race)."""
-    view_i, start_i, first_i, total = items
-    if not total:
+    """Splat a work list (CPU), split over threads at view boundaries, balanced by points: each
+    view's pixels are written by one thread only, so the atomics never race."""
+    view_i, start_i, first_i, n = items
+    if not len(n):
         return
-    ends = np.append(first_i[1:], total).astype(np.int64)
-    per_view = np.bincount(view_i, weights=ends - first_i, minlength=num_views)
-    groups = split_bounds(per_view, cpu_threads()) if dev.is_cpu else [(0, num_views)]
+    groups = split_bounds(np.bincount(view_i, weights=n, minlength=num_views), cpu_threads())
 
     def run(lo_hi):
         a, b = np.searchsorted(view_i, lo_hi, side="left")
         if b <= a:
             return
-        n = int(ends[b - 1] - first_i[a])
         wp.launch(
             _splat_keys_list,
-            dim=n,
+            dim=int(first_i[b - 1] + n[b - 1] - first_i[a]),
             inputs=[pts_w, K_w, T_w, r_w, wp.array(view_i[a:b], dtype=wp.int32, device=dev),
                     wp.array(start_i[a:b], dtype=wp.int32, device=dev),
-                    wp.array(first_i[a:b] - first_i[a], dtype=wp.int32, device=dev)],
-            outputs=[zbuf],
+                    wp.array(first_i[a:b] - first_i[a], dtype=wp.int32, device=dev), zbuf],
             device=dev,
         )
 
@@ -398,10 +394,8 @@ def splat(
                 [pts_w, K_w, T_w, r_w, ranges_w, int(use_ranges), zbuf],
                 (1, 2, 3, *((4,) if use_ranges else ()), 6),
                 dev,
-                num_inputs=6,
             )
-        launch_by_view(_splat_resolve, shape, [zbuf, col_w, wp.vec3ub(*bg), rgb, depth, valid, index], (0, 3, 4, 5, 6), dev,
-                       num_inputs=3)
+        launch_by_view(_splat_resolve, shape, [zbuf, col_w, wp.vec3ub(*bg), rgb, depth, valid, index], (0, 3, 4, 5, 6), dev)
     out = [to_output(rgb, as_warp), to_output(depth, as_warp), to_output(valid, as_warp)]
     if return_index:
         out.append(to_output(index, as_warp))

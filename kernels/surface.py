@@ -661,7 +661,7 @@ def resolve_surface(
             # Per view: index, splat_depth, K, camera_pose and the four outputs (the queue is unused).
             none = wp.zeros(1, dtype=wp.int32, device=dev)
             launch_by_view(_resolve_kernel, (V, H, W), [*inputs, *outputs, 0, none, none], (0, 1, 10, 11, 15, 16, 17, 18),
-                           dev, num_inputs=len(inputs) + len(outputs) + 3, block_dim=RESOLVE_BLOCK_DIM)
+                           dev, block_dim=RESOLVE_BLOCK_DIM)
     return tuple(to_output(a, as_warp) for a in (depth, rgb, valid, source))
 
 

@@ -7,8 +7,6 @@ environment (``PUZZLES_WARP_MAX_BODY_BYTES``). Command-line values win over the 
 
 from __future__ import annotations
 
-import os
-
 from pathlib import Path
 from typing import Literal
 
@@ -181,11 +179,9 @@ class Settings(BaseSettings):
         """CPU launch threads of one serving process (see ``cpu_threads``)."""
         if self.cpu_threads is not None:
             return self.cpu_threads
-        try:
-            cores = len(os.sched_getaffinity(0))
-        except AttributeError:  # not on Linux
-            cores = os.cpu_count() or 1
-        return max(1, cores // self.http_workers)
+        from puzzles_warp.kernels._common import usable_cores
+
+        return max(1, usable_cores() // self.http_workers)
 
     def resolved_device(self) -> str | None:
         """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""
