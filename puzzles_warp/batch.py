@@ -43,7 +43,7 @@ class ClipBatch:
         self.rgb, self.depth, self.valid = out["rgb"], out["depth"], out["valid"]
         self.K = plan.K_final
         self.camera_pose = plan.pose_final
-        self.offsets = np.searchsorted(plan.clip_of, np.arange(len(plan.specs) + 1)).astype(np.int64)
+        self.offsets = plan.offsets
         self.seeds = [s.seed for s in plan.specs]
         self.mode = mode
 
@@ -56,7 +56,6 @@ class ClipBatch:
         self.rgb = wp.empty((0, H, W), dtype=wp.vec3ub, device=device)
         self.depth = wp.empty((0, H, W), dtype=wp.float32, device=device)
         self.valid = wp.empty((0, H, W), dtype=wp.bool, device=device)
-        self._out = {"rgb": self.rgb, "depth": self.depth, "valid": self.valid}
         self.K = np.zeros((0, 3, 3), np.float32)
         self.camera_pose = np.zeros((0, 4, 4), np.float32)
         self.offsets = np.zeros(1, np.int64)
@@ -128,8 +127,8 @@ class ClipBatch:
         pts = wp.to_torch(pts_w, requires_grad=False).reshape(V, H, W, 3)
         shape = torch.tensor([H, W], dtype=torch.int32, device=z.device)
         out = []
+        name = label if label is not None else "clip"
         for c, seed in enumerate(self.seeds):
-            name = label if label is not None else "clip"
             views = []
             for i, g in enumerate(range(int(self.offsets[c]), int(self.offsets[c + 1]))):
                 views.append({
@@ -143,19 +142,24 @@ class ClipBatch:
     def host_arrays(self) -> dict[str, np.ndarray]:
         """``rgb`` ``[V, H, W, 3]``, ``depth``, ``valid`` on the host: views without a copy on the
         CPU; one copy into pooled page-locked memory per batch from a CUDA device."""
-        arrays = [self.rgb, self.depth, self.valid]
-        if self.device.is_cuda and self._pool is not None:
-            rgb, depth, valid = self._pool.to_host(arrays)
-        else:
-            rgb, depth, valid = (a.numpy() for a in arrays)
+        return self._host()[0]
+
+    def _host(self, extra: list[wp.array] = ()) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        """The images on the host, and ``extra`` device arrays with them (one transfer, one sync)."""
+        arrays = [self.rgb, self.depth, self.valid, *extra]
+        # The pool exists on CUDA devices only (Augmentor).
+        host = self._pool.to_host(arrays) if self._pool is not None else [a.numpy() for a in arrays]
         V, H, W = self.depth.shape
-        return {"rgb": rgb.reshape(V, H, W, 3), "depth": depth, "valid": valid}
+        return {"rgb": host[0].reshape(V, H, W, 3), "depth": host[1], "valid": host[2]}, host[3:]
 
     def clips(self) -> list[Clip]:
         """Host clips with their metadata; each clip's arrays are slices of the batch's."""
         if self._plan is None:
             return []
-        out = {**self._out, **self.host_arrays()}
+        # The passes' agreement statistics leave the device with the images.
+        pending = self._out.get("pending", [])
+        images, stats = self._host([st for _, st, _ in pending])
+        out = {**self._out, **images, "pending": [(idx, st, kind) for (idx, _, kind), st in zip(pending, stats)]}
         clips = self._plan.clips(out)
         for c in clips:
             c.meta["mode"] = self.mode

@@ -50,9 +50,13 @@ def valid_sat(valid: np.ndarray) -> np.ndarray:
     return sat
 
 
-def box_valid_fraction(sat: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Fraction of valid pixels whose centres lie inside ``boxes [..., 4]`` (at least the nearest one)."""
-    H, W = sat.shape[0] - 1, sat.shape[1] - 1
+def box_valid_fraction(sat: np.ndarray, boxes: np.ndarray, frame: np.ndarray | None = None) -> np.ndarray:
+    """Fraction of valid pixels whose centres lie inside ``boxes [..., 4]`` (at least the nearest one).
+
+    ``sat`` is one table ``[H + 1, W + 1]``, or the tables of frames of one size stacked
+    ``[N, H + 1, W + 1]`` with ``frame`` (broadcast against ``boxes[..., 0]``) naming each box's.
+    """
+    H, W = sat.shape[-2] - 1, sat.shape[-1] - 1
     # np.minimum/np.maximum rather than np.clip: same values, a fraction of the call overhead
     # (planning calls these per view on small arrays).
     c = np.ceil(boxes)
@@ -64,7 +68,9 @@ def box_valid_fraction(sat: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     i1 = np.maximum(i1, i0 + 1)
     flat = sat.ravel()
     stride = W + 1
-    count = flat[i1 * stride + j1] - flat[i0 * stride + j1] - flat[i1 * stride + j0] + flat[i0 * stride + j0]
+    base = 0 if frame is None else np.asarray(frame, np.int64) * ((H + 1) * stride)
+    r0, r1 = i0 * stride + base, i1 * stride + base
+    count = flat[r1 + j1] - flat[r0 + j1] - flat[r1 + j0] + flat[r0 + j0]
     return count / ((i1 - i0) * (j1 - j0))
 
 
@@ -93,7 +99,7 @@ def iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
 def sample_boxes(
     view_keys: np.ndarray,
     frame_hw: np.ndarray,
-    sats: list[np.ndarray],
+    sats: np.ndarray | list[np.ndarray],
     frame_of_clip: np.ndarray,
     params: ClipParams,
 ) -> Boxes:
@@ -102,7 +108,8 @@ def sample_boxes(
     Args:
         view_keys: ``[B, M]`` uint64 random keys (``rng.view_keys``).
         frame_hw: ``[B, 2]`` source height and width of each clip's frame.
-        sats: summed-area tables of the valid masks of the distinct frames.
+        sats: summed-area tables of the valid masks of the frames, ``[N, H + 1, W + 1]`` (frames of
+            one size; a list of such tables is stacked).
         frame_of_clip: ``[B]`` index into ``sats`` of each clip's frame.
         params: clip parameters (``resolution``, ``box_scale``, IoU schedule, candidates).
     """
@@ -129,7 +136,8 @@ def sample_boxes(
     U_x = rng.uniform(view_keys, rng.BOX_POS_X, K)
     U_y = rng.uniform(view_keys, rng.BOX_POS_Y, K)
     U_ref = rng.uniform(view_keys, rng.BOX_REF, K)
-    single_frame = len(np.unique(frame_of_clip)) == 1
+    sats = np.asarray(sats)
+    frame_of_clip = np.asarray(frame_of_clip, np.int64)
     rows = np.arange(B)
     even = np.arange(K) % 2 == 0
     cand = np.empty((B, K, 4))
@@ -180,13 +188,7 @@ def sample_boxes(
             cand_iou = all_iou[rows[:, None], np.arange(K)[None, :], cand_ref]
             cand_miss = np.min(miss, axis=-1)
 
-        if single_frame:
-            cand_vf = box_valid_fraction(sats[frame_of_clip[0]], cand)
-        else:
-            cand_vf = np.zeros((B, K))
-            for f in np.unique(frame_of_clip):
-                sel = frame_of_clip == f
-                cand_vf[sel] = box_valid_fraction(sats[f], cand[sel])
+        cand_vf = box_valid_fraction(sats, cand, frame_of_clip[:, None])
         good_depth = cand_vf >= params.min_valid_fraction
         # Lexicographic choice: schedule satisfied, then enough valid depth, then (for misses)
         # the smallest IoU miss, then the most valid depth; ties go to the earliest candidate.

@@ -25,6 +25,7 @@ from ._version import __version__
 from .batch import ClipBatch
 from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
+from .kernels._common import to_warp
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
 from .patches import sample_boxes
@@ -248,6 +249,8 @@ class _Plan:
         V = offset
         self.V = V
         self.clip_of = np.array(clip_of, dtype=np.int64)
+        # Views of a clip are consecutive: clip c has views offsets[c]:offsets[c + 1].
+        self.offsets = np.searchsorted(self.clip_of, np.arange(len(specs) + 1)).astype(np.int64)
         self.m_of = np.array(m_of, dtype=np.int64)
         self.frame_of = np.array(frame_of, dtype=np.int64)
         self.keys = np.concatenate(keys).astype(np.uint64)
@@ -471,7 +474,8 @@ class _Plan:
             taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
             # Cameras and frame indices go to the device once per pass (the planning validated
             # them), not once per kernel call.
-            wK, wP, wf = _cameras_on(device, K32[hs], P32[hs], f)
+            wK, wP = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
+            wf = to_warp(f, wp.int32, device, "frame_index")
             rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, Hm, wf, Hout, Wout, taps=taps, device=device)
             _, _, stats = kernels.agreement(
                 depth, wK, wP, wf, scene.d_depth, scene.d_K, scene.d_pose,
@@ -483,10 +487,10 @@ class _Plan:
             f = self.frame_of[ss]
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
-            wK, wP = _cameras_on(device, K32[ss], P32[ss])
+            wK, wP = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, wK, wP, Hout, Wout, radius=radius,
-                point_ranges=np.ascontiguousarray(ranges, dtype=np.int32), return_index=True, device=device,
+                point_ranges=ranges, return_index=True, device=device,
             )
             depth, rgb, valid, source = kernels.resolve_surface(
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
@@ -523,6 +527,9 @@ class _Plan:
     @staticmethod
     def _place(out: dict, idx: np.ndarray, rgb, depth, valid) -> None:
         slots = idx.astype(np.int32)
+        if out["rgb"].device.is_cuda:
+            # One upload for the three scatters (the CPU copies with NumPy slots directly).
+            slots = wp.array(slots, dtype=wp.int32, device=out["rgb"].device)
         kernels.scatter_views(rgb, slots, out["rgb"])
         kernels.scatter_views(depth, slots, out["depth"])
         kernels.scatter_views(valid, slots, out["valid"])
@@ -550,8 +557,7 @@ class _Plan:
             return np.ascontiguousarray(ranges, dtype=np.int32)
         frames = np.arange(N)[None, :] if union.any() else own[:, None]  # [S or 1, F]
         frames = np.broadcast_to(frames, (S, frames.shape[1]))
-        band = self._row_bands(ss, radius)
-        band = np.take_along_axis(band, frames[..., None], axis=1)  # [S, F, 2]
+        band = self._row_bands(ss, radius, frames)  # [S, F, 2]
         lo = np.clip(band[..., 0], 0, H)
         hi = np.maximum(np.clip(band[..., 1] + 1, 0, H), lo)
         seg = np.arange(2)
@@ -564,51 +570,44 @@ class _Plan:
         seg_hi[..., 1] = np.where(keep & ~coarse[:, None], seg_hi[..., 1], seg_lo[..., 1])
         return np.ascontiguousarray(np.stack([seg_lo, seg_hi], -1).reshape(S, -1, 2), dtype=np.int32)
 
-    def _row_bands(self, ss: np.ndarray, radius: np.ndarray) -> np.ndarray:
-        """Rows ``[S, N, 2]`` (first, last; inclusive) of each frame whose points can land in each
-        view ``ss``, or all rows where that cannot be bounded.
+    def _row_bands(self, ss: np.ndarray, radius: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Rows ``[S, F, 2]`` (first, last; inclusive) of frames ``frames [S, F]`` whose points can
+        land in each view ``ss``, or all rows where that cannot be bounded.
 
         The frame's points lie in its frustum between its smallest and largest valid depth (a
-        convex body: 8 corners), so their view depths lie between the corners' view depths
-        ``zlo, zhi``. The points a view can see (inside its pixels widened by the splat radius,
-        depth in ``[zlo, zhi]``) thus lie in a truncated pyramid whose 8 corners, when all in
-        front of the source camera, project to a convex polygon containing their source pixels.
-        Its rows, widened by two for rounding, bound the rows to splat: culling changes nothing
-        a view receives, only how many points are tried.
+        convex body: 8 corners, ``Scene.frustum``), so their view depths lie between the corners'
+        view depths ``zlo, zhi``. The points a view can see (inside its pixels widened by the
+        splat radius, depth in ``[zlo, zhi]``) thus lie in a truncated pyramid whose 8 corners,
+        when all in front of the source camera, project to a convex polygon containing their
+        source pixels. Its rows, widened by two for rounding, bound the rows to splat: culling
+        changes nothing a view receives, only how many points are tried.
         """
         scene = self.scene
-        N, H, W = scene.num_frames, scene.height, scene.width
+        H = scene.height
         Hout, Wout = self.res
         P = self.pose_final[ss].astype(np.float64)
         Kv = self.K_final[ss].astype(np.float64)
-        S = len(ss)
-        full = np.tile(np.array([0, H - 1]), (S, N, 1))
-        # Source frusta: pixel-grid corners at the smallest and largest valid depth, in the world.
-        Ks = scene.K.astype(np.float64)
-        Ts = scene.pose.astype(np.float64)
-        cu = np.array([-0.5, W - 0.5, -0.5, W - 0.5])
-        cv = np.array([-0.5, -0.5, H - 0.5, H - 0.5])
-        rays = np.stack([(cu[None] - Ks[:, 0, 2:3]) / Ks[:, 0, 0:1], (cv[None] - Ks[:, 1, 2:3]) / Ks[:, 1, 1:2],
-                         np.ones((N, 4))], -1)  # [N, 4, 3]
-        d = scene.depth_range  # [N, 2]
-        cam = np.concatenate([rays * d[:, 0, None, None], rays * d[:, 1, None, None]], axis=1)  # [N, 8, 3]
-        world = cam @ np.swapaxes(Ts[:, :3, :3], 1, 2) + Ts[:, None, :3, 3]
-        # Their depths in each view: the depth range of the frame's points there.
-        zv = np.einsum("snkc,sc->snk", world[None] - P[:, None, None, :3, 3], P[:, :3, 2])  # [S, N, 8]
+        S, F = frames.shape
+        full = np.tile(np.array([0, H - 1]), (S, F, 1))
+        Ks = scene.K[frames].astype(np.float64)  # [S, F, 3, 3]
+        Ts = scene.pose[frames].astype(np.float64)
+        d = scene.depth_range[frames]  # [S, F, 2]
+        # The frames' frustum corners' depths in each view: the depth range of their points there.
+        zv = np.einsum("sfkc,sc->sfk", scene.frustum[frames] - P[:, None, None, :3, 3], P[:, :3, 2])  # [S, F, 8]
         zlo, zhi = zv.min(axis=2), zv.max(axis=2)
         # The view's truncated pyramid, its pixels widened by radius + 1.
         m = radius.astype(np.float64) + 1.0
         uu = np.stack([-0.5 - m, Wout - 0.5 + m, -0.5 - m, Wout - 0.5 + m], -1)  # [S, 4]
         vv = np.stack([-0.5 - m, -0.5 - m, Hout - 0.5 + m, Hout - 0.5 + m], -1)
         vr = np.stack([(uu - Kv[:, 0, 2:3]) / Kv[:, 0, 0:1], (vv - Kv[:, 1, 2:3]) / Kv[:, 1, 1:2], np.ones((S, 4))], -1)
-        pyr = np.concatenate([vr[:, None] * zlo[..., None, None], vr[:, None] * zhi[..., None, None]], axis=2)  # [S, N, 8, 3]
-        pw = np.einsum("snkc,sdc->snkd", pyr, P[:, :3, :3]) + P[:, None, None, :3, 3]
+        pyr = np.concatenate([vr[:, None] * zlo[..., None, None], vr[:, None] * zhi[..., None, None]], axis=2)  # [S, F, 8, 3]
+        pw = np.einsum("sfkc,sdc->sfkd", pyr, P[:, :3, :3]) + P[:, None, None, :3, 3]
         # Into each source camera.
-        ps = np.einsum("snkc,ncd->snkd", pw - Ts[None, :, None, :3, 3], Ts[:, :3, :3])
+        ps = np.einsum("sfkc,sfcd->sfkd", pw - Ts[:, :, None, :3, 3], Ts[:, :, :3, :3])
         zs = ps[..., 2]
-        ok = (zlo > 1e-6 * np.maximum(np.abs(zhi), 1e-12)) & (zhi > zlo) & (d[None, :, 1] > 0) & np.all(zs > 1e-9, axis=2)
+        ok = (zlo > 1e-6 * np.maximum(np.abs(zhi), 1e-12)) & (zhi > zlo) & (d[..., 1] > 0) & np.all(zs > 1e-9, axis=2)
         with np.errstate(all="ignore"):
-            v = Ks[None, :, None, 1, 1] * ps[..., 1] / zs + Ks[None, :, None, 1, 2]
+            v = Ks[:, :, None, 1, 1] * ps[..., 1] / zs + Ks[:, :, None, 1, 2]
         lo = np.floor(np.nanmin(np.where(ok[..., None], v, 0.0), axis=2)) - 2
         hi = np.ceil(np.nanmax(np.where(ok[..., None], v, 0.0), axis=2)) + 2
         band = np.stack([np.clip(lo, -1, H), np.clip(hi, -1, H)], -1).astype(np.int64)
@@ -719,9 +718,8 @@ class _Plan:
                 )
             )
         # Views of a clip are consecutive in the batch: their stacks are slices, no copy.
-        starts = np.searchsorted(self.clip_of, np.arange(len(self.specs)))
         for c in range(len(self.specs)):
-            s0, s1 = int(starts[c]), int(starts[c]) + len(clips[c].views)
+            s0, s1 = int(self.offsets[c]), int(self.offsets[c + 1])
             if len(clips[c].views):
                 clips[c]._blocks = {"rgb": out["rgb"][s0:s1], "depth": out["depth"][s0:s1], "valid": out["valid"][s0:s1]}
         for c, spec in enumerate(self.specs):
@@ -737,15 +735,6 @@ class _Plan:
                 }
             )
         return clips
-
-
-def _cameras_on(device, K: np.ndarray, pose: np.ndarray, frames: np.ndarray | None = None) -> tuple[wp.array, ...]:
-    """Views' intrinsics and poses (and source frames, when given) as device arrays, one copy each."""
-    out = (
-        wp.array(np.ascontiguousarray(K, np.float32), dtype=wp.mat33, device=device),
-        wp.array(np.ascontiguousarray(pose, np.float32), dtype=wp.mat44, device=device),
-    )
-    return out if frames is None else out + (wp.array(frames.astype(np.int32), dtype=wp.int32, device=device),)
 
 
 def _np(a: Any) -> np.ndarray:

@@ -34,6 +34,7 @@ class Scene:
         row_start: ``[N, 2, H + 1]`` int64: ``row_start[i, s, r]`` is the first point of frame i's
             segment s (0: the half-resolution prefix, 1: the rest) whose pixel row is >= r.
         depth_range: ``[N, 2]`` float64 smallest and largest valid depth of each frame.
+        frustum: ``[N, 8, 3]`` float64 world corners of each frame's frustum between those depths.
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
             ``d_pts3d`` vec3 ``[N, H, W]``, ``d_points``, ``d_colors``, ``d_normals``, ``d_point_frame``,
             ``d_point_pixel``: the union cloud of valid points, their frame and flat pixel index).
@@ -63,7 +64,7 @@ class Scene:
         self.K = np.stack([f.K for f in frames]).astype(np.float32)
         self.pose = np.stack([f.pose for f in frames]).astype(np.float32)
         self.valid = self.depth > 0
-        self.sats = [valid_sat(v) for v in self.valid]
+        self.sats = np.stack([valid_sat(v) for v in self.valid])
 
         self.d_rgb = wp.array(self.rgb, dtype=wp.vec3ub, device=dev)
         self.d_depth = wp.array(self.depth, dtype=wp.float32, device=dev)
@@ -107,6 +108,15 @@ class Scene:
             self.row_start[i, 1] = s0 + c + np.searchsorted(rows[s0 + c:e], grid, "left")
         valid_depth = [f.depth[f.depth > 0] for f in frames]
         self.depth_range = np.array([(d.min(), d.max()) if d.size else (0.0, 0.0) for d in valid_depth], np.float64)
+        # Each frame's frustum between those depths: its pixel grid's corners, in the world.
+        Ks, Ts = self.K.astype(np.float64), self.pose.astype(np.float64)
+        cu = np.array([-0.5, W - 0.5, -0.5, W - 0.5])
+        cv = np.array([-0.5, -0.5, H - 0.5, H - 0.5])
+        rays = np.stack([(cu[None] - Ks[:, 0, 2:3]) / Ks[:, 0, 0:1], (cv[None] - Ks[:, 1, 2:3]) / Ks[:, 1, 1:2],
+                         np.ones((self.num_frames, 4))], -1)  # [N, 4, 3]
+        d = self.depth_range
+        cam = np.concatenate([rays * d[:, 0, None, None], rays * d[:, 1, None, None]], axis=1)  # [N, 8, 3]
+        self.frustum = cam @ np.swapaxes(Ts[:, :3, :3], 1, 2) + Ts[:, None, :3, 3]
         point_frame = (flat // (H * W)).astype(np.int32)
         self.d_points = wp.array(self.pts3d.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
         self.d_normals = wp.array(self.normals.reshape(-1, 3)[flat], dtype=wp.vec3, device=dev)
