@@ -19,7 +19,7 @@ import sys
 import time
 
 from children import collect
-from common import device_name, gpu_info, save, table
+from common import add_surface_option, apply_surface_option, device_name, gpu_info, save, table
 
 
 def _child(device: str, out: str, frames: int, batch: int, duration: float, index: int, ready, start, result,
@@ -28,9 +28,8 @@ def _child(device: str, out: str, frames: int, batch: int, duration: float, inde
 
     wp.config.quiet = True
     from puzzles_warp import Augmentor, ClipParams
-    from puzzles_warp.kernels import surface
 
-    surface.DEFER_SUSPECTS_ON_CUDA = not single_pass
+    apply_surface_option(single_pass)
     from puzzles_warp.samples import sample_frames
 
     aug = Augmentor(device)
@@ -92,8 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--out", default="device,host", help="device, host or both")
     ap.add_argument("--frames", type=int, default=1, help="frames of the scene: 1 = Image-to-Clips, more = Clips-to-Clips")
-    ap.add_argument("--single-pass-surface", action="store_true",
-                    help="CUDA: resolve surfaces in one launch (the form before suspects were deferred)")
+    add_surface_option(ap)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     rows = []

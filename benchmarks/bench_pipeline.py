@@ -18,7 +18,7 @@ import time
 
 import warp as wp
 
-from common import device_name, gpu_info, save, table, timeit
+from common import add_surface_option, apply_surface_option, device_name, gpu_info, save, table, timeit
 
 from puzzles_warp import Augmentor, ClipBatch, ClipParams, kernels
 from puzzles_warp import pipeline as pl
@@ -35,14 +35,10 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="", help="CUDA only: batch sizes whose per-kernel device time is listed")
     ap.add_argument("--cpu-threads", type=int, default=None,
                     help="threads CPU launches are split over (default: the usable cores); 1 for one-core figures")
-    ap.add_argument("--single-pass-surface", action="store_true",
-                    help="CUDA: resolve surfaces in one launch (the form before suspects were deferred)")
+    add_surface_option(ap)
     args = ap.parse_args(argv)
     wp.init()
-    if args.single_pass_surface:
-        from puzzles_warp.kernels import surface
-
-        surface.DEFER_SUSPECTS_ON_CUDA = False
+    apply_surface_option(args.single_pass_surface)
     if args.cpu_threads is not None:
         kernels.set_cpu_threads(args.cpu_threads)
     print(f"CPU launch threads: {kernels.cpu_threads()}")
@@ -67,18 +63,15 @@ def main(argv=None) -> int:
         rep = max(2, args.repeat // 2) if dev == "cpu" else args.repeat
         for B in batches:
             r = timeit(lambda: aug.image_to_clips(s1, p8, seeds(B)), dev, repeat=rep, warmup=1)
-            specs = [pl._Spec(seed=s, groups=[(0, 8)], union=False) for s in range(B)]
-            rp = timeit(lambda: pl._Plan.build(s1, p8, specs), dev, repeat=rep, warmup=1)
+            st = stages(aug, s1, p8, B, rep, seeds)
             rows.append({"device": dev, "pipeline": "image_to_clips 1 frame -> 8 x 224x224", "batch": B,
-                         "clips/s": B / r["median_ms"] * 1e3, "ms/clip": r["median_ms"] / B,
-                         "plan ms/clip": rp["median_ms"] / B})
+                         "clips/s": B / r["median_ms"] * 1e3, "ms/clip": r["median_ms"] / B, "plan ms/clip": st["plan"]})
             print(rows[-1], flush=True)
             if dev != "cpu":
                 r = timeit(lambda: aug.render_batch(s1, p8, seeds(B)), dev, repeat=rep, warmup=1)
                 rows.append({"device": dev, "pipeline": "render_batch (device out) 1 frame -> 8 x 224x224", "batch": B,
                              "clips/s": B / r["median_ms"] * 1e3, "ms/clip": r["median_ms"] / B})
                 print(rows[-1], flush=True)
-            st = stages(aug, s1, p8, B, rep, seeds)
             rows.append({"device": dev, "pipeline": "image_to_clips stages (ms/clip)", "batch": B, **st})
             print(rows[-1], flush=True)
         for views, p in ((8, p8), (5, p5)):

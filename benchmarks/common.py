@@ -79,3 +79,15 @@ def save(path: str | None, payload: dict) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(json.dumps(payload, indent=1, default=str))
+
+
+def add_surface_option(ap) -> None:
+    """``--single-pass-surface``: measure the one-launch surface resolution on the same card."""
+    ap.add_argument("--single-pass-surface", action="store_true",
+                    help="CUDA: resolve surfaces in one launch (the form before suspects were deferred)")
+
+
+def apply_surface_option(single_pass: bool) -> None:
+    from puzzles_warp.kernels import surface
+
+    surface.DEFER_SUSPECTS_ON_CUDA = not single_pass

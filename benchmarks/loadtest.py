@@ -71,7 +71,7 @@ def _batch_totals(metrics_text: str) -> tuple[float, float]:
     return total, count
 
 
-async def _drive(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
+async def _drive(client: httpx.AsyncClient, path: str, fields: dict, concurrency: int, duration: float,
                  max_requests: int, seeds) -> dict:
     """Run ``concurrency`` keep-alive workers for ``duration`` seconds; raw results."""
     latencies: list[float] = []
@@ -86,7 +86,7 @@ async def _drive(client: httpx.AsyncClient, path: str, body_of, concurrency: int
         nonlocal sent, nbytes
         while loop.time() < end and sent < max_requests:
             sent += 1
-            content = body_of(next(seeds))
+            content = clip_body(next(seeds), fields)
             t0 = time.perf_counter()
             try:
                 r = await client.post(path, content=content)
@@ -112,12 +112,9 @@ def clip_body(seed: int, fields: dict) -> bytes:
     return json.dumps({"seed": seed, **fields}, separators=(",", ":")).encode()
 
 
-def _client_process(url: str, headers: dict, timeout: float, path: str, body_extra: dict, concurrency: int,
+def _client_process(url: str, headers: dict, timeout: float, path: str, fields: dict, concurrency: int,
                     duration: float, max_requests: int, first_seed: int, start, ready, result) -> None:
     """One load-generating process (``--client-procs``): its own event loop and connections."""
-
-    def body_of(seed: int) -> bytes:
-        return clip_body(seed, body_extra)
 
     async def go() -> dict:
         limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
@@ -126,18 +123,19 @@ def _client_process(url: str, headers: dict, timeout: float, path: str, body_ext
             await asyncio.gather(*(client.get("/healthz") for _ in range(concurrency)))
             ready.put(first_seed)
             await asyncio.get_running_loop().run_in_executor(None, start.wait)
-            return await _drive(client, path, body_of, concurrency, duration, max_requests, itertools.count(first_seed))
+            return await _drive(client, path, fields, concurrency, duration, max_requests, itertools.count(first_seed))
 
     result.put(asyncio.run(go()))
 
 
-async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: int, duration: float,
+async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurrency: int, duration: float,
                     max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
-                    timeout: float = 30.0, body_extra: dict | None = None) -> dict:
+                    timeout: float = 30.0) -> dict:
+    """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`)."""
     before = _batch_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
     if procs <= 1:
-        raws = [await _drive(client, path, body_of, concurrency, duration, max_requests, seeds)]
+        raws = [await _drive(client, path, fields, concurrency, duration, max_requests, seeds)]
         elapsed = time.perf_counter() - t0
     else:
         import multiprocessing as mp
@@ -149,7 +147,7 @@ async def run_level(client: httpx.AsyncClient, path: str, body_of, concurrency: 
         shares = [concurrency // procs + (i < concurrency % procs) for i in range(procs)]
         base = next(seeds) * 1_000_000_000  # distinct from every other level's seeds
         children = [
-            ctx.Process(target=_client_process, args=(url, headers or {}, timeout, path, body_extra or {}, n, duration,
+            ctx.Process(target=_client_process, args=(url, headers or {}, timeout, path, fields, n, duration,
                                                       max(1, max_requests // procs), base + i * 10_000_000, start, ready, result))
             for i, n in enumerate(shares) if n
         ]
@@ -218,19 +216,16 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         extra = {"depth_dtype": args.depth_dtype}
         path = f"/v1/scenes/{scene['id']}/clips"
 
-        def body_of(seed: int) -> bytes:
-            return clip_body(seed, {"params": params, **extra})
-
-        probe = await client.post(path, content=body_of(0))
+        fields = {"params": params, **extra}
+        probe = await client.post(path, content=clip_body(0, fields))
         if probe.status_code != 200:
             raise SystemExit(f"clip request failed: {probe.status_code} {probe.text[:300]}")
         seeds = itertools.count(1)
         levels = []
         for c in args.levels:
             procs = min(args.client_procs, c)
-            levels.append(await run_level(client, path, body_of, c, args.duration, args.max_requests, seeds, procs=procs,
-                                          url=url, headers=headers, timeout=args.timeout,
-                                          body_extra={"params": params, **extra}))
+            levels.append(await run_level(client, path, fields, c, args.duration, args.max_requests, seeds, procs=procs,
+                                          url=url, headers=headers, timeout=args.timeout))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
         return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,

@@ -56,10 +56,15 @@ class Service:
         """
         if not self.executor.has_scene(scene_id):
             return False
-        if not self.shared or scene_id in self.unsaved or self.store.exists(scene_id):
-            return True
-        self._drop_deleted(scene_id)
-        return False
+        if self.shared and self.stale(scene_id, self.store.exists(scene_id)):
+            self._drop_deleted(scene_id)
+            return False
+        return True
+
+    def stale(self, scene_id: str, stored: bool) -> bool:
+        """Whether a copy resident here is of a scene another HTTP worker deleted: the store is
+        shared, the file is gone (``stored`` False) and no upload of it is in progress here."""
+        return self.shared and not stored and scene_id not in self.unsaved
 
     def _drop_deleted(self, scene_id: str) -> None:
         if self.executor.drop_scene(scene_id):
@@ -99,7 +104,7 @@ class Service:
         stored file's header)."""
         info = self.executor.scene_info(scene_id)
         stored = self.store is not None and self.store.exists(scene_id)
-        if info is not None and self.shared and not stored and scene_id not in self.unsaved:
+        if info is not None and self.stale(scene_id, stored):
             self._drop_deleted(scene_id)  # see holds()
             info = None
         if info is not None:

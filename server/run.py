@@ -139,26 +139,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return serve(settings)
 
-    from .app import create_app
-
-    apply_process_settings(settings)
-    try:
-        app = create_app(settings)
-    except ValueError as e:  # settings that only the device list can judge (fail_worker)
-        print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
+    server = build_server(settings)
+    if server is None:
         return 2
-    server = DrainingServer(uvicorn_config(app, settings), on_drain=app.state.service.executor.begin_drain)
     server.run()
     return 0 if server.started else 1
 
 
-def apply_process_settings(settings: Settings) -> None:
-    """Settings of a serving process, not of the app (an app embedded elsewhere keeps its host's):
-    Python's switch interval and the CPU launch threads."""
+def build_server(settings: Settings) -> DrainingServer | None:
+    """One serving process's server: its process settings (Python's switch interval, the CPU
+    launch threads: not create_app's, since an app embedded elsewhere keeps its host's), the app,
+    and uvicorn draining the app's executor on a signal. None, after saying why on stderr, for
+    settings only the device list can judge (``fail_worker``)."""
     from puzzles_warp import kernels
+
+    from .app import create_app
 
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     kernels.set_cpu_threads(settings.resolved_cpu_threads())
+    try:
+        app = create_app(settings)
+    except ValueError as e:
+        print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
+        return None
+    return DrainingServer(uvicorn_config(app, settings), on_drain=app.state.service.executor.begin_drain)
 
 
 if __name__ == "__main__":

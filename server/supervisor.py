@@ -83,25 +83,20 @@ multiprocessing.allow_connection_pickling()
 
 
 # --- the child ----------------------------------------------------------------------------------
-def child_main(settings: Settings, sock: socket.socket, conn: Connection, index: int) -> None:
+def child_main(settings: Settings, sock: socket.socket, conn: Connection) -> None:
     """One HTTP worker: the whole service on the inherited listening socket (runs in a spawned
     interpreter; the socket is bound, and the child's server listens on it).
 
     It tells the supervisor through ``conn`` when its server has started and when it is ready, and
     drains itself if the supervisor's end of ``conn`` closes (the supervisor died).
     """
-    from .app import create_app
-    from .run import DrainingServer, apply_process_settings, configure_logging, uvicorn_config
+    from .run import build_server, configure_logging
 
     configure_logging(settings)
-    apply_process_settings(settings)
-    try:
-        app = create_app(settings)
-    except ValueError as e:  # settings that only the device list can judge (fail_worker)
-        print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
+    server = build_server(settings)
+    if server is None:
         sys.exit(2)
-    executor = app.state.service.executor
-    server = DrainingServer(uvicorn_config(app, settings), on_drain=executor.begin_drain)
+    executor = server.config.app.state.service.executor
     threading.Thread(target=_report, args=(conn, server, executor), name="puzzles-warp-report", daemon=True).start()
     threading.Thread(target=_watch_supervisor, args=(conn,), name="puzzles-warp-watch", daemon=True).start()
     server.run(sockets=[sock])
@@ -111,15 +106,14 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, index:
 
 
 def _report(conn: Connection, server: uvicorn.Server, executor) -> None:
-    """Send ``("started", pid)`` once uvicorn serves, then ``("ready", None)`` or ``("failed", why)``
+    """Send ``("started", None)`` once uvicorn serves, then ``("ready", None)`` or ``("failed", why)``
     once the warm-up is over. (This thread only sends; ``_watch_supervisor`` only receives: the two
     directions of the pipe are independent.)"""
-    pid = os.getpid()
     started = False
     try:
         while not server.should_exit:
             if not started and server.started:
-                conn.send(("started", pid))
+                conn.send(("started", None))
                 started = True
             if started and (executor.ready or executor.failure):
                 conn.send(("ready", None) if executor.ready else ("failed", executor.failure))
@@ -245,8 +239,7 @@ class Supervisor:
         self.listeners = listeners
         self.slots = [_Slot(i) for i in range(settings.http_workers)]
         self.signals: list[int] = []
-        self._pending: collections.deque[int] = collections.deque()
-        self._signalled = False
+        self._acted = 0  # signals[:_acted] have been acted on
         self._stopping = False
         self._stop_deadline: float | None = None
         self._killed = False
@@ -258,13 +251,12 @@ class Supervisor:
         # Only recorded here: the handler may run in the middle of any step of the loop (starting or
         # reaping a child), which acts on it at its next turn, at most _POLL_S later.
         self.signals.append(sig)
-        self._pending.append(sig)
 
     def _act_on_signals(self) -> None:
-        while self._pending:
-            sig = self._pending.popleft()
-            if not self._signalled:
-                self._signalled = True
+        while self._acted < len(self.signals):
+            sig = self.signals[self._acted]
+            self._acted += 1
+            if self._acted == 1:
                 log.info("%s: draining %d HTTP workers", signal.Signals(sig).name, len(self.slots))
                 self.stop(signal.SIGTERM)
             elif sig == signal.SIGINT:
@@ -334,7 +326,7 @@ class Supervisor:
             self._restart_later(slot, slot.replaced_pid, f"its socket: {e}")
             return
         parent_end, child_end = _SPAWN.Pipe()
-        proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, slot.index),
+        proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end),
                               name=f"puzzles-warp-http-{slot.index}")
         proc.start()
         child_end.close()  # the child's copy is the only one left: it sees EOF when this process dies

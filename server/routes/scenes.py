@@ -139,10 +139,8 @@ async def delete_scene(scene_id: str, service: Service = Depends(get_service)) -
     check_scene_id(scene_id)
     dropped = service.executor.drop_scene(scene_id)
     deleted = service.store is not None and await run_in_threadpool(service.store.delete, scene_id)
-    known = dropped or deleted
-    if service.shared:
-        # A copy resident here without its file was deleted already, by another process.
-        known = deleted or (dropped and scene_id in service.unsaved)
+    # A copy resident here without its file was deleted already, by another process.
+    known = deleted or (dropped and not service.stale(scene_id, deleted))
     if not known:
         raise ApiError(404, f"unknown scene {scene_id}", "scene_id", code="scene_not_found")
     return Response(status_code=204)
