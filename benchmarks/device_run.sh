@@ -22,6 +22,14 @@ esac
 case ",$steps," in *,pipeline,*)
   python3 benchmarks/bench_pipeline.py --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
 esac
+case ",$steps," in *,cpu,*)
+  # The CPU fallback on the GPU host's cores: all of them, then one (the paper's reference is one core).
+  for t in ${CPU_THREADS:-0 1}; do
+    thr=(); [ "$t" != 0 ] && thr=(--cpu-threads "$t")
+    python3 benchmarks/bench_pipeline.py --devices cpu --cpu-batches ${CPU_BATCHES:-1,8,32} --repeat 3 "${thr[@]}" \
+      --json "$OUT/cpu_t$t${TAG:-}.json" 2>&1 | tail -12 | tee "$OUT/cpu_t$t${TAG:-}.txt"
+  done;;
+esac
 case ",$steps," in *,profile,*)
   python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches ${BATCHES:-64} --repeat 3 --profile ${PROFILE:-16,64,256} \
     ${BENCH_ARGS:-} --json "$OUT/profile${TAG:-}.json" 2>&1 | tail -45 | tee "$OUT/profile${TAG:-}.txt";;
@@ -43,11 +51,11 @@ case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
 case ",$steps," in *,multiproc,*)
-  for fr in ${MP_FRAMES:-1}; do
-    python3 benchmarks/bench_multiproc.py --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch ${BATCH:-32} --duration 5 \
-      --frames $fr --out ${MP_OUT:-device,host} ${BENCH_ARGS:-} --json "$OUT/multiproc_f$fr${TAG:-}.json" 2>&1 | tail -14 \
-      | tee "$OUT/multiproc_f$fr${TAG:-}.txt"
-  done;;
+  for fr in ${MP_FRAMES:-1}; do for b in ${BATCH:-32}; do
+    python3 benchmarks/bench_multiproc.py --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch $b --duration ${MP_SECONDS:-5} \
+      --frames $fr --out ${MP_OUT:-device,host} ${BENCH_ARGS:-} --json "$OUT/multiproc_f${fr}_b$b${TAG:-}.json" 2>&1 | tail -14 \
+      | tee "$OUT/multiproc_f${fr}_b$b${TAG:-}.txt"
+  done; done;;
 esac
 case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
@@ -55,6 +63,7 @@ case ",$steps," in *,loadtest-mp,*)
   extra=(); for a in ${SERVER_ARGS:-}; do extra+=("--server-arg=$a"); done
   for n in ${HTTP_WORKERS:-4 8 12}; do
     python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --client-procs ${CLIENT_PROCS:-4} "${extra[@]}" \
+      --client ${CLIENT:-raw} \
       --levels ${LEVELS:-16,32,64,128} --duration 6 --depth-dtype ${DEPTH_DTYPE:-float32} \
       --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n${TAG:-}.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n${TAG:-}.txt"
   done;;

@@ -3,8 +3,11 @@
 Uploads a sample scene, then for each concurrency level runs that many keep-alive workers (one
 connection each) sending ``POST /v1/scenes/{id}/clips`` with distinct seeds for a fixed duration,
 and reports clips/s, body throughput, p50/p95/p99 latency, errors and the server's mean batch size
-per level, and how many server processes answered (``X-Worker-Pid``; with ``--http-workers`` each
-connection stays with the child that accepted it).
+per level, the means of the server's own stages (queue wait, compute, encode: its ``Server-Timing``
+header), and how many server processes answered (``X-Worker-Pid``; with ``--http-workers`` each
+connection stays with the child that accepted it). Connections are the minimal keep-alive client of
+``rawhttp.py`` (``--client raw``, the default), so that reading the bodies costs the generator
+little, or httpx (``--client httpx``), the library of the trainers' ``Client``.
 
     python benchmarks/loadtest.py --spawn                      # start a server, sweep, stop it
     python benchmarks/loadtest.py --url http://127.0.0.1:8000  # a running server
@@ -32,6 +35,9 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import rawhttp  # noqa: E402  (beside this script)
 
 
 def is_loopback_url(url: str) -> bool:
@@ -71,40 +77,100 @@ def _batch_totals(metrics_text: str) -> tuple[float, float]:
     return total, count
 
 
-async def _drive(client: httpx.AsyncClient, path: str, fields: dict, concurrency: int, duration: float,
-                 max_requests: int, seeds) -> dict:
-    """Run ``concurrency`` keep-alive workers for ``duration`` seconds; raw results."""
+class _Httpx:
+    """Requests through a shared ``httpx.AsyncClient`` (``--client httpx``)."""
+
+    errors = (httpx.HTTPError,)
+
+    def __init__(self, client: httpx.AsyncClient):
+        self.client = client
+
+    async def post(self, path: str, content: bytes) -> tuple[int, dict, int]:
+        r = await self.client.post(path, content=content)
+        return r.status_code, r.headers, len(r.content)
+
+    async def close(self) -> None:
+        pass
+
+
+class _Raw:
+    """Requests on one own keep-alive connection (``--client raw``, see ``rawhttp.py``)."""
+
+    errors = (OSError, asyncio.IncompleteReadError, asyncio.TimeoutError, rawhttp.HTTPProtocolError)
+
+    def __init__(self, url: str, headers: dict, timeout: float):
+        self.conn = rawhttp.RawConnection(url, headers, timeout)
+
+    async def post(self, path: str, content: bytes) -> tuple[int, dict, int]:
+        status, headers, body = await self.conn.request("POST", path, content)
+        return status, headers, len(body)
+
+    async def close(self) -> None:
+        await self.conn.close()
+
+
+async def _requesters(kind: str, client: httpx.AsyncClient | None, url: str, headers: dict, timeout: float,
+                      concurrency: int) -> list:
+    """``concurrency`` requesters with their connections open (so that a level measures requests)."""
+    if kind == "httpx":
+        assert client is not None
+        await asyncio.gather(*(client.get("/healthz") for _ in range(concurrency)))
+        return [_Httpx(client)] * concurrency
+    raws = [_Raw(url, headers, timeout) for _ in range(concurrency)]
+    await asyncio.gather(*(r.conn.open() for r in raws))
+    return raws
+
+
+def _server_timing(value: str | None) -> dict[str, float]:
+    """``{"queue": ms, "compute": ms, "encode": ms}`` from a ``Server-Timing`` header."""
+    out = {}
+    for item in (value or "").split(","):
+        name, _, rest = item.strip().partition(";")
+        if rest.startswith("dur="):
+            try:
+                out[name] = float(rest[4:])
+            except ValueError:
+                pass
+    return out
+
+
+async def _drive(requesters: list, path: str, fields: dict, duration: float, max_requests: int, seeds) -> dict:
+    """Run one worker per requester for ``duration`` seconds; raw results."""
     latencies: list[float] = []
     errors: Counter = Counter()
     pids: set[str] = set()
+    timing: dict[str, float] = {}
     sent = 0
     nbytes = 0
     loop = asyncio.get_running_loop()
     end = loop.time() + duration
 
-    async def worker() -> None:
+    async def worker(req) -> None:
         nonlocal sent, nbytes
         while loop.time() < end and sent < max_requests:
             sent += 1
             content = clip_body(next(seeds), fields)
             t0 = time.perf_counter()
             try:
-                r = await client.post(path, content=content)
-            except httpx.HTTPError as e:
+                status, headers, n = await req.post(path, content)
+            except req.errors as e:
                 errors[type(e).__name__] += 1
                 continue
             dt = time.perf_counter() - t0
-            if r.status_code == 200:
+            if status == 200:
                 latencies.append(dt)
-                nbytes += len(r.content)
-                pid = r.headers.get("x-worker-pid")
+                nbytes += n
+                pid = headers.get("x-worker-pid")
                 if pid is not None:
                     pids.add(pid)
+                for k, v in _server_timing(headers.get("server-timing")).items():
+                    timing[k] = timing.get(k, 0.0) + v
             else:
-                errors[str(r.status_code)] += 1
+                errors[str(status)] += 1
 
-    await asyncio.gather(*(worker() for _ in range(concurrency)))
-    return {"latencies": latencies, "errors": dict(errors), "pids": sorted(pids), "sent": sent, "bytes": nbytes}
+    await asyncio.gather(*(worker(r) for r in requesters))
+    return {"latencies": latencies, "errors": dict(errors), "pids": sorted(pids), "sent": sent, "bytes": nbytes,
+            "timing": timing}
 
 
 def clip_body(seed: int, fields: dict) -> bytes:
@@ -112,31 +178,38 @@ def clip_body(seed: int, fields: dict) -> bytes:
     return json.dumps({"seed": seed, **fields}, separators=(",", ":")).encode()
 
 
-def _client_process(url: str, headers: dict, timeout: float, path: str, fields: dict, concurrency: int,
+def _client_process(kind: str, url: str, headers: dict, timeout: float, path: str, fields: dict, concurrency: int,
                     duration: float, max_requests: int, first_seed: int, start, ready, result) -> None:
     """One load-generating process (``--client-procs``): its own event loop and connections."""
 
     async def go() -> dict:
         limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
         async with httpx.AsyncClient(base_url=url, headers=headers, limits=limits, timeout=timeout) as client:
-            # Open the connections before the common start, so that the level measures requests.
-            await asyncio.gather(*(client.get("/healthz") for _ in range(concurrency)))
+            reqs = await _requesters(kind, client, url, headers, timeout, concurrency)
             ready.put(first_seed)
             await asyncio.get_running_loop().run_in_executor(None, start.wait)
-            return await _drive(client, path, fields, concurrency, duration, max_requests, itertools.count(first_seed))
+            try:
+                return await _drive(reqs, path, fields, duration, max_requests, itertools.count(first_seed))
+            finally:
+                await asyncio.gather(*(r.close() for r in reqs))
 
-    result.put(asyncio.run(go()))
+    result.put(rawhttp.run(go()))
 
 
 async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurrency: int, duration: float,
                     max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
-                    timeout: float = 30.0) -> dict:
+                    timeout: float = 30.0, kind: str = "raw") -> dict:
     """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`)."""
     before = _batch_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
     if procs <= 1:
-        raws = [await _drive(client, path, fields, concurrency, duration, max_requests, seeds)]
-        elapsed = time.perf_counter() - t0
+        reqs = await _requesters(kind, client, url, headers or {}, timeout, concurrency)
+        t0 = time.perf_counter()
+        try:
+            raws = [await _drive(reqs, path, fields, duration, max_requests, seeds)]
+        finally:
+            elapsed = time.perf_counter() - t0
+            await asyncio.gather(*(r.close() for r in reqs))
     else:
         import multiprocessing as mp
 
@@ -147,7 +220,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         shares = [concurrency // procs + (i < concurrency % procs) for i in range(procs)]
         base = next(seeds) * 1_000_000_000  # distinct from every other level's seeds
         children = [
-            ctx.Process(target=_client_process, args=(url, headers or {}, timeout, path, fields, n, duration,
+            ctx.Process(target=_client_process, args=(kind, url, headers or {}, timeout, path, fields, n, duration,
                                                       max(1, max_requests // procs), base + i * 10_000_000, start, ready, result))
             for i, n in enumerate(shares) if n
         ]
@@ -176,6 +249,10 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
     sent = sum(r["sent"] for r in raws)
     ms = lambda v: None if v is None else round(v * 1e3, 2)
     batches = after[1] - before[1]
+    timing: Counter = Counter()
+    for r in raws:
+        timing.update(r["timing"])
+    ok = len(latencies)
     return {
         "concurrency": concurrency,
         "client_procs": procs,
@@ -190,6 +267,9 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "p99_ms": ms(percentile(latencies, 99)),
         "mean_batch": round((after[0] - before[0]) / batches, 2) if batches else None,
         "processes": len(pids) or None,
+        # Means over the level's answers of the server's own stages (its Server-Timing header).
+        **{f"server_{k}_ms": round(timing[k] / ok, 2) if ok and k in timing else None for k in ("queue", "compute", "encode")},
+        "client": kind,
     }
 
 
@@ -225,24 +305,25 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         for c in args.levels:
             procs = min(args.client_procs, c)
             levels.append(await run_level(client, path, fields, c, args.duration, args.max_requests, seeds, procs=procs,
-                                          url=url, headers=headers, timeout=args.timeout))
+                                          url=url, headers=headers, timeout=args.timeout, kind=args.client))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
-        return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
+        return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers, "client": args.client,
                 "scene": scene, "params": params, **extra,
                 "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
 
 
 def _header() -> str:
     return (f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'procs':>5} "
-            f"{'ok':>7}  errors")
+            f"{'queue':>6} {'comp':>6} {'enc':>6} {'ok':>7}  errors")
 
 
 def _row(r: dict) -> str:
     f = lambda v: "-" if v is None else f"{v:.2f}"
     errors = ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"
     return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
-            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {r['ok']:>7}  {errors}")
+            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {f(r['server_queue_ms']):>6} "
+            f"{f(r['server_compute_ms']):>6} {f(r['server_encode_ms']):>6} {r['ok']:>7}  {errors}")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -258,6 +339,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--client-procs", type=int, default=1,
                    help="load-generating processes (a level's connections are split among them; one Python process "
                         "cannot read more than a few hundred MB/s of bodies)")
+    p.add_argument("--client", choices=("raw", "httpx"), default="raw",
+                   help="load connections: raw (a minimal keep-alive HTTP/1.1 client, rawhttp.py: the generator's own "
+                        "cost stays small) or httpx (the library the trainers' Client uses)")
     p.add_argument("--levels", default="1,2,4,8,16,32,64", type=lambda s: [int(x) for x in s.split(",") if x],
                    help="comma-separated concurrency levels")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per level")
@@ -298,8 +382,10 @@ def main(argv=None) -> int:
         url = server.url
     else:
         url = args.url.rstrip("/")
+    if args.client == "raw" and urlsplit(url).scheme != "http":
+        args.client = "httpx"  # the raw client speaks plain http only
     try:
-        result = asyncio.run(sweep(url, args))
+        result = rawhttp.run(sweep(url, args))
     finally:
         if server is not None:
             server.close()

@@ -39,11 +39,17 @@ def test_spawned_sweep_reports_every_level(tmp_path):
         assert lvl["ok"] > 0 and lvl["errors"] == {} and lvl["clips_per_s"] > 0
         assert lvl["p50_ms"] <= lvl["p95_ms"] <= lvl["p99_ms"]
         assert lvl["requests"] == lvl["ok"] and lvl["mean_batch"] >= 1
+        # The server's stages, from its Server-Timing header: each took time, none more than the whole.
+        for stage in ("queue", "compute", "encode"):
+            assert 0 < lvl[f"server_{stage}_ms"] < lvl["p99_ms"]
+    assert result["client"] == "raw"
 
 
-def test_client_processes_split_the_level(tmp_path):
-    _, result = _sweep(tmp_path, "--levels", "3", "--client-procs", "2")
+@pytest.mark.parametrize("client", ["raw", "httpx"])
+def test_client_processes_split_the_level(tmp_path, client):
+    _, result = _sweep(tmp_path, "--levels", "3", "--client-procs", "2", "--client", client)
     (lvl,) = result["levels"]
+    assert result["client"] == lvl["client"] == client
     assert lvl["client_procs"] == 2 and lvl["concurrency"] == 3
     assert lvl["ok"] > 0 and lvl["errors"] == {} and lvl["requests"] == lvl["ok"]
     assert lvl["p50_ms"] <= lvl["p99_ms"] and lvl["mean_batch"] >= 1

@@ -1,0 +1,144 @@
+"""benchmarks/rawhttp.py, the load generator's client, against a scripted loopback server: every
+body framing it claims (Content-Length, chunked, read to close), keep-alive reuse, reconnection after
+a close, and clear errors for what it does not understand."""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "rawhttp.py"
+
+
+@pytest.fixture(scope="module")
+def rawhttp():
+    spec = importlib.util.spec_from_file_location("rawhttp", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+async def _serve(answers: list[bytes]):
+    """A server on a free loopback port that answers the i-th request (over all connections) with
+    ``answers[i]`` and records each request's head and body; ``b"CLOSE"`` after an answer closes."""
+    seen: list[tuple[bytes, bytes]] = []
+    connections = [0]
+
+    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        connections[0] += 1
+        try:
+            while True:
+                head = await reader.readuntil(b"\r\n\r\n")
+                n = next(int(line.split(b":")[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:"))
+                seen.append((head, await reader.readexactly(n)))
+                answer = answers[len(seen) - 1]
+                close = answer.endswith(b"CLOSE")
+                writer.write(answer[:-5] if close else answer)
+                await writer.drain()
+                if close:
+                    break
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        writer.close()
+
+    server = await asyncio.start_server(handle, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    return server, f"http://127.0.0.1:{port}", seen, connections
+
+
+def _run(coro):
+    return asyncio.run(coro)
+
+
+def test_content_length_chunked_and_keep_alive(rawhttp):
+    big = bytes(range(256)) * 12_000  # 3 MB: several socket reads
+    answers = [
+        b"HTTP/1.1 200 OK\r\ncontent-length: %d\r\nx-worker-pid: 7\r\n\r\n" % len(big) + big,
+        b"HTTP/1.1 422 Unprocessable Entity\r\nTransfer-Encoding: chunked\r\n\r\n5\r\nhello\r\n6;x=1\r\n world\r\n0\r\nT: 1\r\n\r\n",
+        b"HTTP/1.1 204 No Content\r\n\r\n",
+    ]
+
+    async def go():
+        server, url, seen, conns = await _serve(answers)
+        async with server:
+            c = rawhttp.RawConnection(url, {"Content-Type": "application/json"}, timeout=10)
+            r1 = await c.request("POST", "/v1/x", b'{"seed":1}')
+            r2 = await c.request("POST", "/v1/y", b"{}")
+            r3 = await c.request("POST", "/v1/z")
+            await c.close()
+        return r1, r2, r3, seen, conns[0]
+
+    (s1, h1, b1), (s2, h2, b2), (s3, _, b3), seen, conns = _run(go())
+    assert (s1, b1, h1["x-worker-pid"]) == (200, big, "7")
+    assert (s2, b2) == (422, b"hello world")
+    assert (s3, b3) == (204, b"")
+    assert conns == 1  # one connection carried all three requests
+    head, body = seen[0]
+    assert head.startswith(b"POST /v1/x HTTP/1.1\r\n") and b"content-type: application/json\r\n" in head
+    assert b"content-length: 10\r\n" in head and body == b'{"seed":1}'
+
+
+def test_reconnects_after_a_close(rawhttp):
+    answers = [
+        b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\nconnection: close\r\n\r\nokCLOSE",
+        b"HTTP/1.1 503 Service Unavailable\r\n\r\ndrainingCLOSE",  # no length: read to close
+        b"HTTP/1.1 200 OK\r\ncontent-length: 1\r\n\r\nz",
+    ]
+
+    async def go():
+        server, url, _, conns = await _serve(answers)
+        async with server:
+            c = rawhttp.RawConnection(url, timeout=10)
+            out = [await c.request("POST", "/a", b"1") for _ in range(3)]
+            await c.close()
+        return out, conns[0]
+
+    out, conns = _run(go())
+    assert [(s, b) for s, _, b in out] == [(200, b"ok"), (503, b"draining"), (200, b"z")]
+    assert conns == 3
+
+
+def test_errors_are_raised_and_the_connection_recovers(rawhttp):
+    answers = [
+        b"SPDY/3 200 OK\r\n\r\n",
+        b"HTTP/1.1 200 OK\r\ncontent-length: 4\r\n\r\nab" + b"CLOSE",  # cut short
+        b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\nhi",
+    ]
+
+    async def go():
+        server, url, _, _ = await _serve(answers)
+        async with server:
+            c = rawhttp.RawConnection(url, timeout=10)
+            with pytest.raises(rawhttp.HTTPProtocolError, match="status line"):
+                await c.request("POST", "/a")
+            with pytest.raises(asyncio.IncompleteReadError):
+                await c.request("POST", "/a")
+            ok = await c.request("POST", "/a")
+            await c.close()
+        return ok
+
+    assert _run(go())[0::2] == (200, b"hi")
+
+
+def test_timeout_and_refused_connection(rawhttp):
+    async def go():
+        async def silent(reader, writer):
+            await reader.read()  # never answers
+
+        server = await asyncio.start_server(silent, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        async with server:
+            c = rawhttp.RawConnection(f"http://127.0.0.1:{port}", timeout=0.2)
+            with pytest.raises(asyncio.TimeoutError):
+                await c.request("POST", "/a")
+            server.close()
+        dead = rawhttp.RawConnection(f"http://127.0.0.1:{port}", timeout=2)
+        with pytest.raises(OSError):
+            await dead.request("POST", "/a")
+
+    _run(go())
+    with pytest.raises(ValueError, match="plain http"):
+        rawhttp.RawConnection("https://127.0.0.1:1")
