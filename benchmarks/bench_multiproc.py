@@ -52,18 +52,20 @@ def _child(device: str, out: str, frames: int, batch: int, duration: float, inde
     ready.put(index)
     start.wait()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n = 0
     while time.perf_counter() - t0 < duration:
         once()
         n += batch
     wp.synchronize_device(device)
-    result.put((index, n, time.perf_counter() - t0))
+    result.put((index, n, time.perf_counter() - t0, time.process_time() - c0))
 
 
 def run(device: str, out: str, frames: int, procs: int, batch: int, duration: float, single_pass: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     ready, result, start = ctx.Queue(), ctx.Queue(), ctx.Event()
-    ps = [ctx.Process(target=_child, args=(device, out, frames, batch, duration, i, ready, start, result, single_pass)) for i in range(procs)]
+    ps = [ctx.Process(target=_child, args=(device, out, frames, batch, duration, i, ready, start, result, single_pass))
+          for i in range(procs)]
     for p in ps:
         p.start()
     try:
@@ -76,11 +78,14 @@ def run(device: str, out: str, frames: int, procs: int, batch: int, duration: fl
                 p.terminate()
     for p in ps:
         p.join(timeout=60)
-    clips = sum(n for _, n, _ in res)
-    wall = max(t for _, _, t in res)
+    clips = sum(r[1] for r in res)
+    wall = max(r[2] for r in res)
+    cpu = sum(r[3] for r in res)
     mode = "image_to_clips" if frames == 1 else f"clips_to_clips {frames} frames"
     return {"mode": mode, "out": out, "surface": "1 pass" if single_pass else "default", "procs": procs, "batch": batch,
-            "clips/s": clips / wall, "clips": clips, "s": wall}
+            "clips/s": clips / wall, "clips": clips, "s": wall,
+            # CPU time of all processes per clip: what spinning on the GPU or planning costs the host.
+            "cpu ms/clip": cpu / max(clips, 1) * 1e3}
 
 
 def main(argv=None) -> int:
@@ -104,7 +109,7 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     print()
     print("device:", device_name(args.device), gpu_info())
-    print(table(rows, ["mode", "out", "surface", "procs", "batch", "clips/s", "clips", "s"]))
+    print(table(rows, ["mode", "out", "surface", "procs", "batch", "clips/s", "cpu ms/clip", "clips", "s"]))
     save(args.json, {"device": device_name(args.device), "gpu": gpu_info(), "rows": rows})
     return 0
 

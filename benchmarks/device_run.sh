@@ -57,6 +57,11 @@ case ",$steps," in *,multiproc,*)
       | tee "$OUT/multiproc_f${fr}_b$b${TAG:-}.txt"
   done; done;;
 esac
+case ",$steps," in *,profile-service,*)
+  # py-spy (carried in .whl) on two HTTP processes under load: GIL holders and running threads.
+  PATH=/tmp/site/bin:$PATH python3 benchmarks/profile_service.py --device cuda:0 --http-workers ${HTTP_WORKERS:-8} \
+    --concurrency ${CONC:-32} --seconds 8 --out "$OUT/pyspy" 2>&1 | tail -80 | tee "$OUT/profile_service.txt";;
+esac
 case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
   # and several load-generating processes (one Python process cannot read ~1 GB/s of bodies).
