@@ -11,6 +11,7 @@ Convention (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v
 from ._common import cpu_threads, resolve_device, set_cpu_threads
 from .agreement import agreement
 from .assemble import scatter_views
+from .boxes import choose_boxes
 from .coverage import coverage
 from .normals import normals
 from .overlap import overlap_matrix
@@ -21,6 +22,7 @@ from .unproject import unproject
 
 __all__ = [
     "agreement",
+    "choose_boxes",
     "count_per_view",
     "coverage",
     "cpu_threads",

@@ -4,6 +4,7 @@ Same names and arguments as :mod:`puzzles_warp.kernels` (without ``device``), pl
 """
 
 from .agreement import agreement_reference as agreement
+from .boxes import choose_boxes_reference as choose_boxes
 from .coverage import coverage_reference as coverage
 from .normals import normals_reference as normals
 from .overlap import overlap_matrix_reference as overlap_matrix
@@ -13,4 +14,4 @@ from .surface import resolve_surface_reference as resolve_surface
 from .surface import surface_planes_reference as surface_planes
 from .unproject import unproject_reference as unproject
 
-__all__ = ["agreement", "coverage", "normals", "overlap_matrix", "resample", "resolve_surface", "splat", "surface_planes", "unproject"]
+__all__ = ["agreement", "choose_boxes", "coverage", "normals", "overlap_matrix", "resample", "resolve_surface", "splat", "surface_planes", "unproject"]
