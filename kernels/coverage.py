@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_cameras, check_shape, to_output, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, to_warp
 from .splat import _check_ranges, _check_size
 
 # No FMA contraction: every decision (in front, inside the image, front-facing) is taken on values
@@ -96,20 +96,21 @@ def _coverage_scores(
     ranges: wp.array2d(dtype=wp.int32),
     use_ranges: int,
     num_points: int,
-    front_cov: wp.array(dtype=float),
-    img_cov: wp.array(dtype=float),
+    scores: wp.array2d(dtype=float),
 ):
+    # scores[0] = FrontCov, scores[1] = ImgCov: one array, so that NumPy callers fetch both in
+    # one device-to-host copy (the pipeline waits on it to choose the rotations).
     c = wp.tid()
     total = num_points
     if use_ranges != 0:
         start = wp.clamp(ranges[c, 0], 0, num_points)
         total = wp.clamp(ranges[c, 1], start, num_points) - start
-    front_cov[c] = 0.0
-    img_cov[c] = 0.0
+    scores[0, c] = 0.0
+    scores[1, c] = 0.0
     if counts[c, 1] > 0:
-        front_cov[c] = float(counts[c, 0]) / float(counts[c, 1])
+        scores[0, c] = float(counts[c, 0]) / float(counts[c, 1])
     if total > 0:
-        img_cov[c] = float(counts[c, 2]) / float(total)
+        scores[1, c] = float(counts[c, 2]) / float(total)
 
 
 def _check_theta(theta_valid_deg: Any) -> np.float32:
@@ -202,8 +203,7 @@ def coverage(
     else:
         ranges_w = wp.zeros((1, 2), dtype=wp.int32, device=dev)
 
-    front_cov = wp.zeros(num_cands, dtype=wp.float32, device=dev)
-    img_cov = wp.zeros(num_cands, dtype=wp.float32, device=dev)
+    scores = wp.zeros((2, num_cands), dtype=wp.float32, device=dev)
     if num_cands and longest:
         chunk = max(_MIN_CHUNK, -(-longest // _MAX_CHUNKS))
         counts = wp.zeros((num_cands, 3), dtype=wp.int32, device=dev)
@@ -218,10 +218,13 @@ def coverage(
             _coverage_scores,
             dim=num_cands,
             inputs=[counts, ranges_w, use_ranges, num_points],
-            outputs=[front_cov, img_cov],
+            outputs=[scores],
             device=dev,
         )
-    return to_output(front_cov, as_warp), to_output(img_cov, as_warp)
+    if as_warp:
+        return scores[0], scores[1]
+    host = scores.numpy()
+    return host[0], host[1]
 
 
 def coverage_reference(

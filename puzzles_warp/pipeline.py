@@ -726,7 +726,8 @@ class _Plan:
             clips[c].meta.update(
                 {
                     "seed": spec.seed,
-                    "params": params_json,
+                    # Each clip its own copy (values are scalars or lists of scalars).
+                    "params": {k: v[:] if isinstance(v, list) else v for k, v in params_json.items()},
                     "version": __version__,
                     "device": str(self.scene.device),
                     "num_source_frames": self.scene.num_frames,

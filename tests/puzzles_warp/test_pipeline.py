@@ -107,6 +107,12 @@ def test_determinism_and_batch_independence(aug, room):
             assert np.array_equal(getattr(x, name), getattr(z, name))
         assert x.meta == y.meta == z.meta
     assert any(not np.array_equal(x.rgb, y.rgb) for x, y in zip(a.views, other.views))
+    # Clips of one batch share no metadata object: editing one leaves the others as they were.
+    before = [c.meta["params"]["box_scale"][:] for c in batch]
+    batch[0].meta["params"]["box_scale"].append(9.0)
+    batch[0].meta["params"]["num_views"] = 99
+    assert [c.meta["params"]["box_scale"] for c in batch[1:]] == before[1:]
+    assert batch[1].meta["params"]["num_views"] == 5
 
 
 def test_edge_cases(check_clip, aug, room):
