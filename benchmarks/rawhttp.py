@@ -38,7 +38,7 @@ class RawConnection:
         self.port = parts.port or 80
         host = f"[{self.host}]" if ":" in self.host else self.host
         fixed = {"host": f"{host}:{self.port}", **{k.lower(): v for k, v in (headers or {}).items()}}
-        self._head = "".join(f"{k}: {v}\r\n" for k, v in fixed.items() if k != "content-length").encode("latin-1")
+        self._request_head = "".join(f"{k}: {v}\r\n" for k, v in fixed.items() if k != "content-length").encode("latin-1")
         self.timeout = timeout
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
@@ -47,32 +47,35 @@ class RawConnection:
         if self._writer is None:
             self._reader, self._writer = await asyncio.open_connection(self.host, self.port, limit=MAX_HEAD)
 
-    async def close(self) -> None:
+    async def close(self, *, abort: bool = False) -> None:
+        """Close the connection; ``abort`` drops it at once (after a failure the peer may not be
+        reading, and a graceful close could wait on it)."""
         writer, self._reader, self._writer = self._writer, None, None
-        if writer is not None:
-            writer.close()
-            try:
-                await writer.wait_closed()
-            except OSError:
-                pass
+        if writer is None:
+            return
+        if abort:
+            writer.transport.abort()
+            return
+        writer.close()
+        try:
+            await writer.wait_closed()
+        except OSError:
+            pass
 
     async def request(self, method: str, path: str, body: bytes = b"") -> tuple[int, dict[str, str], bytes]:
         """Send one request and read its whole answer: ``(status, headers (lower-case names), body)``.
 
-        Any failure closes the connection (the next request opens a new one) and is raised:
+        Any failure drops the connection (the next request opens a new one) and is raised:
         ``OSError``/``asyncio.IncompleteReadError`` (connection), ``TimeoutError``, ``HTTPProtocolError``.
         """
         try:
             return await asyncio.wait_for(self._exchange(method, path, body), self.timeout)
         except BaseException:
-            await self.close()
+            await self.close(abort=True)
             raise
 
-    async def _exchange(self, method: str, path: str, body: bytes) -> tuple[int, dict[str, str], bytes]:
-        await self.open()
-        assert self._reader is not None and self._writer is not None
-        self._writer.write(b"%s %s HTTP/1.1\r\n%scontent-length: %d\r\n\r\n" % (
-            method.encode("ascii"), path.encode("ascii"), self._head, len(body)) + body)
+    async def _read_head(self) -> tuple[str, int, dict[str, str]]:
+        assert self._reader is not None
         try:
             head = await self._reader.readuntil(b"\r\n\r\n")
         except asyncio.LimitOverrunError:
@@ -87,36 +90,52 @@ class RawConnection:
             if not sep:
                 raise HTTPProtocolError(f"bad header line {line[:80]!r}")
             headers[name.strip().lower()] = value.strip()
-        status = int(status_line[1])
-        if "content-length" in headers:
-            data = await self._reader.readexactly(int(headers["content-length"]))
-        elif headers.get("transfer-encoding", "").lower() == "chunked":
-            data = await self._chunked()
-        elif status in (204, 304) or 100 <= status < 200 or method == "HEAD":
+        return status_line[0], int(status_line[1]), headers
+
+    async def _exchange(self, method: str, path: str, body: bytes) -> tuple[int, dict[str, str], bytes]:
+        await self.open()
+        assert self._reader is not None and self._writer is not None
+        self._writer.write(b"%s %s HTTP/1.1\r\n%scontent-length: %d\r\n\r\n" % (
+            method.encode("ascii"), path.encode("ascii"), self._request_head, len(body)) + body)
+        version, status, headers = await self._read_head()
+        while 100 <= status < 200 and status != 101:  # interim answers (100 Continue): the real one follows
+            version, status, headers = await self._read_head()
+        tokens = {t.strip().lower() for t in headers.get("connection", "").split(",")}
+        if method == "HEAD" or status in (101, 204, 304):
             data = b""
+        elif "chunked" in headers.get("transfer-encoding", "").lower():
+            # Transfer-Encoding wins over a Content-Length sent with it (RFC 9112, 6.3).
+            data = await self._chunked()
+        elif "content-length" in headers:
+            n = headers["content-length"]
+            if not n.isdigit():
+                raise HTTPProtocolError(f"bad Content-Length {n[:40]!r}")
+            data = await self._reader.readexactly(int(n))
         else:
             data = await self._reader.read()
-            headers["connection"] = "close"
-        if headers.get("connection", "").lower() == "close" or status_line[0] == "HTTP/1.0":
+            tokens.add("close")
+        if "close" in tokens or version == "HTTP/1.0" and "keep-alive" not in tokens:
             await self.close()
         return status, headers, data
 
     async def _chunked(self) -> bytes:
         assert self._reader is not None
         parts = []
-        while True:
-            size_line = await self._reader.readuntil(b"\r\n")
-            try:
-                size = int(size_line.split(b";")[0].strip(), 16)
-            except ValueError:
-                raise HTTPProtocolError(f"bad chunk size {size_line[:40]!r}") from None
-            if size == 0:
-                while (await self._reader.readuntil(b"\r\n")) != b"\r\n":  # trailers
-                    pass
-                return b"".join(parts)
-            parts.append(await self._reader.readexactly(size))
-            if await self._reader.readexactly(2) != b"\r\n":
-                raise HTTPProtocolError("chunk not terminated by CRLF")
+        try:
+            while True:
+                size_line = (await self._reader.readuntil(b"\r\n"))[:-2].split(b";")[0].strip()
+                if not size_line or any(c not in b"0123456789abcdefABCDEF" for c in size_line):
+                    raise HTTPProtocolError(f"bad chunk size {size_line[:40]!r}")
+                size = int(size_line, 16)
+                if size == 0:
+                    while (await self._reader.readuntil(b"\r\n")) != b"\r\n":  # trailers
+                        pass
+                    return b"".join(parts)
+                parts.append(await self._reader.readexactly(size))
+                if await self._reader.readexactly(2) != b"\r\n":
+                    raise HTTPProtocolError("chunk not terminated by CRLF")
+        except asyncio.LimitOverrunError:
+            raise HTTPProtocolError(f"chunk-size or trailer line over {MAX_HEAD} bytes") from None
 
 
 def run(coro):
@@ -124,5 +143,8 @@ def run(coro):
     try:
         import uvloop
     except ImportError:
+        return asyncio.run(coro)
+    if not hasattr(uvloop, "run"):  # uvloop < 0.18
+        uvloop.install()
         return asyncio.run(coro)
     return uvloop.run(coro)

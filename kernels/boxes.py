@@ -20,7 +20,8 @@ import warp as wp
 
 from ._common import check_shape
 
-wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+# No fused multiply-adds: the kernel computes its twin's float64 expressions as written.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3, "fuse_fp": False})
 
 _F64 = wp.float64
 

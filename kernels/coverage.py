@@ -222,6 +222,8 @@ def coverage(
             device=dev,
         )
     if as_warp:
+        if not num_cands:  # Warp cannot index a (2, 0) array
+            return (wp.zeros(0, dtype=wp.float32, device=dev), wp.zeros(0, dtype=wp.float32, device=dev))
         return scores[0], scores[1]
     host = scores.numpy()
     return host[0], host[1]

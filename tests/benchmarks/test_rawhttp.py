@@ -101,6 +101,50 @@ def test_reconnects_after_a_close(rawhttp):
     assert conns == 3
 
 
+def test_framing_rules(rawhttp):
+    answers = [
+        # HEAD: a Content-Length but no body.
+        b"HTTP/1.1 200 OK\r\ncontent-length: 5\r\n\r\n",
+        # An interim 100 Continue, then the answer.
+        b"HTTP/1.1 100 Continue\r\n\r\nHTTP/1.1 201 Created\r\ncontent-length: 2\r\n\r\nok",
+        # Transfer-Encoding wins over a Content-Length sent with it.
+        b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\ntransfer-encoding: chunked\r\n\r\n3\r\nabc\r\n0\r\n\r\n",
+        # "close" among other Connection tokens closes.
+        b"HTTP/1.1 200 OK\r\ncontent-length: 1\r\nconnection: keep-alive, close\r\n\r\nzCLOSE",
+        b"HTTP/1.1 200 OK\r\ncontent-length: 1\r\n\r\ny",
+    ]
+
+    async def go():
+        server, url, _, conns = await _serve(answers)
+        async with server:
+            c = rawhttp.RawConnection(url, timeout=5)
+            out = [await c.request("HEAD", "/h"), *[await c.request("POST", "/p") for _ in range(4)]]
+            await c.close()
+        return out, conns[0]
+
+    out, conns = _run(go())
+    assert [(s, b) for s, _, b in out] == [(200, b""), (201, b"ok"), (200, b"abc"), (200, b"z"), (200, b"y")]
+    assert conns == 2  # reopened after the close only
+
+
+@pytest.mark.parametrize("answer, match", [
+    (b"HTTP/1.1 200 OK\r\ncontent-length: x1\r\n\r\n", "Content-Length"),
+    (b"HTTP/1.1 200 OK\r\ncontent-length: -5\r\n\r\n", "Content-Length"),
+    (b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n-5\r\n", "chunk size"),
+    (b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n" + b"f" * 70_000 + b"\r\n", "over"),
+    (b"HTTP/1.1 200 OK\r\n" + b"x-big: " + b"a" * 70_000 + b"\r\n\r\n", "over"),
+])
+def test_malformed_answers_are_protocol_errors(rawhttp, answer, match):
+    async def go():
+        server, url, _, _ = await _serve([answer + b"CLOSE"])
+        async with server:
+            c = rawhttp.RawConnection(url, timeout=5)
+            with pytest.raises(rawhttp.HTTPProtocolError, match=match):
+                await c.request("POST", "/a")
+
+    _run(go())
+
+
 def test_errors_are_raised_and_the_connection_recovers(rawhttp):
     answers = [
         b"SPDY/3 200 OK\r\n\r\n",

@@ -208,6 +208,11 @@ def test_empty_sizes(device, rng, P, C, h, w):
         assert np.all(front == 1.0) and np.all(img == (1.0 if h else 0.0))
     else:
         assert np.all(front == 0.0) and np.all(img == 0.0)
+    # Warp callers get Warp arrays of the same values, empty ones included.
+    wf, wi = coverage(wp.array(pts, dtype=wp.vec3, device=device), normals, Ks, poses, h, w, device=device)
+    assert isinstance(wf, wp.array) and isinstance(wi, wp.array) and wf.shape == wi.shape == (C,)
+    np.testing.assert_array_equal(wf.numpy(), front)
+    np.testing.assert_array_equal(wi.numpy(), img)
 
 
 def test_warp_inputs_give_warp_outputs(device):
