@@ -93,16 +93,15 @@ def _cell_hit(
     cy: int,
     ray: wp.vec3,
     c: wp.vec3,
-    cs: wp.vec3,
-    ex: wp.vec3,
-    ey: wp.vec3,
-    ez: wp.vec3,
+    oa: wp.vec3,
+    ob: wp.vec3,
     Ks: wp.mat33,
     planes: wp.array4d(dtype=wp.vec4),
 ) -> _Hit:
     """The ray against cell (cx, cy)'s two triangle planes of frame f: the nearest hit inside its
     triangle, or (t < 0) the source position (fx, fy) where it meets the first plane, for the next
-    step (x0 = -1 when it meets no plane in front of either camera)."""
+    step (x0 = -1 when it meets no plane in front of either camera). The ray's point at t is
+    ``oa + t ob`` in the source camera's axes (see :func:`_walk`)."""
     hit = _Hit()
     hit.t = -1.0
     hit.f = f
@@ -116,12 +115,12 @@ def _cell_hit(
         t = (pl[3] - wp.dot(nn, c)) / dn
         if not (t > 0.0):
             continue
-        Y = c + t * ray - cs
-        z = wp.dot(ez, Y)
+        z = oa[2] + t * ob[2]
         if not (z > 0.0):
             continue
-        px = Ks[0, 0] * wp.dot(ex, Y) / z + Ks[0, 2]
-        py = Ks[1, 1] * wp.dot(ey, Y) / z + Ks[1, 2]
+        iz = 1.0 / z
+        px = Ks[0, 0] * (oa[0] + t * ob[0]) * iz + Ks[0, 2]
+        py = Ks[1, 1] * (oa[1] + t * ob[1]) * iz + Ks[1, 2]
         u = px - float(cx)
         w = py - float(cy)
         inside = u >= -_EDGE_EPS and u <= 1.0 + _EDGE_EPS and w >= -_EDGE_EPS and w <= 1.0 + _EDGE_EPS
@@ -183,26 +182,31 @@ def _walk(
     Ts = src_pose[f]
     Ks = src_K[f]
     cs = wp.vec3(Ts[0, 3], Ts[1, 3], Ts[2, 3])
-    # Source camera axes (columns of the camera-to-world rotation).
+    # Source camera axes (columns of the camera-to-world rotation). The ray's point at t, in
+    # the source camera's frame, is oa + t ob: every projection of a candidate hit below costs
+    # three multiply-adds and one reciprocal instead of three dot products and two divisions.
     ex = wp.vec3(Ts[0, 0], Ts[1, 0], Ts[2, 0])
     ey = wp.vec3(Ts[0, 1], Ts[1, 1], Ts[2, 1])
     ez = wp.vec3(Ts[0, 2], Ts[1, 2], Ts[2, 2])
-    X = c + t0 * ray - cs
-    zs = wp.dot(ez, X)
+    oc = c - cs
+    oa = wp.vec3(wp.dot(ex, oc), wp.dot(ey, oc), wp.dot(ez, oc))
+    ob = wp.vec3(wp.dot(ex, ray), wp.dot(ey, ray), wp.dot(ez, ray))
+    zs = oa[2] + t0 * ob[2]
     cx = wp.clamp(qx, 0, Wc - 1)
     cy = wp.clamp(qy, 0, Hc - 1)
     lastx = float(qx)
     lasty = float(qy)
     if zs > 0.0:
-        px = Ks[0, 0] * wp.dot(ex, X) / zs + Ks[0, 2]
-        py = Ks[1, 1] * wp.dot(ey, X) / zs + Ks[1, 2]
+        izs = 1.0 / zs
+        px = Ks[0, 0] * (oa[0] + t0 * ob[0]) * izs + Ks[0, 2]
+        py = Ks[1, 1] * (oa[1] + t0 * ob[1]) * izs + Ks[1, 2]
         if wp.abs(px - float(qx)) < 4.0 and wp.abs(py - float(qy)) < 4.0:
             cx = wp.clamp(int(wp.floor(px)), 0, Wc - 1)
             cy = wp.clamp(int(wp.floor(py)), 0, Hc - 1)
             lastx = px
             lasty = py
     for step in range(4):
-        h = _cell_hit(f, cx, cy, ray, c, cs, ex, ey, ez, Ks, planes)
+        h = _cell_hit(f, cx, cy, ray, c, oa, ob, Ks, planes)
         if h.t > 0.0:
             return h
         if h.x0 == -1:
@@ -223,7 +227,7 @@ def _walk(
     for k in range(4):
         ox = wp.clamp(vx - 1 + k % 2, 0, Wc - 1)
         oy = wp.clamp(vy - 1 + k // 2, 0, Hc - 1)
-        h = _cell_hit(f, ox, oy, ray, c, cs, ex, ey, ez, Ks, planes)
+        h = _cell_hit(f, ox, oy, ray, c, oa, ob, Ks, planes)
         if h.t > 0.0 and (hit.t < 0.0 or h.t < hit.t):
             hit = h
     return hit
