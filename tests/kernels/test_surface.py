@@ -171,6 +171,69 @@ def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
     assert np.all(c[0][near] == [255, 0, 0])
 
 
+def _near_far(device, magnify, drop_near_triangles=False):
+    """A near plane (z = 1, red) in front of a far one (z = 4, blue), seen by a view that moves
+    forward so that the near plane is magnified ``magnify`` times; splat radius 0."""
+    H, W = 24, 32
+    K = np.array([[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]], np.float32)
+    depth = np.full((H, W), 4.0, np.float32)
+    depth[9:15, 12:20] = 1.0
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[depth == 1.0] = (255, 0, 0)
+    rgb[depth == 4.0] = (0, 0, 255)
+    pose = np.eye(4, dtype=np.float32)
+    inp = _scene_inputs(rgb, depth, K, pose)
+    if drop_near_triangles:
+        # As for a surface the source saw edge-on: its points exist, its triangles do not.
+        inp["planes"][:, 8:15, 11:20] = 0.0
+    Pv = pose.copy()
+    Pv[2, 3] = 1.0 - 1.0 / magnify
+    args, out = _render(inp, K[None], Pv[None], H, W, device)
+    z_near = 1.0 / magnify
+    # Pixels whose rays meet the near plane well inside it (u' = m (u - cx) + cx).
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    us = (u - 15.5) / magnify + 15.5
+    vs = (v - 11.5) / magnify + 11.5
+    inside = (us > 12.5) & (us < 18.5) & (vs > 9.5) & (vs < 13.5)
+    return args, out, inside, z_near
+
+
+def test_far_splats_in_wide_gaps_are_occluded(device):
+    # 3x magnification: the near plane's splats land on every third pixel, so most far points in
+    # the gaps have empty or far neighbours on one side of every opposite pair; the nearest
+    # neighbour's surface occludes them all the same.
+    args, (d, c, v, s), inside, z_near = _near_far(device, 3.0)
+    zs = args[1][0]
+    assert (zs[inside] > 2.0).mean() > 0.2, "the test needs far splats in the gaps"
+    assert v[0][inside].all()
+    np.testing.assert_allclose(d[0][inside], z_near, rtol=1e-5)
+    assert np.all(c[0][inside] == [255, 0, 0])
+    ref_d, ref_c, ref_v, _ = ref.resolve_surface(*args)
+    assert ref_v[0][inside].all() and np.all(ref_c[0][inside] == [255, 0, 0])
+    np.testing.assert_allclose(ref_d[0][inside], z_near, rtol=1e-6)
+
+
+def test_bleed_through_without_a_nearer_surface_has_no_depth(device):
+    # The near plane has no triangles (a surface seen edge-on by its source). Far points seen
+    # through the gaps between its splats lie behind an opposite pair of near splats: their far
+    # hit is occluded, and no near triangle replaces it, so they keep the near colour and no depth.
+    # (Pixels whose ray meets no near triangle otherwise take what the rays meet: the far plane.
+    # With no triangle there is no evidence of the near surface along them, and at a real
+    # silhouette that is the right answer.)
+    args, (d, c, v, s), inside, _ = _near_far(device, 2.0, drop_near_triangles=True)
+    zs = args[1][0]
+    pairs = [(np.roll(zs, 1, a), np.roll(zs, -1, a)) for a in (0, 1)]
+    behind_pair = np.zeros_like(inside)
+    for za, zb in pairs:
+        behind_pair |= (za > 0) & (zb > 0) & (zs > 1.05 * np.maximum(za, zb))
+    far_in_gap = inside & behind_pair
+    assert far_in_gap.sum() >= 10, "the test needs far splats between near ones"
+    assert not v[0][far_in_gap].any() and np.all(d[0][far_in_gap] == 0.0)
+    assert np.all(c[0][far_in_gap] == [255, 0, 0])
+    ref_d, ref_c, ref_v, _ = ref.resolve_surface(*args)
+    assert not ref_v[0][far_in_gap].any() and np.all(ref_c[0][far_in_gap] == [255, 0, 0])
+
+
 def test_empty_and_degenerate(device):
     K = np.eye(3, dtype=np.float32)
     eye = np.eye(4, dtype=np.float32)
