@@ -148,23 +148,12 @@ def test_deferred_suspects_give_the_same_pixels(small_scene, tum_frame, device, 
 
 
 def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
-    # A near plane (z = 1) in front of a far one (z = 4); the view moves 0.5 forward, so the near
-    # plane is magnified 2x (its splats land on every other pixel) while the far plane only grows
-    # 1.14x (dense splats): at radius 0 far points win in the gaps between near ones.
-    H, W = 24, 32
-    K = np.array([[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]], np.float32)
-    depth = np.full((H, W), 4.0, np.float32)
-    depth[9:15, 12:20] = 1.0
-    rgb = np.zeros((H, W, 3), np.uint8)
-    rgb[depth == 1.0] = (255, 0, 0)
-    rgb[depth == 4.0] = (0, 0, 255)
-    pose = np.eye(4, dtype=np.float32)
-    inp = _scene_inputs(rgb, depth, K, pose)
-    Pv = pose.copy()
-    Pv[2, 3] = 0.5
-    args, (d, c, v, s) = _render(inp, K[None], Pv[None], H, W, device)
+    # The view moves 0.5 forward, so the near plane is magnified 2x (its splats land on every
+    # other pixel) while the far plane only grows 1.14x (dense splats): at radius 0 far points win
+    # in the gaps between near ones.
+    args, (d, c, v, s), _, _ = _near_far(device, 2.0)
     zs = args[1][0]
-    near = np.zeros((H, W), bool)
+    near = np.zeros(zs.shape, bool)
     near[8:16, 10:22] = True  # inside the near plane's image: u' = 2u - 15.5, v' = 2v - 11.5
     assert (zs[near] > 3.0).any(), "the test needs bleed-through in the raw splat"
     np.testing.assert_allclose(d[0][near], 0.5, rtol=1e-5)
