@@ -276,9 +276,8 @@ def _resolve_pixel(
     best.t = -1.0
     suspect = i < 0
     jmin = int(-1)
-    bleed = bool(False)
-    t_cap = float(0.0)
-    cap = float(-1.0)  # the farthest acceptable hit (< 0: any)
+    # A pixel with a hit that may be occluded takes another only if it is nearer by edge_rel.
+    margin = float(1.0)
     # The nearest splat of the 3x3 neighbourhood (first of equals in row order).
     znear = float(0.0)
     jnear = int(-1)
@@ -316,40 +315,31 @@ def _resolve_pixel(
             zb = splat_depth[v, yb, xb]
             if za > 0.0 and zb > 0.0 and z_own > (1.0 + edge_rel) * wp.max(za, zb):
                 suspect = True
-                bleed = True
-                t_cap = wp.max(t_cap, (1.0 + edge_rel) * wp.max(za, zb))
                 if za < zb:
                     jmin = index[v, ya, xa]
                 else:
                     jmin = index[v, yb, xb]
-        # A bleed-through pixel's hits must lie in front of the nearer pair's surface, so its own
-        # (far) hit is occluded, whether or not a neighbour's surface gives the pixel its true hit
-        # (a surface the source saw edge-on has no triangles to hit: the pixel then has colour and
-        # no depth). Other pixels take any hit: a winner whose surface the ray misses (its splat
-        # overlaps a silhouette) does not hide what the ray meets beyond it.
-        if bleed:
-            cap = t_cap
-            if best.t > cap:
-                best.t = -1.0
-        # Possibly occluded: a neighbour's splat is nearer (a far point in a gap wider than one
-        # pixel, or the far side of an occlusion edge). Its surface is tried; a hit nearer along
-        # this ray is the surface that occludes the own one, no hit leaves the own one.
-        if not bleed and jnear >= 0 and z_own > (1.0 + edge_rel) * znear:
+        # Possibly occluded: another neighbour's splat is nearer (a far point in a gap of up to two
+        # pixels, or the far side of an occlusion edge). Its surface is tried; a hit nearer along
+        # this ray by edge_rel is the surface that occludes the own one (the same surface seen
+        # by another frame is not); no such hit leaves the own one (a real silhouette, a notch).
+        if jmin < 0 and jnear >= 0 and z_own > (1.0 + edge_rel) * znear:
             suspect = True
             jmin = jnear
+            if best.t > 0.0:
+                margin = 1.0 + edge_rel
     if defer and suspect and fill_radius > 0:
         return True
     # Suspects (empty pixels, unresolved ones, bleed-through, possibly occluded ones) try the
     # nearest neighbour's surface (for bleed-through, the nearer of the pair), then, while still
-    # empty, the others within
-    # fill_radius; the nearest hit wins. Gaps between splats close; a disocclusion stays open (no
-    # source triangle spans it). Only suspects pay for the neighbour scan.
+    # empty, the others within fill_radius; the nearest hit wins. Gaps between splats close; a
+    # disocclusion stays open (no source triangle spans it). Only suspects pay for the scan.
     if suspect and fill_radius > 0:
         if jmin < 0:
             jmin = jnear
         if jmin >= 0 and jmin != i:
             h = _walk(jmin, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
-            if h.t > 0.0 and (cap < 0.0 or h.t <= cap) and (best.t < 0.0 or h.t < best.t):
+            if h.t > 0.0 and (best.t < 0.0 or h.t * margin < best.t):
                 best = h
     if suspect and best.t < 0.0:
         last = jmin
@@ -369,7 +359,7 @@ def _resolve_pixel(
                         continue
                     last = j
                     h = _walk(j, ray, c, zaxis, points, normals, point_frame, point_pixel, planes, src_K, src_pose)
-                    if h.t > 0.0 and (cap < 0.0 or h.t <= cap) and (best.t < 0.0 or h.t < best.t):
+                    if h.t > 0.0 and (best.t < 0.0 or h.t < best.t):
                         best = h
     if best.t > 0.0:
         f = best.f
@@ -398,13 +388,9 @@ def _resolve_pixel(
         valid[v, y, x] = True
         source[v, y, x] = f
     elif i >= 0:
-        # Something is there but its depth is uncertain (an occlusion edge, or an occluded
-        # bleed-through: then the nearer neighbour's colour): colour, no depth.
-        ci = i
-        if bleed and jmin >= 0:
-            ci = jmin
-        f = point_frame[ci]
-        q = point_pixel[ci]
+        # Something is there but its depth is uncertain (an occlusion edge): colour, no depth.
+        f = point_frame[i]
+        q = point_pixel[i]
         rgb[v, y, x] = src_rgb[f, q // Ws, q % Ws]
         depth[v, y, x] = 0.0
         valid[v, y, x] = False
@@ -590,12 +576,13 @@ def resolve_surface(
     point's frame, starting in the cell under the point's tangent plane and stepping to the cell
     where the ray meets the current triangle's plane (at most four cells). The hit gives the depth
     and the barycentric colour. Empty pixels (gaps between splats), pixels whose winner's surface
-    the ray misses, and pixels whose winner lies behind a neighbour's splat also try their
-    nearest neighbour's surface, then, while still empty, the others within ``fill_radius``; the
-    nearest hit wins, so a surface magnified beyond its splats occludes the far points seen
-    through its gaps. A bleed-through pixel (behind both neighbours of an opposite pair) takes no
-    hit behind that pair: without a nearer triangle to hit it keeps the pair's colour and no
-    depth. A disocclusion stays empty: no source triangle spans it.
+    the ray misses, bleed-through pixels (a far point seen through a gap between the splats of a
+    nearer surface: behind both neighbours of an opposite pair) and pixels whose winner lies
+    behind the nearest splat of their 3x3 neighbourhood also try that neighbour's surface, then,
+    while still empty, the others within ``fill_radius``; the nearest hit wins (over an own hit,
+    only one nearer by ``edge_rel``), so a surface magnified beyond its splats occludes the far
+    points seen through gaps of up to two pixels. A disocclusion stays empty: no source triangle
+    spans it.
 
     Convention:
         Pixel centres at integer ``(u, v)``; poses camera-to-world; depth is z in the view camera.
@@ -619,9 +606,8 @@ def resolve_surface(
     Returns:
         ``(depth [V, H, W] float32, rgb [V, H, W, 3] uint8, valid [V, H, W] bool,
         source [V, H, W] int32)``: depth 0 and valid False where empty or where no surface triangle
-        is hit (such pixels keep the winner's colour, or for bleed-through the nearer pair's:
-        something is there, its depth is uncertain); source is the frame of the surface hit (or of
-        the point whose colour the pixel keeps), -1 where empty.
+        is hit (such pixels keep the winner's colour: something is there, its depth is uncertain);
+        source is the frame of the surface hit (or of the winner), -1 where empty.
     """
     arrays = (index, splat_depth, points, normals, point_frame, point_pixel, planes, src_rgb, src_K, src_pose, K, camera_pose)
     dev = call_device(device, *arrays)
@@ -808,7 +794,7 @@ def resolve_surface_reference(
                             zmin, jmin = zn, int(index[v, yy, xx])
                 best = None
                 suspect = i < 0
-                bleed, t_cap, cap = False, 0.0, None
+                margin, bleed = 1.0, False
                 if i >= 0:
                     best = walk(i, ray, c, R[:, 2])
                     suspect = best is None
@@ -819,22 +805,16 @@ def resolve_surface_reference(
                         za, zb = splat_depth[v, ya, xa], splat_depth[v, yb, xb]
                         if za > 0 and zb > 0 and z_own > (1 + edge_rel) * max(za, zb):
                             suspect = bleed = True
-                            t_cap = max(t_cap, (1 + edge_rel) * max(za, zb))
                             jmin = int(index[v, ya, xa]) if za < zb else int(index[v, yb, xb])
-                    # A bleed-through pixel takes no hit behind the nearer pair (its own is occluded).
-                    cap = t_cap if bleed else None
-                    if cap is not None and best is not None and best[0] > cap:
-                        best = None
-                    # Possibly occluded: the nearest neighbour's splat is nearer; its surface is tried.
+                    # Possibly occluded: the nearest neighbour's splat is nearer; its surface is
+                    # tried, and replaces an own hit only if nearer by edge_rel.
                     if not bleed and jmin >= 0 and z_own > (1 + edge_rel) * zmin:
                         suspect = True
-
-                def better(h):
-                    return h is not None and (cap is None or h[0] <= cap) and (best is None or h[0] < best[0])
-
+                        if best is not None:
+                            margin = 1 + edge_rel
                 if suspect and fill_radius > 0 and jmin >= 0 and jmin != i:
                     h = walk(jmin, ray, c, R[:, 2])
-                    if better(h):
+                    if h is not None and (best is None or h[0] * margin < best[0]):
                         best = h
                 if suspect and best is None:
                     last = jmin
@@ -853,7 +833,7 @@ def resolve_surface_reference(
                                     continue
                                 last = j
                                 h = walk(j, ray, c, R[:, 2])
-                                if better(h):
+                                if h is not None and (best is None or h[0] < best[0]):
                                     best = h
                 if best is not None:
                     t, u, w, x0, y0, tri, f = best
@@ -869,9 +849,8 @@ def resolve_surface_reference(
                     valid[v, y, x] = True
                     source[v, y, x] = f
                 elif i >= 0:
-                    ci = jmin if bleed and jmin >= 0 else i
-                    f = int(point_frame[ci])
-                    qy, qx = divmod(int(point_pixel[ci]), src_rgb.shape[2])
+                    f = int(point_frame[i])
+                    qy, qx = divmod(int(point_pixel[i]), src_rgb.shape[2])
                     rgb[v, y, x] = src_rgb[f, qy, qx]
                     source[v, y, x] = f
                 else:

@@ -160,21 +160,28 @@ def test_gap_filling_closes_magnified_surfaces_and_stops_bleed_through(device):
     assert np.all(c[0][near] == [255, 0, 0])
 
 
-def _near_far(device, magnify, drop_near_triangles=False):
+_K_SMALL = np.array([[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]], np.float32)
+
+
+def _near_far_frame(near: tuple[slice, ...]):
+    """A 24x32 source frame at the origin: a far plane (z = 4, blue) with near plates (z = 1,
+    red) where ``near`` index; its depth and kernel inputs."""
+    depth = np.full((24, 32), 4.0, np.float32)
+    for box in near:
+        depth[box] = 1.0
+    rgb = np.zeros((24, 32, 3), np.uint8)
+    rgb[depth == 1.0] = (255, 0, 0)
+    rgb[depth == 4.0] = (0, 0, 255)
+    return depth, _scene_inputs(rgb, depth, _K_SMALL, np.eye(4, dtype=np.float32))
+
+
+def _near_far(device, magnify):
     """A near plane (z = 1, red) in front of a far one (z = 4, blue), seen by a view that moves
     forward so that the near plane is magnified ``magnify`` times; splat radius 0."""
     H, W = 24, 32
-    K = np.array([[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]], np.float32)
-    depth = np.full((H, W), 4.0, np.float32)
-    depth[9:15, 12:20] = 1.0
-    rgb = np.zeros((H, W, 3), np.uint8)
-    rgb[depth == 1.0] = (255, 0, 0)
-    rgb[depth == 4.0] = (0, 0, 255)
+    K = _K_SMALL
+    _, inp = _near_far_frame([np.s_[9:15, 12:20]])
     pose = np.eye(4, dtype=np.float32)
-    inp = _scene_inputs(rgb, depth, K, pose)
-    if drop_near_triangles:
-        # As for a surface the source saw edge-on: its points exist, its triangles do not.
-        inp["planes"][:, 8:15, 11:20] = 0.0
     Pv = pose.copy()
     Pv[2, 3] = 1.0 - 1.0 / magnify
     args, out = _render(inp, K[None], Pv[None], H, W, device)
@@ -190,7 +197,8 @@ def _near_far(device, magnify, drop_near_triangles=False):
 def test_far_splats_in_wide_gaps_are_occluded(device):
     # 3x magnification: the near plane's splats land on every third pixel, so most far points in
     # the gaps have empty or far neighbours on one side of every opposite pair; the nearest
-    # neighbour's surface occludes them all the same.
+    # neighbour's surface occludes them all the same. (Gaps of three pixels and more, beyond 3x,
+    # are not closed: the neighbourhood searched is 3x3.)
     args, (d, c, v, s), inside, z_near = _near_far(device, 3.0)
     zs = args[1][0]
     assert (zs[inside] > 2.0).mean() > 0.2, "the test needs far splats in the gaps"
@@ -202,25 +210,21 @@ def test_far_splats_in_wide_gaps_are_occluded(device):
     np.testing.assert_allclose(ref_d[0][inside], z_near, rtol=1e-6)
 
 
-def test_bleed_through_without_a_nearer_surface_has_no_depth(device):
-    # The near plane has no triangles (a surface seen edge-on by its source). Far points seen
-    # through the gaps between its splats lie behind an opposite pair of near splats: their far
-    # hit is occluded, and no near triangle replaces it, so they keep the near colour and no depth.
-    # (Pixels whose ray meets no near triangle otherwise take what the rays meet: the far plane.
-    # With no triangle there is no evidence of the near surface along them, and at a real
-    # silhouette that is the right answer.)
-    args, (d, c, v, s), inside, _ = _near_far(device, 2.0, drop_near_triangles=True)
-    zs = args[1][0]
-    pairs = [(np.roll(zs, 1, a), np.roll(zs, -1, a)) for a in (0, 1)]
-    behind_pair = np.zeros_like(inside)
-    for za, zb in pairs:
-        behind_pair |= (za > 0) & (zb > 0) & (zs > 1.05 * np.maximum(za, zb))
-    far_in_gap = inside & behind_pair
-    assert far_in_gap.sum() >= 10, "the test needs far splats between near ones"
-    assert not v[0][far_in_gap].any() and np.all(d[0][far_in_gap] == 0.0)
-    assert np.all(c[0][far_in_gap] == [255, 0, 0])
-    ref_d, ref_c, ref_v, _ = ref.resolve_surface(*args)
-    assert not ref_v[0][far_in_gap].any() and np.all(ref_c[0][far_in_gap] == [255, 0, 0])
+def test_the_source_sees_its_own_concave_corner(device):
+    # An L-shaped near plate (z = 1) over a far plane (z = 4), seen by the source camera itself:
+    # at the L's inside corner a far pixel lies behind both neighbours of a diagonal pair, and
+    # behind its nearest neighbour, yet the far plane really is visible there. The near surface's
+    # triangles do not meet its ray, so it keeps its own hit: every pixel resolves at its own depth.
+    depth, inp = _near_far_frame([np.s_[8:16, 10:14], np.s_[12:16, 10:22]])
+    pose = np.eye(4, dtype=np.float32)
+    args, (d, c, v, s) = _render(inp, _K_SMALL[None], pose[None], 24, 32, device)
+    for x, y in ((14, 11), (15, 11), (14, 10)):  # the far pixels in the corner
+        assert v[0][y, x] and d[0][y, x] == pytest.approx(4.0, rel=1e-5), (x, y)
+        assert np.all(c[0][y, x] == [0, 0, 255])
+    np.testing.assert_allclose(d[0][v[0]], depth[v[0]], rtol=1e-5)
+    rd, _, rv, _ = ref.resolve_surface(*args)
+    np.testing.assert_array_equal(rv, v)
+    np.testing.assert_allclose(rd[0][rv[0]], depth[rv[0]], rtol=1e-5)
 
 
 def test_empty_and_degenerate(device):
