@@ -40,3 +40,30 @@ def test_pipeline_stages_add_up(tmp_path):
         # Medians of the parts need not sum to the median of the total exactly; within 25 %.
         assert 0.75 * r["total"] <= parts <= 1.25 * r["total"]
     assert any(r["pipeline"].startswith("clips_to_clips") for r in rows)
+
+
+def test_profile_host_lists_the_pipeline_calls():
+    proc = _run("profile_host.py", "--device", "cpu", "--batches", "1", "--calls", "2", "--top", "15", "--sort", "cumtime")
+    assert "=== batch 1:" in proc.stdout and "ms a clip" in proc.stdout
+    assert "image_to_clips" in proc.stdout  # the profiled entry point appears in the cumulative list
+
+
+def test_profile_service_summarizes_pyspy_samples(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profile_service", BENCH / "profile_service.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    raw = tmp_path / "pyspy_gil_1.txt"
+    raw.write_text(
+        "thread (11): puzzles-warp-worker-0;ThreadExecutor._run (server/executor.py:559);sample_boxes (patches.py:99) 6\n"
+        "thread (10): MainThread;Runner.run (asyncio/runners.py:118);RequestResponseCycle.send (uvicorn/x.py:556) 3\n"
+        "thread (12): AnyIO worker thread;_encode (routes/clips.py:140);write_safetensors (codec.py:67) 1\n"
+        "malformed line without a count\n"
+    )
+    text = mod.summarize(raw, top=2, expected=20.0)
+    assert "10 samples, 0.50 of seconds x rate" in text
+    assert "pipeline worker" in text and "60.0%" in text
+    assert "event loop (HTTP)" in text and "30.0%" in text and "encode (thread pool)" in text
+    assert "sample_boxes (patches.py:99)" in text.split("top frames by self time:")[1]
+    assert mod.summarize(tmp_path / "pyspy_gil_1.txt", 1).startswith("pyspy_gil_1.txt: 10 samples")
