@@ -1,7 +1,8 @@
-"""Shared fixtures: the devices to run on, the real TUM frame, seeded RNGs."""
+"""Shared fixtures: the devices to run on, the real TUM frame, seeded RNGs, benchmark scripts."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 from pathlib import Path
@@ -13,6 +14,22 @@ from puzzles_warp.camera import invert_pose
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("PUZZLES_WARP_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def bench_script():
+    """``load(name)``: the module of ``benchmarks/<name>.py`` (scripts, not a package), imported once."""
+    loaded = {}
+
+    def load(name: str):
+        if name not in loaded:
+            spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            loaded[name] = mod
+        return loaded[name]
+
+    return load
 
 
 def _devices() -> list[str]:

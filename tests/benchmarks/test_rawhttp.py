@@ -5,20 +5,13 @@ a close, and clear errors for what it does not understand."""
 from __future__ import annotations
 
 import asyncio
-import importlib.util
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "rawhttp.py"
-
 
 @pytest.fixture(scope="module")
-def rawhttp():
-    spec = importlib.util.spec_from_file_location("rawhttp", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def rawhttp(bench_script):
+    return bench_script("rawhttp")
 
 
 async def _serve(answers: list[bytes]):

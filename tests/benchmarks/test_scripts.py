@@ -48,12 +48,8 @@ def test_profile_host_lists_the_pipeline_calls():
     assert "image_to_clips" in proc.stdout  # the profiled entry point appears in the cumulative list
 
 
-def test_profile_service_summarizes_pyspy_samples(tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("profile_service", BENCH / "profile_service.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+def test_profile_service_summarizes_pyspy_samples(tmp_path, bench_script):
+    mod = bench_script("profile_service")
     raw = tmp_path / "pyspy_gil_1.txt"
     raw.write_text(
         "thread (11): puzzles-warp-worker-0;ThreadExecutor._run (server/executor.py:559);sample_boxes (patches.py:99) 6\n"

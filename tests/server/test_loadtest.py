@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -14,11 +13,8 @@ SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "loadtest.py"
 
 
 @pytest.fixture(scope="module")
-def loadtest():
-    spec = importlib.util.spec_from_file_location("loadtest", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def loadtest(bench_script):
+    return bench_script("loadtest")
 
 
 def _sweep(tmp_path, *args: str) -> tuple[str, dict]:
