@@ -66,10 +66,12 @@ case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
   # and several load-generating processes (one Python process cannot read ~1 GB/s of bodies).
   extra=(); for a in ${SERVER_ARGS:-}; do extra+=("--server-arg=$a"); done
-  for n in ${HTTP_WORKERS:-4 8 12}; do
-    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --client-procs ${CLIENT_PROCS:-4} "${extra[@]}" \
-      --client ${CLIENT:-raw} \
-      --levels ${LEVELS:-16,32,64,128} --duration 6 --depth-dtype ${DEPTH_DTYPE:-float32} \
-      --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w$n${TAG:-}.json" 2>&1 | tail -8 | tee "$OUT/loadtest_w$n${TAG:-}.txt"
-  done;;
+  # PIPELINE_WORKERS: "0" (each HTTP process its own pipeline) or counts of shared pipeline processes.
+  for n in ${HTTP_WORKERS:-4 8 12}; do for p in ${PIPELINE_WORKERS:-0}; do
+    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --pipeline-workers $p \
+      --client-procs ${CLIENT_PROCS:-4} "${extra[@]}" --client ${CLIENT:-raw} \
+      --levels ${LEVELS:-16,32,64,128} --duration ${LT_SECONDS:-6} --depth-dtype ${DEPTH_DTYPE:-float32} \
+      --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w${n}_p$p${TAG:-}.json" 2>&1 | tail -8 \
+      | tee "$OUT/loadtest_w${n}_p$p${TAG:-}.txt"
+  done; done;;
 esac

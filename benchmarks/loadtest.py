@@ -14,6 +14,7 @@ little, or httpx (``--client httpx``), the library of the trainers' ``Client``.
     python benchmarks/loadtest.py --spawn --views 8 --resolution 224 224 --frame-size 480 640 --json out.json
     python benchmarks/loadtest.py --spawn --http-workers 4       # a server of 4 HTTP worker processes
     python benchmarks/loadtest.py --spawn --http-workers 8 --client-procs 8   # and 8 load processes
+    python benchmarks/loadtest.py --spawn --http-workers 8 --pipeline-workers 4   # 4 shared pipeline processes
 
 Only loopback URLs are accepted: this tool generates load, and must not be pointed at anything
 but the machine it runs on. Every level is bounded in time (``--duration``) and in requests
@@ -308,7 +309,8 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
                                           url=url, headers=headers, timeout=args.timeout, kind=args.client))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
-        return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers, "client": args.client,
+        return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
+                "pipeline_workers": args.pipeline_workers, "client": args.client,
                 "scene": scene, "params": params, **extra,
                 "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
 
@@ -335,6 +337,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--server-arg", action="append", default=[], help="--spawn: extra server option (repeatable)")
     p.add_argument("--http-workers", type=int, default=None,
                    help="--spawn: the server's --http-workers (HTTP worker processes; default: the server's, 1)")
+    p.add_argument("--pipeline-workers", type=int, default=None,
+                   help="--spawn: the server's --pipeline-workers (pipeline processes shared by the HTTP workers)")
     p.add_argument("--token", help="bearer token of the server")
     p.add_argument("--client-procs", type=int, default=1,
                    help="load-generating processes (a level's connections are split among them; one Python process "
@@ -363,6 +367,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--client-procs must be between 1 and 64")
     if args.http_workers is not None and (args.url or not 1 <= args.http_workers <= 256):
         p.error("--http-workers goes with --spawn, and must be between 1 and 256")
+    if args.pipeline_workers is not None and (args.url or not 0 <= args.pipeline_workers <= 256):
+        p.error("--pipeline-workers goes with --spawn, and must be between 0 and 256")
     return args
 
 
@@ -376,6 +382,8 @@ def main(argv=None) -> int:
         from puzzles_warp.server.process import ServerProcess
 
         workers = [] if args.http_workers is None else ["--http-workers", str(args.http_workers)]
+        if args.pipeline_workers is not None:
+            workers += ["--pipeline-workers", str(args.pipeline_workers)]
         server = ServerProcess(["--device", args.device, "--log-level", "warning", *workers, *args.server_arg],
                                env={"PUZZLES_WARP_TOKEN": args.token or ""})
         server.start()

@@ -43,7 +43,7 @@ class Service:
     def shared(self) -> bool:
         """One of several HTTP worker processes sharing the store: the store, not this process's
         resident cache, decides whether a scene exists (another process may have deleted it)."""
-        return self.settings.http_workers > 1 and self.store is not None
+        return self.settings.supervised and self.store is not None
 
     def holds(self, scene_id: str) -> bool:
         """Whether this process may serve the scene from its resident copy.
@@ -180,7 +180,7 @@ def multiprocess_metrics(settings: Settings) -> bool:
     """Whether this app's metrics are one process's share of a merged scrape: several HTTP workers,
     and the supervisor's ``PROMETHEUS_MULTIPROC_DIR`` in the environment (an app built in process with
     ``http_workers`` > 1 but without it keeps its own registry)."""
-    return settings.http_workers > 1 and bool(os.environ.get("PROMETHEUS_MULTIPROC_DIR"))
+    return settings.supervised and bool(os.environ.get("PROMETHEUS_MULTIPROC_DIR"))
 
 
 METRICS_REFRESH_S = 0.5
@@ -220,7 +220,7 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
 
     settings = settings if settings is not None else Settings()
     # HTTP worker children share the store: its leftovers were cleaned once, by the supervisor.
-    store = SceneStore(settings.store, clean=settings.http_workers == 1) if settings.store is not None else None
+    store = SceneStore(settings.store, clean=not settings.supervised) if settings.store is not None else None
     service_box: list[Service] = []
     if executor is None:
         executor = build_executor(settings, lambda sid: service_box[0].load_stored(sid))
@@ -252,7 +252,7 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     app.state.service = service
     install_handlers(app)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
-    if settings.http_workers > 1:
+    if settings.supervised:
         app.add_middleware(WorkerPidMiddleware)
     auth = [Depends(_auth_dependency(settings))]
     app.include_router(health.router)

@@ -31,6 +31,7 @@ from puzzles_warp.samples import sample_frames
 from puzzles_warp.scene import Scene
 from puzzles_warp.types import Clip, Frame
 
+from .encoding import ClipEncoding
 from .errors import ApiError, DeadlineExceeded, Draining, QueueFull, SceneNotFound, from_input_error
 from .metrics import Metrics, WorkerMetrics
 
@@ -50,6 +51,8 @@ class ClipJob:
         frames: the scene's frames when the worker may have to prepare it (one-shot requests, scenes
             reloaded from the store); ``None`` for a scene expected to be resident.
         cache: keep a scene prepared for this job in the resident cache (False for one-shot).
+        encoding: the body the client asked for; an executor that encodes clips itself
+            (:class:`~puzzles_warp.server.pool.PoolExecutor`) answers with that body.
     """
 
     scene_id: str
@@ -58,6 +61,7 @@ class ClipJob:
     deadline: float
     frames: list[Frame] | None = None
     cache: bool = True
+    encoding: ClipEncoding | None = None
     key: tuple = field(init=False)
 
     def __post_init__(self) -> None:
@@ -76,7 +80,8 @@ class PrepareJob:
 
 @dataclass
 class ClipResult:
-    clip: Clip
+    clip: Clip | None
+    """The clip (None when it comes already encoded, as ``body``)."""
     sources: list[Frame]
     queue_wait_s: float
     compute_s: float
@@ -84,7 +89,11 @@ class ClipResult:
     device: str = ""
     """Warp device that made the clip ("" when the executor does not say)."""
     worker: int | None = None
-    """Index of the worker that made it (multi-device executors)."""
+    """Index of the worker that made it (multi-device executors, pipeline worker processes)."""
+    body: bytes | None = None
+    """The response body, encoded as the job's ``encoding`` asked, by an executor that encodes."""
+    encode_s: float = 0.0
+    """How long encoding ``body`` took."""
 
 
 @dataclass(frozen=True)
@@ -261,6 +270,9 @@ class ThreadExecutor(Executor):
         fault_at_batch: testing aid: the device "fails" on this batch (1-based; warm-up is not a
             batch): the batch raises and the device probe fails from then on.
         pinned_idle_bytes: page-locked host memory kept for reuse (CUDA; 0: ordinary memory).
+        still_stored: ``still_stored(scene_id) -> bool``, asked before a resident scene serves a job
+            without frames: False drops the copy and the job proceeds as for a scene not resident
+            (several processes share a store, and another one answered a DELETE). None: never asked.
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -268,8 +280,10 @@ class ThreadExecutor(Executor):
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0, index: int = 0,
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
-                 fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20):
+                 fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20,
+                 still_stored: Callable[[str], bool] | None = None):
         self._device_arg = device
+        self._still_stored = still_stored
         self._pinned_idle_bytes = int(pinned_idle_bytes)
         self.metrics = metrics or Metrics()
         self._loader = loader
@@ -454,9 +468,15 @@ class ThreadExecutor(Executor):
     def _scene(self, scene_id: str, frames: list[Frame] | None, cache: bool) -> Scene:
         with self._cond:
             s = self._cache.get(scene_id)
-            if s is not None:
-                self._cache.move_to_end(scene_id)
-                return s
+        if s is not None and frames is None and self._still_stored is not None and not self._still_stored(scene_id):
+            log.info("scene %s was deleted from the store; dropped its resident copy", scene_id)
+            self.drop_scene(scene_id)
+            s = None
+        if s is not None:
+            with self._cond:
+                if scene_id in self._cache:
+                    self._cache.move_to_end(scene_id)
+            return s
         if frames is None and self._loader is not None:
             frames = self._loader(scene_id)
         if frames is None:

@@ -31,18 +31,23 @@ def free_port() -> int:
 _BOUND = re.compile(r"Uvicorn running on https?://(?:\[[^\]]*\]|[^\s:]+):(\d+)")
 
 
-def _http_workers(args: Sequence[str], env: Mapping[str, str]) -> int:
-    """The ``--http-workers`` the server will run with (command line, else environment, else 1)."""
-    value = env.get("PUZZLES_WARP_HTTP_WORKERS") or "1"
+def _count_option(name: str, args: Sequence[str], env: Mapping[str, str], default: int) -> int:
+    """An integer option the server will run with (command line, else environment, else default)."""
+    value = env.get("PUZZLES_WARP_" + name.upper().replace("-", "_")) or str(default)
     for i, a in enumerate(args):
-        if a == "--http-workers" and i + 1 < len(args):
+        if a == f"--{name}" and i + 1 < len(args):
             value = args[i + 1]
-        elif a.startswith("--http-workers="):
+        elif a.startswith(f"--{name}="):
             value = a.split("=", 1)[1]
     try:
-        return max(1, int(value))
+        return max(default, int(value))
     except ValueError:
-        return 1
+        return default
+
+
+def _http_workers(args: Sequence[str], env: Mapping[str, str]) -> int:
+    """The ``--http-workers`` the server will run with (command line, else environment, else 1)."""
+    return _count_option("http-workers", args, env, 1)
 
 
 class ServerProcess:
@@ -58,7 +63,8 @@ class ServerProcess:
             uvicorn logs that line at level info, so keep ``--log-level`` at info or debug).
         workers: HTTP worker processes to wait for: :meth:`wait_ready` returns once this many
             distinct ``X-Worker-Pid`` have answered /readyz with 200 (default: ``--http-workers``
-            of ``args`` or ``env``, else 1).
+            of ``args`` or ``env``, else 1). With ``--pipeline-workers`` P, each of those answers
+            must also list P ready pipeline workers.
     """
 
     def __init__(self, args: Sequence[str] = (), *, env: Mapping[str, str] | None = None,
@@ -70,6 +76,7 @@ class ServerProcess:
                        *args]
         self.command = list(command)
         self.workers = workers if workers is not None else _http_workers(args, self.env)
+        self.pipeline_workers = _count_option("pipeline-workers", args, self.env, 0)
         self.url: str | None = None if self.port is None else f"http://127.0.0.1:{self.port}"
         self.ready_pids: set[int] = set()
         """The X-Worker-Pid values seen ready by :meth:`wait_ready` (several HTTP workers)."""
@@ -111,8 +118,13 @@ class ServerProcess:
                     self.url = f"http://127.0.0.1:{self.port}"
                 try:
                     r = c.get(self.url + "/readyz")
+                    if r.status_code == 200 and self.pipeline_workers:
+                        listed = r.json().get("workers", [])
+                        if sum(1 for w in listed if w.get("ready")) < self.pipeline_workers:
+                            time.sleep(0.1)
+                            continue
                     if r.status_code == 200:
-                        if self.workers <= 1:
+                        if self.workers <= 1 and not self.pipeline_workers:
                             return
                         self.ready_pids.add(int(r.headers["x-worker-pid"]))
                         if len(self.ready_pids) >= self.workers:

@@ -134,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("binding %s, which is not a loopback address%s", settings.host,
                     "" if settings.token else "; no token is set, so anyone who can reach it may use it")
 
-    if settings.http_workers > 1:
+    if settings.http_workers > 1 or settings.pipeline_workers > 0:
         from .supervisor import serve
 
         return serve(settings)
@@ -146,19 +146,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0 if server.started else 1
 
 
-def build_server(settings: Settings) -> DrainingServer | None:
+def build_server(settings: Settings, executor=None) -> DrainingServer | None:
     """One serving process's server: its process settings (Python's switch interval, the CPU
     launch threads: not create_app's, since an app embedded elsewhere keeps its host's), the app,
     and uvicorn draining the app's executor on a signal. None, after saying why on stderr, for
     settings only the device list can judge (``fail_worker``)."""
-    from puzzles_warp import kernels
-
     from .app import create_app
 
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
-    kernels.set_cpu_threads(settings.resolved_cpu_threads())
+    if executor is None:  # an HTTP process of a pipeline pool runs no kernels itself
+        from puzzles_warp import kernels
+
+        kernels.set_cpu_threads(settings.resolved_cpu_threads())
     try:
-        app = create_app(settings)
+        app = create_app(settings, executor=executor)
     except ValueError as e:
         print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
         return None

@@ -53,6 +53,14 @@ class Settings(BaseSettings):
     --queue-size, --max-batch and --cache-bytes) sharing the port and the scene store (a private
     temporary one when --store is unset); it forwards SIGTERM/SIGINT and restarts a child that dies."""
 
+    pipeline_workers: int = Field(0, ge=0, le=256)
+    """Pipeline worker processes shared by all HTTP worker processes. 0: each HTTP process runs its
+    own pipeline (batches hold only the requests it accepted). P > 0: a supervisor starts P worker
+    processes, each owning the Warp pipeline of one device of --devices (in turn), and the HTTP
+    processes send every job to one of them, so that a batch gathers the requests of all HTTP
+    processes; the workers also encode the bodies. --queue-size, --max-batch and --cache-bytes then
+    apply to each pipeline worker (and --queue-size also bounds each HTTP process's jobs in flight)."""
+
     http_reuse_port: bool = True
     """With several HTTP workers: the supervisor binds one listening socket per child on the port
     (SO_REUSEPORT), so that the kernel spreads new connections evenly over the children. Off (or
@@ -135,7 +143,8 @@ class Settings(BaseSettings):
 
     cpu_threads: int | None = Field(None, ge=1, le=1024)
     """CPU devices only: threads each serving process splits a CPU kernel launch over (by view; the
-    clips are the same for any value). Unset: the usable cores divided by --http-workers."""
+    clips are the same for any value). Unset: the usable cores divided by --pipeline-workers, or
+    by --http-workers without them."""
 
     warmup: bool = True
     """Compile every Warp kernel and make a warm-up clip before /readyz answers 200."""
@@ -167,6 +176,17 @@ class Settings(BaseSettings):
         return v
 
     @model_validator(mode="after")
+    def _pool_without_fault_injection(self):
+        if self.pipeline_workers and self.fail_worker:
+            raise ValueError("fail_worker is for --devices workers inside one process, not for --pipeline-workers")
+        return self
+
+    @property
+    def supervised(self) -> bool:
+        """Whether a supervisor runs several processes (HTTP workers, pipeline workers or both)."""
+        return self.http_workers > 1 or self.pipeline_workers > 0
+
+    @model_validator(mode="after")
     def _one_device_choice(self):
         if self.devices is not None and self.device != "auto":
             listed = _normalise_list(self.devices)
@@ -181,7 +201,7 @@ class Settings(BaseSettings):
             return self.cpu_threads
         from puzzles_warp.kernels._common import usable_cores
 
-        return max(1, usable_cores() // self.http_workers)
+        return max(1, usable_cores() // (self.pipeline_workers or self.http_workers))
 
     def resolved_device(self) -> str | None:
         """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""

@@ -83,9 +83,10 @@ multiprocessing.allow_connection_pickling()
 
 
 # --- the child ----------------------------------------------------------------------------------
-def child_main(settings: Settings, sock: socket.socket, conn: Connection) -> None:
+def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=None) -> None:
     """One HTTP worker: the whole service on the inherited listening socket (runs in a spawned
-    interpreter; the socket is bound, and the child's server listens on it).
+    interpreter; the socket is bound, and the child's server listens on it). With ``pool`` (the
+    shared state of ``--pipeline-workers``), its jobs run in the pipeline workers instead.
 
     It tells the supervisor through ``conn`` when its server has started and when it is ready, and
     drains itself if the supervisor's end of ``conn`` closes (the supervisor died).
@@ -93,7 +94,17 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection) -> Non
     from .run import build_server, configure_logging
 
     configure_logging(settings)
-    server = build_server(settings)
+    executor = None
+    if pool is not None:
+        from .app import multiprocess_metrics
+        from .metrics import Metrics
+        from .pool import PoolExecutor
+        from .store import SceneStore
+
+        executor = PoolExecutor(pool, SceneStore(settings.store, clean=False), queue_size=settings.queue_size,
+                                retry_after_s=settings.retry_after_s,
+                                metrics=Metrics(multiprocess=multiprocess_metrics(settings)))
+    server = build_server(settings, executor=executor)
     if server is None:
         sys.exit(2)
     executor = server.config.app.state.service.executor
@@ -209,9 +220,12 @@ class Listeners:
 
 @dataclass(eq=False)
 class _Slot:
-    """One of the N children, across its restarts."""
+    """One of the children, across its restarts."""
 
     index: int
+    """Its index among the children of its kind."""
+    kind: str = "http"
+    """``http`` (an HTTP worker) or ``pipeline`` (a pipeline worker of ``--pipeline-workers``)."""
     proc: multiprocessing.process.BaseProcess | None = None
     conn: Connection | None = None
     started: bool = False
@@ -225,6 +239,10 @@ class _Slot:
     """When the slot's next child is due (after a backoff); None when it has one or none is due."""
     replaced_pid: int | None = None
 
+    @property
+    def label(self) -> str:
+        return f"{'HTTP' if self.kind == 'http' else 'pipeline'} worker {self.index}"
+
 
 class Supervisor:
     """Starts, watches, restarts and stops the children (see the module docstring).
@@ -232,12 +250,16 @@ class Supervisor:
     Args:
         settings: the children's settings (``store`` already set).
         listeners: the bound listening sockets.
+        pool: the shared state of ``--pipeline-workers`` (None without them).
     """
 
-    def __init__(self, settings: Settings, listeners: Listeners | None):
+    def __init__(self, settings: Settings, listeners: Listeners | None, pool=None):
         self.settings = settings
         self.listeners = listeners
+        self.pool = pool
         self.slots = [_Slot(i) for i in range(settings.http_workers)]
+        self.slots += [_Slot(i, "pipeline") for i in range(settings.pipeline_workers if pool is not None else 0)]
+        self._pipelines_told = False
         self.signals: list[int] = []
         self._acted = 0  # signals[:_acted] have been acted on
         self._stopping = False
@@ -257,24 +279,35 @@ class Supervisor:
             sig = self.signals[self._acted]
             self._acted += 1
             if self._acted == 1:
-                log.info("%s: draining %d HTTP workers", signal.Signals(sig).name, len(self.slots))
+                log.info("%s: draining %d HTTP workers", signal.Signals(sig).name, self._count("http"))
                 self.stop(signal.SIGTERM)
             elif sig == signal.SIGINT:
                 log.warning("second SIGINT: the HTTP workers stop without waiting for requests in flight")
                 self._send_all(signal.SIGINT)
 
+    def _count(self, kind: str) -> int:
+        return sum(1 for s in self.slots if s.kind == kind)
+
     def stop(self, sig: int = signal.SIGTERM) -> None:
-        """Stop restarting, and send ``sig`` to every child."""
+        """Stop restarting, and send ``sig`` to every HTTP worker. The pipeline workers get SIGTERM
+        once no HTTP worker runs any more: until then, requests in flight need them."""
         if not self._stopping:
             self._stopping = True
             self._stop_deadline = time.monotonic() + 2 * self.settings.drain_timeout_s + 30.0
             for slot in self.slots:
                 slot.restart_at = None
-        self._send_all(sig)
+        self._send_all(sig, kinds=("http",))
 
-    def _send_all(self, sig: int) -> None:
+    def _tell_pipelines(self) -> None:
+        if not self._pipelines_told and not any(s.proc is not None for s in self.slots if s.kind == "http"):
+            self._pipelines_told = True
+            if self._count("pipeline"):
+                log.info("every HTTP worker has exited: stopping the %d pipeline workers", self._count("pipeline"))
+            self._send_all(signal.SIGTERM, kinds=("pipeline",))
+
+    def _send_all(self, sig: int, kinds: tuple[str, ...] = ("http", "pipeline")) -> None:
         for slot in self.slots:
-            if slot.proc is not None and slot.proc.exitcode is None:
+            if slot.kind in kinds and slot.proc is not None and slot.proc.exitcode is None:
                 try:
                     os.kill(slot.proc.pid, sig)
                 except ProcessLookupError:
@@ -299,6 +332,8 @@ class Supervisor:
             if self._stopping and self.listeners is not None:
                 self.listeners.close()
                 self.listeners = None
+            if self._stopping:
+                self._tell_pipelines()
             if self._stopping and not self._killed and now > self._stop_deadline:
                 log.error("HTTP workers still running %.0f s after the signal; killing them",
                           2 * self.settings.drain_timeout_s + 30.0)
@@ -319,23 +354,33 @@ class Supervisor:
         return 0 if self._status is None else self._status
 
     def _start(self, slot: _Slot) -> None:
-        try:
-            sock = self.listeners.for_child(slot.index)
-        except OSError as e:
-            log.error("cannot bind the socket of HTTP worker %d again: %s", slot.index, e)
-            self._restart_later(slot, slot.replaced_pid, f"its socket: {e}")
-            return
         parent_end, child_end = _SPAWN.Pipe()
-        proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end),
-                              name=f"puzzles-warp-http-{slot.index}")
+        if slot.kind == "pipeline":
+            from .pipeline_worker import pipeline_main
+            from .pool import STARTING
+
+            self.pool.status[slot.index] = STARTING
+            proc = _SPAWN.Process(target=pipeline_main, args=(self.settings, slot.index, self.pool, child_end),
+                                  name=f"puzzles-warp-pipeline-{slot.index}")
+        else:
+            try:
+                sock = self.listeners.for_child(slot.index)
+            except OSError as e:
+                log.error("cannot bind the socket of HTTP worker %d again: %s", slot.index, e)
+                parent_end.close()
+                child_end.close()
+                self._restart_later(slot, slot.replaced_pid, f"its socket: {e}")
+                return
+            proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, self.pool),
+                                  name=f"puzzles-warp-http-{slot.index}")
         proc.start()
         child_end.close()  # the child's copy is the only one left: it sees EOF when this process dies
         slot.proc, slot.conn, slot.started, slot.ready = proc, parent_end, False, False
         slot.generation += 1
         if slot.replaced_pid is None:
-            log.info("started HTTP worker %d (pid %d)", slot.index, proc.pid)
+            log.info("started %s (pid %d)", slot.label, proc.pid)
         else:
-            log.info("started HTTP worker %d (pid %d), replacing pid %d", slot.index, proc.pid, slot.replaced_pid)
+            log.info("started %s (pid %d), replacing pid %d", slot.label, proc.pid, slot.replaced_pid)
 
     def _read(self, slot: _Slot) -> None:
         conn = slot.conn
@@ -348,12 +393,14 @@ class Supervisor:
                     slot.started = True
                 elif kind == "ready":
                     slot.ready = True
-                    log.info("HTTP worker %d (pid %d) is ready", slot.index, slot.proc.pid)
+                    log.info("%s (pid %d) is ready", slot.label, slot.proc.pid)
                     if not self._announced_ready and all(s.ready for s in self.slots):
                         self._announced_ready = True
-                        log.info("all %d HTTP workers are ready", len(self.slots))
+                        pipelines = self._count("pipeline")
+                        log.info("all %d HTTP workers are ready%s", self._count("http"),
+                                 f" (and all {pipelines} pipeline workers)" if pipelines else "")
                 elif kind == "failed":
-                    log.error("HTTP worker %d (pid %d) cannot become ready: %s", slot.index, slot.proc.pid, value)
+                    log.error("%s (pid %d) cannot become ready: %s", slot.label, slot.proc.pid, value)
         except (EOFError, OSError):  # the child is gone; its sentinel says so too
             conn.close()
             slot.conn = None
@@ -367,13 +414,17 @@ class Supervisor:
         slot.proc, slot.conn = None, None
         _mark_dead(pid)
         how = _describe(code)
+        if slot.kind == "pipeline":
+            from .pool import EXITED
+
+            self.pool.status[slot.index] = EXITED
         if self._stopping:
-            log.info("HTTP worker %d (pid %d) exited (%s)", slot.index, pid, how)
+            log.info("%s (pid %d) exited (%s)", slot.label, pid, how)
             return
-        if self.listeners is not None:
+        if self.listeners is not None and slot.kind == "http":
             self.listeners.release(slot.index)
         if not slot.started and slot.generation == 1:
-            log.error("HTTP worker %d (pid %d) failed to start (%s); stopping", slot.index, pid, how)
+            log.error("%s (pid %d) failed to start (%s); stopping", slot.label, pid, how)
             self._status = code if code and code > 0 else 1
             self.stop(signal.SIGTERM)
             return
@@ -385,8 +436,8 @@ class Supervisor:
         while slot.restarts and now - slot.restarts[0] > RESTART_WINDOW_S:
             slot.restarts.popleft()
         if len(slot.restarts) >= RESTART_LIMIT:
-            log.error("HTTP worker %d (pid %s) died (%s), its %d restart in %.0f s; giving up and stopping",
-                      slot.index, pid, how, len(slot.restarts) + 1, RESTART_WINDOW_S)
+            log.error("%s (pid %s) died (%s), its %d restart in %.0f s; giving up and stopping",
+                      slot.label, pid, how, len(slot.restarts) + 1, RESTART_WINDOW_S)
             self._status = 1
             self.stop(signal.SIGTERM)
             return
@@ -395,8 +446,8 @@ class Supervisor:
         slot.restart_at = now + delay
         slot.replaced_pid = pid
         slot.ready = False
-        log.error("HTTP worker %d (pid %s) died unexpectedly (%s); restarting it in %.1f s (restart %d of at most %d "
-                  "within %.0f s)", slot.index, pid, how, delay, len(slot.restarts), RESTART_LIMIT, RESTART_WINDOW_S)
+        log.error("%s (pid %s) died unexpectedly (%s); restarting it in %.1f s (restart %d of at most %d "
+                  "within %.0f s)", slot.label, pid, how, delay, len(slot.restarts), RESTART_LIMIT, RESTART_WINDOW_S)
 
 
 def _describe(code: int | None) -> str:
@@ -424,6 +475,13 @@ def _mark_dead(pid: int) -> None:
 
 def _no_app(scope, receive, send):  # pragma: no cover - the supervisor's Config only sets up logging
     raise RuntimeError("the supervisor serves no HTTP")
+
+
+def _exchange_parent() -> str | None:
+    """Where the pipeline workers' exchange directory goes: shared memory where it can (bodies are
+    written and read back as memory copies), else the temporary directory."""
+    shm = "/dev/shm"
+    return shm if os.path.isdir(shm) and os.access(shm, os.W_OK | os.X_OK) else None
 
 
 def serve(settings: Settings) -> int:
@@ -460,7 +518,16 @@ def serve(settings: Settings) -> int:
         logging.getLogger("uvicorn.error").info("Uvicorn running on %s (Press CTRL+C to quit)", listeners.url())
         log.info("%d HTTP workers on %s", n, "a listening socket each (SO_REUSEPORT)" if listeners.reuse_port
                  else "one shared listening socket")
-        supervisor = Supervisor(settings, listeners)
+        pool = None
+        if settings.pipeline_workers:
+            from .pool import make_handles
+
+            exchange = Path(tempfile.mkdtemp(prefix="puzzles-warp-exchange-", dir=_exchange_parent()))
+            cleanup.append(exchange)
+            pool = make_handles(_SPAWN, settings.pipeline_workers, str(exchange))
+            log.info("%d pipeline workers shared by the HTTP workers; sockets and clip bodies in %s (removed at exit)",
+                     settings.pipeline_workers, exchange)
+        supervisor = Supervisor(settings, listeners, pool)
         previous = {sig: signal.signal(sig, supervisor.handle_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             status = supervisor.run()

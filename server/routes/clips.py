@@ -16,23 +16,18 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Valida
 from starlette.concurrency import run_in_threadpool
 
 from puzzles_warp import ClipParams, codec
-from puzzles_warp.contact_sheet import contact_sheet, encode_png
 from puzzles_warp.errors import InputError
 from puzzles_warp.rng import SEED_MAX
 
 from ..app import Service, check_scene_id, get_service
 from ..errors import ApiError, Draining, SceneNotFound, from_input_error
+from ..encoding import PNG, ClipEncoding, encode_body
 from ..executor import ClipJob, ClipResult
 from ..settings import Settings
 from ..uploads import JSON_TYPES, parse_json, read_body, require_media_type
 from .scenes import ERROR_RESPONSES, decode_upload
 
 router = APIRouter(tags=["clips"])
-
-PNG = "image/png"
-MAX_SHEET_SOURCES = 8
-"""Contact sheets draw the source frames only for scenes of at most this many frames."""
-
 
 class ClipRequest(BaseModel):
     """Body of a clip request."""
@@ -122,20 +117,24 @@ def deadline_of(request: Request, settings: Settings) -> float:
     return time.monotonic() + timeout
 
 
-def _encode(result: ClipResult, req: ClipRequest, kind: str) -> bytes | memoryview:
-    if kind == "png":
-        sources = result.sources if len(result.sources) <= MAX_SHEET_SOURCES else None
-        return encode_png(contact_sheet(result.clip, sources))
-    return codec.encode_clip_buffer(result.clip, depth_dtype=req.depth_dtype, include_valid=req.include_valid,
-                                    include_pts3d=req.include_pts3d)
+def encoding_of(req: ClipRequest, kind: str) -> ClipEncoding:
+    return ClipEncoding(kind, req.depth_dtype, req.include_valid, req.include_pts3d)
 
 
-async def respond(service: Service, scene_id: str, result: ClipResult, req: ClipRequest, kind: str) -> Response:
-    result.clip.meta["scene_id"] = scene_id
-    t0 = time.perf_counter()
-    body = await run_in_threadpool(_encode, result, req, kind)
-    dt = time.perf_counter() - t0
-    service.metrics.encode.observe(dt)
+def _encode(result: ClipResult, enc: ClipEncoding) -> bytes | memoryview:
+    return encode_body(result.clip, result.sources, enc)
+
+
+async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding) -> Response:
+    if result.body is not None:
+        # Made and encoded by a pipeline worker process (--pipeline-workers), which timed it.
+        body, dt = result.body, result.encode_s
+    else:
+        result.clip.meta["scene_id"] = scene_id
+        t0 = time.perf_counter()
+        body = await run_in_threadpool(_encode, result, enc)
+        dt = time.perf_counter() - t0
+        service.metrics.encode.observe(dt)
     headers = {
         "Server-Timing": f"queue;dur={result.queue_wait_s * 1e3:.2f}, compute;dur={result.compute_s * 1e3:.2f}, "
                          f"encode;dur={dt * 1e3:.2f}",
@@ -146,7 +145,7 @@ async def respond(service: Service, scene_id: str, result: ClipResult, req: Clip
         headers["X-Device"] = result.device
     if result.worker is not None:
         headers["X-Worker"] = str(result.worker)
-    return Response(content=body, media_type=PNG if kind == "png" else codec.CLIP_MEDIA_TYPE, headers=headers)
+    return Response(content=body, media_type=enc.media_type, headers=headers)
 
 
 @router.post("/v1/scenes/{scene_id}/clips", summary="One clip of an uploaded scene (the hot path)",
@@ -167,8 +166,10 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
         frames = await service.stored_frames(scene_id)
         if frames is None:
             raise SceneNotFound(scene_id)
-    result = await service.executor.submit(ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True))
-    return await respond(service, scene_id, result, req, kind)
+    enc = encoding_of(req, kind)
+    result = await service.executor.submit(ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True,
+                                                   encoding=enc))
+    return await respond(service, scene_id, result, enc)
 
 
 @router.post("/v1/clips", summary="One-shot: frames and clip request in one multipart request",
@@ -198,6 +199,8 @@ async def one_shot_clip(request: Request, service: Service = Depends(get_service
     if "request" not in extras:
         raise ApiError(422, "the one-shot request needs a 'request' JSON part", "request")
     req, params = parse_clip_request(parse_json(extras["request"].data, "request"), settings, prefix="request.")
-    result = await service.executor.submit(ClipJob(sid, params, req.seed, deadline, frames=frames, cache=False))
-    return await respond(service, sid, result, req, kind)
+    enc = encoding_of(req, kind)
+    result = await service.executor.submit(ClipJob(sid, params, req.seed, deadline, frames=frames, cache=False,
+                                                   encoding=enc))
+    return await respond(service, sid, result, enc)
 

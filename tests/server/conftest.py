@@ -47,6 +47,15 @@ def server(tmp_path_factory):
 
 
 @pytest.fixture
+def fresh(server):
+    """A client that opens a new connection for every request, so that the requests to a server of
+    several HTTP processes reach all of them (a kept-alive connection stays with one)."""
+    with httpx.Client(base_url=server.url, headers=AUTH, timeout=60,
+                      limits=httpx.Limits(max_keepalive_connections=0)) as c:
+        yield c
+
+
+@pytest.fixture
 def http(server):
     with httpx.Client(base_url=server.url, headers=AUTH, timeout=60.0) as c:
         yield c

@@ -44,14 +44,6 @@ def server(tmp_path_factory, h):
     proc.close()
 
 
-@pytest.fixture
-def fresh(server, h):
-    """A client that opens a new connection for every request (so that requests reach both children)."""
-    with httpx.Client(base_url=server.url, headers=h.AUTH, timeout=60,
-                      limits=httpx.Limits(max_keepalive_connections=0)) as c:
-        yield c
-
-
 def _pid(r: httpx.Response) -> int:
     return int(r.headers["x-worker-pid"])
 

@@ -1,0 +1,406 @@
+"""Pipeline worker processes shared by the HTTP processes (``--pipeline-workers P``).
+
+With ``--http-workers N`` alone, every HTTP process runs its own pipeline, so a batch holds only the
+requests that one process accepted (batches of ~2 at concurrency 32 with 8 processes), and the
+planning of those small batches shares a GIL with the HTTP work. With ``--pipeline-workers P`` the
+supervisor also starts P *pipeline worker* processes (:mod:`~puzzles_warp.server.pipeline_worker`),
+each owning one device's Warp pipeline, and the N HTTP processes only parse, route and move bytes:
+
+* **Links.** Each pipeline worker listens on a Unix socket in the *exchange* directory (made by the
+  supervisor, on ``/dev/shm`` where there is one). Every HTTP process keeps one connection to each
+  (:class:`PoolExecutor`) and sends it jobs as length-prefixed JSON frames; answers come back on the
+  same connection, in completion order, matched by job id. A link that breaks (its worker died)
+  fails the jobs sent on it at once with 503 ``unavailable`` and ``Retry-After`` (a clip is a pure
+  function of scene, params and seed, so the retry gives the same clip), and the HTTP process
+  connects again when the supervisor's replacement listens.
+* **Routing.** A job goes to the ready worker with the fewest of this process's jobs outstanding
+  (round robin among equals). Every HTTP process spreads its jobs over all the workers, so a worker
+  batches requests of every HTTP process: what queues while it computes one batch is its next batch.
+* **Bodies.** A worker encodes each clip as the request asked (safetensors or contact sheet) and
+  writes the body to a file in the exchange directory (tmpfs: a memory copy, without the GIL); the
+  HTTP process reads it back in a thread and unlinks it. Frames of a one-shot request travel the
+  other way in the same manner.
+* **Scenes** are shared through the store, as between HTTP processes: an upload is written to the
+  store first, then prepared by one worker (so that a scene that cannot be prepared is refused and
+  removed); any worker loads a scene from the store on its first job for it, and drops its resident
+  copy when the file is gone (a DELETE).
+* **Readiness.** Each worker publishes its state (starting, ready, failed) in a shared array; an
+  HTTP process is ready while it has a link to at least one ready worker, and ``/readyz`` lists the
+  workers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from puzzles_warp import codec
+
+from .encoding import ClipEncoding
+from .errors import ApiError, Draining, QueueFull
+from .executor import ClipJob, ClipResult, Executor, PrepareJob, SceneInfo, WorkerStatus
+from .store import SceneStore
+
+log = logging.getLogger("puzzles_warp.server")
+
+STARTING, READY, FAILED, EXITED = 0, 1, 2, 3
+"""Pipeline worker states in the shared status array."""
+_STATE_NAMES = {STARTING: "starting", READY: "ready", FAILED: "warm-up failed", EXITED: "exited"}
+DEVICE_CHARS = 32
+"""Bytes of each worker's device name in the shared device array."""
+
+_LEN = struct.Struct("<I")
+MAX_FRAME_BYTES = 1 << 24
+"""Largest control frame on a link (job and answer documents are a few hundred bytes)."""
+RECONNECT_S = 0.1
+"""How often a broken or missing link is tried again."""
+ANSWER_GRACE_S = 30.0
+"""After a job's deadline, how long an HTTP process still waits for a worker's answer before it
+gives up with 503 (a worker answers 504 itself for a job still queued at its deadline; this bounds
+the wait on a worker that is alive but stuck)."""
+
+
+# --- shared state and wire format --------------------------------------------------------------
+@dataclass
+class PoolHandles:
+    """What the supervisor hands every child: where the workers listen and how they are doing.
+
+    Attributes:
+        exchange: directory of the workers' sockets and of the body files.
+        status: one state per worker (:data:`STARTING` ... :data:`EXITED`), a lock-free shared array.
+        devices: each worker's device name (:data:`DEVICE_CHARS` bytes each, NUL-padded).
+    """
+
+    exchange: str
+    status: Any
+    devices: Any
+
+    @property
+    def count(self) -> int:
+        return len(self.status)
+
+    def socket_path(self, index: int) -> str:
+        return os.path.join(self.exchange, f"pipeline-{index}.sock")
+
+    def device(self, index: int) -> str:
+        raw = bytes(self.devices[index * DEVICE_CHARS:(index + 1) * DEVICE_CHARS])
+        return raw.split(b"\0", 1)[0].decode("ascii", "replace")
+
+    def set_device(self, index: int, name: str) -> None:
+        raw = name.encode("ascii", "replace")[:DEVICE_CHARS].ljust(DEVICE_CHARS, b"\0")
+        self.devices[index * DEVICE_CHARS:(index + 1) * DEVICE_CHARS] = raw
+
+
+def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
+    """Shared state for ``count`` workers (``ctx``: the multiprocessing context the children use)."""
+    return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS))
+
+
+def pack(doc: dict) -> bytes:
+    data = json.dumps(doc, separators=(",", ":")).encode()
+    return _LEN.pack(len(data)) + data
+
+
+async def read_doc(reader: asyncio.StreamReader) -> dict:
+    """The next frame of a link. Raises ``asyncio.IncompleteReadError`` at EOF."""
+    (n,) = _LEN.unpack(await reader.readexactly(_LEN.size))
+    if n > MAX_FRAME_BYTES:
+        raise ConnectionError(f"a link frame of {n} bytes")
+    return json.loads(await reader.readexactly(n))
+
+
+def write_file(path: str, data: bytes | memoryview) -> None:
+    """Write a new file (blocking; ``os.write`` releases the GIL during the copy)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        view = memoryview(data).cast("B")
+        while view.nbytes:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
+def take_file(path: str) -> bytes:
+    """Read a file and unlink it (blocking)."""
+    try:
+        with open(path, "rb", buffering=0) as f:
+            return f.readall()
+    finally:
+        unlink_quietly(path)
+
+
+def unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+def error_doc(job_id: int, e: ApiError) -> dict:
+    return {"id": job_id, "ok": False, "status": e.status, "message": e.message, "field": e.field, "code": e.code,
+            "headers": e.headers}
+
+
+def error_of(doc: dict) -> ApiError:
+    return ApiError(int(doc["status"]), str(doc["message"]), doc.get("field"), code=doc.get("code"),
+                    headers=doc.get("headers") or None)
+
+
+# --- the HTTP side -----------------------------------------------------------------------------
+class _Link:
+    """This process's connection to one pipeline worker."""
+
+    def __init__(self, index: int, path: str):
+        self.index = index
+        self.path = path
+        self.writer: asyncio.StreamWriter | None = None
+        self.pending: dict[int, asyncio.Future] = {}
+        self.task: asyncio.Task | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self.writer is not None and not self.writer.is_closing()
+
+
+class PoolExecutor(Executor):
+    """The executor of an HTTP process whose jobs run in the shared pipeline workers.
+
+    Args:
+        handles: the pool's shared state (from the supervisor).
+        store: the shared scene store.
+        queue_size: jobs this process may have outstanding in all the workers (429 beyond).
+        retry_after_s: Retry-After of 429 and 503 answers.
+        metrics: the app's metrics (request metrics are recorded here; the workers record the
+            queue, batch, compute and encode metrics).
+    """
+
+    def __init__(self, handles: PoolHandles, store: SceneStore, *, queue_size: int = 1024, retry_after_s: int = 1,
+                 metrics=None):
+        self.handles = handles
+        self.metrics = metrics
+        self.store = store
+        self.queue_size = int(queue_size)
+        self.retry_after_s = int(retry_after_s)
+        self.links = [_Link(i, handles.socket_path(i)) for i in range(handles.count)]
+        self._next_id = 0
+        self._turn = 0
+        self._draining = False
+        self._closing = False
+        self._prefix = f"{os.getpid()}-"
+        self._infos: dict[str, SceneInfo] = {}
+        """Summaries of the scenes uploaded through this process (the workers hold the scenes)."""
+
+    # --- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        for link in self.links:
+            if link.task is None:
+                link.task = asyncio.ensure_future(self._maintain(link))
+
+    def begin_drain(self) -> None:
+        self._draining = True
+
+    async def close(self, timeout: float) -> None:
+        self._draining = True
+        end = time.monotonic() + max(timeout, 0.0)
+        while any(link.pending for link in self.links) and time.monotonic() < end:
+            await asyncio.sleep(0.02)
+        self._closing = True
+        for link in self.links:
+            if link.task is not None:
+                link.task.cancel()
+            if link.writer is not None:
+                link.writer.close()
+            self._fail_all(link, Draining(self.retry_after_s))
+
+    async def _maintain(self, link: _Link) -> None:
+        """Keep the link up: connect, read answers until it breaks, fail what was sent on it, retry."""
+        announced = False
+        while not self._closing:
+            try:
+                reader, writer = await asyncio.open_unix_connection(link.path)
+            except OSError:
+                await asyncio.sleep(RECONNECT_S)
+                continue
+            link.writer = writer
+            if announced:
+                log.info("pipeline worker %d: link up again", link.index)
+            announced = True
+            try:
+                while True:
+                    doc = await read_doc(reader)
+                    fut = link.pending.pop(int(doc["id"]), None)
+                    if fut is None or fut.done():  # the request went away: drop its body
+                        if doc.get("path"):
+                            unlink_quietly(doc["path"])
+                        continue
+                    if doc.get("ok") and doc.get("path"):
+                        asyncio.ensure_future(self._deliver(fut, doc))
+                    else:
+                        fut.set_result(doc)
+            except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError) as e:
+                if not self._closing:
+                    log.warning("pipeline worker %d: link lost (%s); %d job(s) answered 503", link.index,
+                                type(e).__name__, len(link.pending))
+            finally:
+                link.writer = None
+                writer.close()
+            self._fail_all(link, ApiError(503, f"pipeline worker {link.index} went away; retry", None,
+                                          code="unavailable", headers={"Retry-After": str(self.retry_after_s)}))
+            await asyncio.sleep(RECONNECT_S)
+
+    @staticmethod
+    async def _deliver(fut: asyncio.Future, doc: dict) -> None:
+        try:
+            doc["body"] = await asyncio.to_thread(take_file, doc["path"])
+        except OSError as e:
+            if not fut.done():
+                fut.set_exception(ApiError(500, f"the clip body could not be read: {e.strerror or e}", code="internal"))
+            return
+        if not fut.done():
+            fut.set_result(doc)
+
+    def _fail_all(self, link: _Link, error: ApiError) -> None:
+        pending, link.pending = link.pending, {}
+        for fut in pending.values():
+            if not fut.done():
+                fut.set_exception(error)
+
+    # --- state --------------------------------------------------------------------------------
+    def _state(self, index: int) -> int:
+        return int(self.handles.status[index])
+
+    def _usable(self) -> list[_Link]:
+        return [link for link in self.links if link.connected and self._state(link.index) == READY]
+
+    @property
+    def ready(self) -> bool:
+        return not self._draining and bool(self._usable())
+
+    @property
+    def draining(self) -> bool:
+        return self._draining
+
+    @property
+    def failure(self) -> str | None:
+        if self.links and all(self._state(i) == FAILED for i in range(len(self.links))):
+            return "every pipeline worker failed its warm-up (see the server log)"
+        return None
+
+    @property
+    def device(self) -> str:
+        names = dict.fromkeys(self.handles.device(i) for i in range(len(self.links)))
+        return ",".join(n for n in names if n)
+
+    def workers(self) -> list[WorkerStatus]:
+        out = []
+        for link in self.links:
+            state = self._state(link.index)
+            out.append(WorkerStatus(worker=link.index, device=self.handles.device(link.index),
+                                    healthy=state in (STARTING, READY), ready=state == READY and link.connected,
+                                    load=len(link.pending), resident_scenes=0,
+                                    failure=None if state in (STARTING, READY) else _STATE_NAMES[state]))
+        return out
+
+    def queue_depth(self) -> int:
+        # The workers report the jobs they hold (their queue-depth gauges); none waits here.
+        return 0
+
+    def resident(self) -> tuple[int, int]:
+        return 0, 0
+
+    def has_scene(self, scene_id: str) -> bool:
+        # Any worker can serve a stored scene (it loads it on its first job for it).
+        return self.store.exists(scene_id)
+
+    def scene_info(self, scene_id: str) -> SceneInfo | None:
+        return self._infos.get(scene_id) if self.store.exists(scene_id) else None
+
+    def drop_scene(self, scene_id: str) -> bool:
+        # The workers drop their copies when they find the file gone.
+        return self._infos.pop(scene_id, None) is not None
+
+    # --- submission ---------------------------------------------------------------------------
+    def _choose(self) -> _Link:
+        usable = self._usable()
+        if not usable:
+            # Workers still warming up (or being replaced) are worth queueing on once linked.
+            usable = [link for link in self.links if link.connected and self._state(link.index) == STARTING]
+        if not usable:
+            raise ApiError(503, "no pipeline worker is available", None, code="unavailable",
+                           headers={"Retry-After": str(self.retry_after_s)})
+        least = min(len(link.pending) for link in usable)
+        tied = [link for link in usable if len(link.pending) == least]
+        self._turn += 1
+        return tied[self._turn % len(tied)]
+
+    async def submit(self, job: ClipJob | PrepareJob) -> ClipResult | SceneInfo:
+        if self._draining:
+            raise Draining(self.retry_after_s)
+        if sum(len(link.pending) for link in self.links) >= self.queue_size:
+            raise QueueFull(self.retry_after_s)
+        link = self._choose()
+        self._next_id += 1
+        job_id = self._next_id
+        doc: dict[str, Any] = {"id": job_id, "scene": job.scene_id, "deadline": job.deadline, "enqueued": time.monotonic()}
+        created = False
+        if isinstance(job, PrepareJob):
+            # Stored first: the worker loads it from the store, as every worker will.
+            if not self.store.exists(job.scene_id):
+                await asyncio.to_thread(self._save, job.scene_id, job.frames)
+                created = True
+            doc["op"] = "prepare"
+        else:
+            doc.update(op="clip", params=job.key[1], seed=job.seed, cache=job.cache,
+                       enc=(job.encoding or ClipEncoding()).to_wire())
+            if job.frames is not None and not (job.cache and self.store.exists(job.scene_id)):
+                path = os.path.join(self.handles.exchange, f"{self._prefix}{job_id}.frames")
+                await asyncio.to_thread(write_file, path, codec.encode_frames(job.frames))
+                doc["frames"] = path
+        if not link.connected:  # it broke while we wrote files
+            link = self._choose()
+        fut = asyncio.get_running_loop().create_future()
+        link.pending[job_id] = fut
+        link.writer.write(pack(doc))
+        try:
+            wait = max(job.deadline - time.monotonic(), 0.0) + ANSWER_GRACE_S
+            answer = await asyncio.wait_for(fut, wait)
+        except asyncio.TimeoutError:
+            raise ApiError(503, f"pipeline worker {link.index} did not answer in time; retry", None, code="unavailable",
+                           headers={"Retry-After": str(self.retry_after_s)}) from None
+        except ApiError:
+            if created:
+                self.store.delete(job.scene_id)
+            raise
+        finally:
+            link.pending.pop(job_id, None)
+            if doc.get("frames"):
+                unlink_quietly(doc["frames"])
+        if not answer.get("ok"):
+            if created:
+                self.store.delete(job.scene_id)
+            raise error_of(answer)
+        if isinstance(job, PrepareJob):
+            info = SceneInfo(scene_id=job.scene_id, num_frames=int(answer["num_frames"]), height=int(answer["height"]),
+                             width=int(answer["width"]), device_bytes=int(answer["device_bytes"]))
+            self._infos[job.scene_id] = info
+            while len(self._infos) > 4096:
+                self._infos.pop(next(iter(self._infos)))
+            return info
+        return ClipResult(clip=None, sources=[], queue_wait_s=float(answer["queue_s"]), compute_s=float(answer["compute_s"]),
+                          batch_size=int(answer["batch"]), device=str(answer.get("device", "")),
+                          worker=link.index, body=answer["body"], encode_s=float(answer["encode_s"]))
+
+    def _save(self, scene_id: str, frames) -> None:
+        try:
+            self.store.save(scene_id, frames)
+        except OSError as e:
+            log.error("could not store scene %s: %s", scene_id, e)
+            raise ApiError(507, f"could not store the scene: {e.strerror or e}", None, code="insufficient_storage") from None
+
+

@@ -1,0 +1,257 @@
+"""Shared pipeline worker processes (``--http-workers 2 --pipeline-workers 2``): a real supervisor,
+two HTTP processes and two pipeline processes on a free loopback port, CPU device, small clips.
+
+The HTTP process that answers is the kernel's choice for each new connection, so the tests that need
+both send requests on new connections (``fresh``); the pipeline worker that made a clip is in
+``X-Worker``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+import signal
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import pytest
+
+from puzzles_warp import Augmentor, ClipParams, codec
+from puzzles_warp.samples import sample_frames
+from puzzles_warp.server.process import ServerProcess
+from puzzles_warp.server.settings import Settings
+
+PARAMS = {"num_views": 2, "resolution": [32, 32]}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, h):
+    store = tmp_path_factory.mktemp("pool-store")
+    proc = ServerProcess(["--device", "cpu", "--http-workers", "2", "--pipeline-workers", "2", "--store", str(store),
+                          "--batch-window-ms", "5"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
+    proc.start()
+    proc.store = store
+    yield proc
+    proc.close()
+
+
+def _exchange(server) -> Path:
+    return Path(re.search(r"clip bodies in (\S+)", server.log()).group(1))
+
+
+def _pipeline_pids(server) -> dict[int, int]:
+    """{pipeline worker index: pid of its latest process} from the supervisor's log."""
+    pids = {}
+    for index, pid in re.findall(r"started pipeline worker (\d+) \(pid (\d+)\)", server.log()):
+        pids[int(index)] = int(pid)
+    return pids
+
+
+def _reference(frames, seed: int, scene_id: str) -> bytes:
+    """The clip made in this process, as one serving process would make it."""
+    aug = Augmentor("cpu")
+    clip = aug.scene_clips(aug.scene(frames), ClipParams.parse(PARAMS), [seed])[0]
+    clip.meta["scene_id"] = scene_id
+    return codec.encode_clip(clip)
+
+
+def test_readyz_lists_the_ready_pipeline_workers(server, fresh):
+    r = fresh.get("/readyz")
+    assert r.status_code == 200
+    body = r.json()
+    assert [w["worker"] for w in body["workers"]] == [0, 1]
+    assert all(w["ready"] and w["healthy"] and w["device"] == "cpu" for w in body["workers"]), body
+    assert body["unhealthy"] == []
+    assert "2 pipeline workers shared by the HTTP workers" in server.log()
+    assert str(_exchange(server)).startswith("/dev/shm/") == os.access("/dev/shm", os.W_OK)
+
+
+def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(server, fresh, h, frames1):
+    r = h.upload(fresh, frames1)
+    assert r.status_code in (200, 201)
+    sid = r.json()["id"]
+    assert r.json()["stored"] is True
+    seeds = list(range(24))
+
+    def one(seed):
+        with httpx.Client(base_url=server.url, headers=h.AUTH, timeout=60) as c:
+            return seed, h.clip_request(c, sid, seed, PARAMS)
+
+    # 12 at once: the pipeline workers batch requests of both HTTP processes.
+    with ThreadPoolExecutor(12) as pool:
+        answers = dict(pool.map(one, seeds))
+    assert all(r.status_code == 200 for r in answers.values()), [r.text[:200] for r in answers.values()]
+    workers = {r.headers["x-worker"] for r in answers.values()}
+    batches = [int(r.headers["x-batch-size"]) for r in answers.values()]
+    http_pids = {r.headers["x-worker-pid"] for r in answers.values()}
+    assert workers == {"0", "1"}, workers
+    assert max(batches) > 1, batches
+    assert len(http_pids) == 2, http_pids
+    for seed in (0, 7, 23):
+        assert h.same_clip(answers[seed].content, _reference(frames1, seed, sid)), seed
+        h.views_consistent(codec.decode_clip(answers[seed].content))
+    timing = answers[0].headers["server-timing"]
+    assert re.fullmatch(r"queue;dur=[\d.]+, compute;dur=[\d.]+, encode;dur=[\d.]+", timing), timing
+    # Every body file was read back and removed.
+    assert not list(_exchange(server).glob("*.body")) and not list(_exchange(server).glob("*.frames"))
+
+
+def test_encodings_travel_to_the_workers(server, fresh, h, frames1):
+    sid = h.upload(fresh, frames1).json()["id"]
+    r = h.clip_request(fresh, sid, 3, PARAMS, depth_dtype="float16", include_valid=True, include_pts3d=True)
+    assert r.status_code == 200
+    (n,) = struct.unpack("<Q", r.content[:8])
+    header = json.loads(r.content[8:8 + n])
+    assert header["depth"]["dtype"] == "F16" and "valid" in header and "pts3d" in header
+    assert len(codec.decode_clip(r.content).views) == 2
+    r = fresh.post(f"/v1/scenes/{sid}/clips", json={"seed": 3, "params": PARAMS}, headers={"Accept": "image/png"})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png" and r.content[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_errors_come_back_from_the_workers_with_their_status(server, fresh, h):
+    # Depth beyond float16's range: the worker refuses the float16 body it was asked for (422).
+    frames = sample_frames(1, 60, 80)
+    frames[0].depth[:] = frames[0].depth * 0 + 70000.0
+    sid = h.upload(fresh, frames).json()["id"]
+    r = h.clip_request(fresh, sid, 0, PARAMS, depth_dtype="float16")
+    h.assert_error(r, 422, "depth_dtype")
+    # Validation in the HTTP process, and a scene nobody has.
+    h.assert_error(h.clip_request(fresh, sid, -1, PARAMS), 422, "seed")
+    h.assert_error(h.clip_request(fresh, "0" * 32, 0, PARAMS), 404, code="scene_not_found")
+    assert h.faults(fresh.get("/metrics").text) == {}
+
+
+def test_upload_is_idempotent_and_delete_reaches_every_worker(server, fresh, h):
+    frames = sample_frames(1, 64, 96)
+    first = h.upload(fresh, frames)
+    assert first.status_code == 201, first.text
+    sid = first.json()["id"]
+    assert (server.store / f"{sid}.safetensors").exists()
+    again = h.upload(fresh, frames)
+    assert again.status_code == 200 and again.json()["id"] == sid
+    # Both pipeline workers hold it after enough clips.
+    made = {h.clip_request(fresh, sid, s, PARAMS).headers["x-worker"] for s in range(12)}
+    assert made == {"0", "1"}
+    assert fresh.delete(f"/v1/scenes/{sid}").status_code == 204
+    for seed in range(6):  # both HTTP processes, both workers
+        h.assert_error(h.clip_request(fresh, sid, seed, PARAMS), 404, code="scene_not_found")
+    h.assert_error(fresh.get(f"/v1/scenes/{sid}"), 404)
+
+
+def test_one_shot_clips_carry_their_frames_to_the_worker(server, fresh, h, frames1):
+    frames = sample_frames(1, 56, 72)
+    r = fresh.post("/v1/clips", files={"frames": ("f.safetensors", codec.encode_frames(frames), codec.FRAMES_MEDIA_TYPE),
+                                       "request": ("r.json", b'{"seed": 4, "params": {"num_views": 2, "resolution": [32, 32]}}',
+                                                   "application/json")})
+    assert r.status_code == 200, r.text[:300]
+    sid = r.headers["x-scene-id"]
+    assert h.same_clip(r.content, _reference(frames, 4, sid))
+    assert not (server.store / f"{sid}.safetensors").exists()  # nothing kept
+    assert not list(_exchange(server).glob("*.frames"))
+
+
+def test_a_killed_pipeline_worker_is_replaced_and_the_service_carries_on(server, fresh, h, frames1):
+    sid = h.upload(fresh, frames1).json()["id"]
+    victim = _pipeline_pids(server)[1]
+    os.kill(victim, signal.SIGKILL)
+    # Meanwhile every request is answered: by the survivor, or 503 + Retry-After if it was on the lost link.
+    statuses = []
+    deadline = time.monotonic() + 60
+    replaced = False
+    while time.monotonic() < deadline:
+        r = h.clip_request(fresh, sid, 1, PARAMS)
+        statuses.append(r.status_code)
+        if r.status_code == 503:
+            assert r.headers["retry-after"] and r.json()["error"]["code"] == "unavailable"
+        ready = fresh.get("/readyz").json()
+        if _pipeline_pids(server)[1] != victim and all(w["ready"] for w in ready.get("workers", [])):
+            replaced = True
+            break
+        time.sleep(0.05)
+    assert replaced, server.log()[-3000:]
+    assert set(statuses) <= {200, 503}, statuses
+    assert f"pipeline worker 1 (pid {victim}) died unexpectedly (killed by SIGKILL)" in server.log()
+    # Both workers serve again (each HTTP process linked to the replacement).
+    made = set()
+    for seed in range(40):
+        r = h.clip_request(fresh, sid, seed, PARAMS)
+        assert r.status_code == 200, r.text[:200]
+        made.add(r.headers["x-worker"])
+        if made == {"0", "1"}:
+            break
+    assert made == {"0", "1"}
+    assert server.proc.poll() is None
+
+
+def test_sigterm_drains_in_flight_clips_then_stops_the_workers(h, frames1):
+    proc = ServerProcess(["--device", "cpu", "--http-workers", "2", "--pipeline-workers", "1", "--worker-delay-ms", "1000",
+                          "--drain-timeout-s", "20"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
+    proc.start()
+    try:
+        exchange = _exchange(proc)
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            sid = h.upload(c, frames1).json()["id"]
+        results: list[httpx.Response] = []
+
+        def send(seed: int) -> None:
+            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60,
+                              limits=httpx.Limits(max_keepalive_connections=0)) as c:
+                results.append(h.clip_request(c, sid, seed, PARAMS))
+
+        threads = [threading.Thread(target=send, args=(s,)) for s in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(0.4)
+        proc.signal(signal.SIGTERM)
+        for t in threads:
+            t.join(40)
+        assert [r.status_code for r in results] == [200, 200, 200], [r.text[:200] for r in results]
+        assert proc.proc.wait(40) == -signal.SIGTERM
+        log = proc.log()
+        # The pipeline worker outlived the HTTP processes, then stopped cleanly.
+        http_exits = [m.end() for m in re.finditer(r"HTTP worker \d \(pid \d+\) exited", log)]
+        assert len(http_exits) == 2
+        assert log.index("every HTTP worker has exited: stopping the 1 pipeline workers") > max(http_exits)
+        assert re.search(r"pipeline worker 0 \(pid \d+\) exited \(exit status 0\)", log), log[-2000:]
+        assert "Traceback" not in log and "died unexpectedly" not in log
+        assert not exchange.exists()
+    finally:
+        proc.close()
+
+
+def test_a_full_queue_is_answered_429(h, frames1):
+    proc = ServerProcess(["--device", "cpu", "--pipeline-workers", "1", "--queue-size", "1", "--worker-delay-ms", "400"],
+                         env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
+    proc.start()
+    try:
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            sid = h.upload(c, frames1).json()["id"]
+
+        def one(seed):
+            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+                return h.clip_request(c, sid, seed, PARAMS)
+
+        with ThreadPoolExecutor(6) as pool:
+            answers = list(pool.map(one, range(6)))
+        codes = sorted(r.status_code for r in answers)
+        assert 200 in codes and 429 in codes and set(codes) <= {200, 429}, codes
+        for r in answers:
+            if r.status_code == 429:
+                h.assert_error(r, 429, code="queue_full")
+                assert r.headers["retry-after"] == "1"
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            assert h.clip_request(c, sid, 9, PARAMS).status_code == 200
+    finally:
+        proc.close()
+
+
+def test_pipeline_worker_settings():
+    assert Settings(pipeline_workers=4).supervised and not Settings().supervised
+    assert Settings(pipeline_workers=4, http_workers=1, cpu_threads=None).resolved_cpu_threads() >= 1
+    with pytest.raises(ValueError, match="fail_worker"):
+        Settings(pipeline_workers=2, devices="cpu,cpu", fail_worker="1")
