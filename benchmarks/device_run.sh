@@ -60,6 +60,7 @@ esac
 case ",$steps," in *,profile-service,*)
   # py-spy (carried in .whl) on two HTTP processes under load: GIL holders and running threads.
   PATH=/tmp/site/bin:$PATH python3 benchmarks/profile_service.py --device cuda:0 --http-workers ${HTTP_WORKERS:-8} \
+    --pipeline-workers ${PIPELINE_WORKERS:-0} \
     --concurrency ${CONC:-32} --seconds 8 --out "$OUT/pyspy" 2>&1 | tail -80 | tee "$OUT/profile_service.txt";;
 esac
 case ",$steps," in *,loadtest-mp,*)

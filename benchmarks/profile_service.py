@@ -1,4 +1,5 @@
-"""Where a serving process's time goes under load: py-spy samples of two HTTP worker processes.
+"""Where a serving process's time goes under load: py-spy samples of two HTTP worker processes
+(with ``--pipeline-workers``: of one HTTP process and two pipeline processes).
 
 Starts the service (``--http-workers N``) on a free loopback port, drives it with ``loadtest.py``
 at one concurrency, and meanwhile records two of its processes with py-spy (a sampling profiler;
@@ -13,6 +14,7 @@ self time, and writes the raw collapsed stacks to ``--out``.
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 import time
@@ -28,7 +30,7 @@ def role_of(stack: str) -> str:
     if "puzzles-warp-worker" in thread:
         return "pipeline worker"
     if "MainThread" in thread:
-        return "event loop (HTTP)"
+        return "event loop (pipeline links)" if "pipeline_worker" in stack else "event loop (HTTP)"
     if "encode_clip_buffer" in stack or "write_safetensors" in stack:
         return "encode (thread pool)"
     if "AnyIO" in thread:
@@ -65,6 +67,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--http-workers", type=int, default=8)
+    ap.add_argument("--pipeline-workers", type=int, default=0,
+                    help="shared pipeline processes (the server's --pipeline-workers); given, one HTTP process and "
+                         "two pipeline processes are recorded")
     ap.add_argument("--concurrency", type=int, default=32)
     ap.add_argument("--client-procs", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=8.0, help="seconds recorded (the load runs 6 s longer)")
@@ -77,17 +82,23 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    server = ServerProcess(["--device", args.device, "--log-level", "warning", "--http-workers", str(args.http_workers)])
+    server = ServerProcess(["--device", args.device, "--log-level", "info",
+                            "--http-workers", str(args.http_workers), "--pipeline-workers", str(args.pipeline_workers)])
     server.start()
     try:
         pids = sorted(server.ready_pids)
+        targets = [(pids[0], "gil", ["--gil"]), (pids[-1], "cpu", [])]
+        if args.pipeline_workers:
+            pool = sorted(int(p) for p in re.findall(r"started pipeline worker \d+ \(pid (\d+)\)", server.log()))
+            targets = [(pids[0], "http_gil", ["--gil"]), (pool[0], "pipeline_gil", ["--gil"]),
+                       (pool[-1], "pipeline_cpu", [])]
         load = subprocess.Popen(
             [sys.executable, str(HERE / "loadtest.py"), "--url", server.url, "--levels", str(args.concurrency),
              "--client-procs", str(args.client_procs), "--duration", str(args.seconds + 6), "--frame-size", "480", "640",
              "--views", "8", "--resolution", "224", "224"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         time.sleep(4)  # the level's connections open and the processes reach a steady state
         spies = []
-        for pid, name, extra in ((pids[0], "gil", ["--gil"]), (pids[-1], "cpu", [])):
+        for pid, name, extra in targets:
             path = out / f"pyspy_{name}_{pid}.txt"
             spies.append((path, subprocess.Popen(
                 ["py-spy", "record", "--pid", str(pid), "--duration", str(int(args.seconds)), "--rate", str(args.rate),
@@ -99,7 +110,8 @@ def main(argv=None) -> int:
                 print(f"py-spy failed for {path.name}: {err[-500:]}", file=sys.stderr)
         text, _ = load.communicate(timeout=args.seconds + 120)
         print(text.strip().splitlines()[-1] if text.strip() else "(no load output)")
-        print(f"concurrency {args.concurrency}, {args.http_workers} HTTP processes, {args.client_procs} load processes")
+        print(f"concurrency {args.concurrency}, {args.http_workers} HTTP processes, {args.pipeline_workers} pipeline "
+              f"processes, {args.client_procs} load processes")
         for path, _ in spies:
             if path.exists():
                 print(summarize(path, args.top, args.seconds * args.rate))
