@@ -184,7 +184,14 @@ class PipelineWorker:
                 result.clip.meta["scene_id"] = scene_id
                 self._bodies += 1
                 body_path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")
-                encode_s = await asyncio.to_thread(self._encode_to, result, job.encoding, body_path)
+                encoding = asyncio.get_running_loop().run_in_executor(None, self._encode_to, result, job.encoding,
+                                                                      body_path)
+                try:
+                    encode_s = await asyncio.shield(encoding)
+                except asyncio.CancelledError:
+                    # The link closed mid-encode: the thread still writes the file; remove it after.
+                    encoding.add_done_callback(lambda _, path=body_path: unlink_quietly(path))
+                    raise
                 self.metrics.encode.observe(encode_s)
                 answer = {"id": job_id, "ok": True, "path": body_path, "queue_s": result.queue_wait_s,
                           "compute_s": result.compute_s, "encode_s": encode_s, "batch": result.batch_size,
