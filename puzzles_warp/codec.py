@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import safetensors.numpy as stn
@@ -43,7 +43,8 @@ _ST_DTYPES = {np.dtype(np.uint8): "U8", np.dtype(np.float16): "F16", np.dtype(np
               np.dtype(np.bool_): "BOOL", np.dtype(np.int32): "I32", np.dtype(np.uint16): "U16", np.dtype(np.float64): "F64"}
 
 
-def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str]) -> memoryview:
+def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
+                      alloc: Callable[[int], memoryview] | None = None) -> memoryview:
     """safetensors bytes built with one copy of each tensor, straight from the (possibly strided)
     source arrays into one preallocated buffer; keys and metadata in the given order, so equal
     inputs give equal bytes (the safetensors library writes its metadata in hash order).
@@ -51,6 +52,8 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str]) -> memo
     Args:
         tensors: name -> array, or name -> ``(array, dtype)`` to convert during the copy.
         metadata: string metadata of the header.
+        alloc: ``alloc(nbytes)`` returns the writable buffer to build the body in (a memory map
+            of the file it is sent from, say); default: fresh uninitialised memory.
     """
     header: dict[str, Any] = {"__metadata__": metadata}
     items = []
@@ -66,7 +69,7 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str]) -> memo
     head += b" " * ((8 - len(head) % 8) % 8)  # data starts 8-byte aligned, as the reference writer pads
     # np.empty, not bytearray: a bytearray zero-fills the whole body first, with the GIL held
     # (5 % of a serving process's GIL time on an H100 host, py-spy); every byte is written below.
-    mv = memoryview(np.empty(8 + len(head) + offset, np.uint8))
+    mv = memoryview(np.empty(8 + len(head) + offset, np.uint8)) if alloc is None else alloc(8 + len(head) + offset)
     mv[:8] = struct.pack("<Q", len(head))
     mv[8:8 + len(head)] = head
     pos = 8 + len(head)
@@ -78,11 +81,13 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str]) -> memo
 
 
 def encode_clip_buffer(
-    clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False
+    clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False,
+    alloc: Callable[[int], memoryview] | None = None,
 ) -> memoryview:
-    """Serialise a clip into a buffer with one copy of its arrays (the service's hot path)."""
+    """Serialise a clip into a buffer with one copy of its arrays (the service's hot path);
+    ``alloc`` as in :func:`write_safetensors`."""
     tensors, metadata = _clip_tensors(clip, depth_dtype, include_valid, include_pts3d)
-    return write_safetensors(tensors, metadata)
+    return write_safetensors(tensors, metadata, alloc)
 
 
 def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> bytes:

@@ -8,7 +8,7 @@ that the HTTP processes only move bytes).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Callable, Literal, Sequence
 
 from puzzles_warp import codec
 from puzzles_warp.contact_sheet import contact_sheet, encode_png
@@ -42,8 +42,10 @@ class ClipEncoding:
         return cls(kind, depth_dtype, bool(include_valid), bool(include_pts3d))
 
 
-def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding) -> bytes | memoryview:
-    """The response body (blocking: run it off the event loop).
+def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
+                alloc: Callable[[int], memoryview] | None = None) -> bytes | memoryview:
+    """The response body (blocking: run it off the event loop). ``alloc`` gives the buffer a
+    safetensors body is built in (see :func:`puzzles_warp.codec.write_safetensors`).
 
     Raises:
         InputError: float16 depth asked for a clip whose depth does not fit it.
@@ -51,4 +53,4 @@ def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding) -> byte
     if enc.kind == "png":
         return encode_png(contact_sheet(clip, list(sources) if len(sources) <= MAX_SHEET_SOURCES else None))
     return codec.encode_clip_buffer(clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
-                                    include_pts3d=enc.include_pts3d)
+                                    include_pts3d=enc.include_pts3d, alloc=alloc)

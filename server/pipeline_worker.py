@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 
 from puzzles_warp import ClipParams, codec
@@ -26,12 +27,15 @@ from puzzles_warp.types import MAX_SIDE
 
 from .encoding import ClipEncoding, encode_body
 from .errors import ApiError, SceneNotFound, from_input_error
-from .pool import EXITED, FAILED, READY, STARTING, PoolHandles, error_doc, pack, read_doc, take_file, unlink_quietly, write_file
+from .pool import (EXITED, FAILED, READY, STARTING, MappedFile, PoolHandles, error_doc, pack, read_doc, take_file,
+                   unlink_quietly, write_file)
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
 
 METRICS_REFRESH_S = 0.5
+ENCODE_THREADS = 3
+"""Threads that encode and write the bodies of one pipeline worker."""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -75,6 +79,8 @@ class PipelineWorker:
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index)
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         self._params: dict[str, ClipParams] = {}
+        # A few threads: encoding is memory copies and a JSON header; more threads only contend.
+        self._encoders = ThreadPoolExecutor(ENCODE_THREADS, thread_name_prefix="puzzles-warp-encode")
         self._bodies = 0
         self._stop: asyncio.Event | None = None
 
@@ -184,8 +190,8 @@ class PipelineWorker:
                 result.clip.meta["scene_id"] = scene_id
                 self._bodies += 1
                 body_path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")
-                encoding = asyncio.get_running_loop().run_in_executor(None, self._encode_to, result, job.encoding,
-                                                                      body_path)
+                encoding = asyncio.get_running_loop().run_in_executor(self._encoders, self._encode_to, result,
+                                                                      job.encoding, body_path)
                 try:
                     encode_s = await asyncio.shield(encoding)
                 except asyncio.CancelledError:
@@ -220,10 +226,16 @@ class PipelineWorker:
     @staticmethod
     def _encode_to(result, enc: ClipEncoding, path: str) -> float:
         t0 = time.perf_counter()
-        body = encode_body(result.clip, result.sources, enc)
+        target = MappedFile(path)
         try:
-            write_file(path, body)
+            body = encode_body(result.clip, result.sources, enc, alloc=target)
+            if enc.kind == "png":  # not built in place
+                write_file(path, body)
+            else:
+                body.release()
         except BaseException:
             unlink_quietly(path)
             raise
+        finally:
+            target.close()
         return time.perf_counter() - t0

@@ -34,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import mmap
 import os
 import struct
 import time
@@ -124,6 +125,32 @@ def write_file(path: str, data: bytes | memoryview) -> None:
             view = view[os.write(fd, view):]
     finally:
         os.close(fd)
+
+
+class MappedFile:
+    """A new file of a given size, mapped for writing (``alloc`` for :func:`codec.write_safetensors`):
+    the body is built in the page cache directly, one copy, instead of in memory and then copied."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self._map: mmap.mmap | None = None
+
+    def __call__(self, nbytes: int) -> memoryview:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, nbytes)
+            self._map = mmap.mmap(fd, nbytes) if nbytes else None
+        finally:
+            os.close(fd)
+        return memoryview(self._map) if self._map is not None else memoryview(b"")
+
+    def close(self) -> None:
+        if self._map is not None:
+            try:
+                self._map.close()
+            except BufferError:  # a view of it is still alive: the map closes when it is collected
+                pass
+            self._map = None
 
 
 def take_file(path: str) -> bytes:
