@@ -94,6 +94,8 @@ class ClipResult:
     """The response body, encoded as the job's ``encoding`` asked, by an executor that encodes."""
     encode_s: float = 0.0
     """How long encoding ``body`` took."""
+    body_path: str | None = None
+    """Where ``finish_clip`` wrote the encoded body (pipeline worker processes)."""
 
 
 @dataclass(frozen=True)
@@ -273,6 +275,10 @@ class ThreadExecutor(Executor):
         still_stored: ``still_stored(scene_id) -> bool``, asked before a resident scene serves a job
             without frames: False drops the copy and the job proceeds as for a scene not resident
             (several processes share a store, and another one answered a DELETE). None: never asked.
+        finish_clip: ``finish_clip(job, result) -> result``, run on the worker thread for each clip
+            before it is answered (a pipeline worker process encodes the body there: on the one
+            thread, encoding does not contend with the next batch's planning for the GIL). Its
+            InputError is the job's 422; any other exception its 500.
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -281,9 +287,11 @@ class ThreadExecutor(Executor):
                  retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0, index: int = 0,
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
                  fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20,
-                 still_stored: Callable[[str], bool] | None = None):
+                 still_stored: Callable[[str], bool] | None = None,
+                 finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None):
         self._device_arg = device
         self._still_stored = still_stored
+        self._finish_clip = finish_clip
         self._pinned_idle_bytes = int(pinned_idle_bytes)
         self.metrics = metrics or Metrics()
         self._loader = loader
@@ -719,8 +727,19 @@ class ThreadExecutor(Executor):
         self.metrics.jobs.labels("ok").inc(len(items))
         device = self.device
         for it, clip in zip(items, clips):
-            self._resolve(it, ClipResult(clip=clip, sources=scene.frames, queue_wait_s=picked - it.enqueued,
-                                         compute_s=dt, batch_size=len(items), device=device, worker=self.index))
+            result = ClipResult(clip=clip, sources=scene.frames, queue_wait_s=picked - it.enqueued,
+                                compute_s=dt, batch_size=len(items), device=device, worker=self.index)
+            if self._finish_clip is not None and not it.future.cancelled():
+                try:
+                    result = self._finish_clip(it.job, result)
+                except InputError as e:
+                    self._fail(it, from_input_error(e))
+                    continue
+                except Exception as e:
+                    log.exception("finishing the clip of scene %s seed %d failed", it.job.scene_id, it.job.seed)
+                    self._fail(it, ApiError(500, f"encoding the clip failed: {type(e).__name__}", code="internal"))
+                    continue
+            self._resolve(it, result)
 
     def _finish(self, it: _Pending) -> None:
         # Before the answer is scheduled: whoever routes after seeing it sees this load already.

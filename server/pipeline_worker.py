@@ -18,7 +18,6 @@ import signal
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 
 from puzzles_warp import ClipParams, codec
@@ -34,8 +33,8 @@ from .settings import Settings
 log = logging.getLogger("puzzles_warp.server")
 
 METRICS_REFRESH_S = 0.5
-ENCODE_THREADS = 3
-"""Threads that encode and write the bodies of one pipeline worker."""
+UNCLAIMED_S = 10.0
+"""A body not picked up by its job this long after it was written is removed (its job was cancelled)."""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -76,11 +75,12 @@ class PipelineWorker:
             devices[index % len(devices)], metrics=self.metrics, loader=self._load, still_stored=self.store.exists,
             queue_size=settings.queue_size, max_batch=settings.max_batch, batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
-            delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index)
+            delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
+            finish_clip=self._encode_clip)
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         self._params: dict[str, ClipParams] = {}
-        # A few threads: encoding is memory copies and a JSON header; more threads only contend.
-        self._encoders = ThreadPoolExecutor(ENCODE_THREADS, thread_name_prefix="puzzles-warp-encode")
+        self._unclaimed: dict[str, float] = {}
+        """Bodies written on the worker thread that no job has picked up yet (path: when)."""
         self._bodies = 0
         self._stop: asyncio.Event | None = None
 
@@ -134,12 +134,22 @@ class PipelineWorker:
                     self.conn.send(("ready", None) if ex.ready else ("failed", ex.failure))
                 except OSError:
                     pass
+            self._sweep()
             if self.metrics.multiprocess:
                 try:
                     self.metrics.refresh()
                 except Exception:  # a metric must never take the worker down
                     log.exception("refreshing the shared metrics failed")
             await asyncio.sleep(0.02 if not told else METRICS_REFRESH_S)
+
+    def _sweep(self) -> None:
+        """Remove bodies whose request went away while its clip was made (the job was cancelled after
+        the worker thread wrote the file, so nobody claims it)."""
+        old = time.monotonic() - UNCLAIMED_S
+        for path, made in list(self._unclaimed.items()):
+            if made < old:
+                self._unclaimed.pop(path, None)
+                unlink_quietly(path)
 
     # --- one HTTP process's link ----------------------------------------------------------------
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -187,20 +197,10 @@ class PipelineWorker:
                 job = ClipJob(scene_id, self._clip_params(doc["params"]), int(doc["seed"]), deadline, frames=frames,
                               cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]))
                 result = await self.executor.submit(job)
-                result.clip.meta["scene_id"] = scene_id
-                self._bodies += 1
-                body_path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")
-                encoding = asyncio.get_running_loop().run_in_executor(self._encoders, self._encode_to, result,
-                                                                      job.encoding, body_path)
-                try:
-                    encode_s = await asyncio.shield(encoding)
-                except asyncio.CancelledError:
-                    # The link closed mid-encode: the thread still writes the file; remove it after.
-                    encoding.add_done_callback(lambda _, path=body_path: unlink_quietly(path))
-                    raise
-                self.metrics.encode.observe(encode_s)
+                body_path = result.body_path
+                self._unclaimed.pop(body_path, None)
                 answer = {"id": job_id, "ok": True, "path": body_path, "queue_s": result.queue_wait_s,
-                          "compute_s": result.compute_s, "encode_s": encode_s, "batch": result.batch_size,
+                          "compute_s": result.compute_s, "encode_s": result.encode_s, "batch": result.batch_size,
                           "device": result.device}
         except ApiError as e:
             answer = error_doc(job_id, e)
@@ -222,6 +222,19 @@ class PipelineWorker:
     @staticmethod
     def _frames_file(path: str):
         return codec.decode_frames(take_file(path), max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+
+    def _encode_clip(self, job, result):
+        """The worker thread's last step for each clip: its body, encoded as asked, in a new file of
+        the exchange directory (``result.body_path``; the clip itself is dropped)."""
+        result.clip.meta["scene_id"] = job.scene_id
+        self._bodies += 1
+        path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")
+        result.encode_s = self._encode_to(result, job.encoding or ClipEncoding(), path)
+        self._unclaimed[path] = time.monotonic()
+        self.metrics.encode.observe(result.encode_s)
+        result.body_path = path
+        result.clip = None
+        return result
 
     @staticmethod
     def _encode_to(result, enc: ClipEncoding, path: str) -> float:
