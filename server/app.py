@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from puzzles_warp import __version__
 from puzzles_warp.types import MAX_SIDE, Frame
 
+from .encoding import encode_on_worker
 from .errors import ApiError, install_handlers
 from .executor import Executor, ThreadExecutor
 from .multi import MultiExecutor, parse_fail_worker
@@ -161,18 +162,20 @@ def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | Non
     """
     devices = settings.resolved_devices()
     multiprocess = multiprocess_metrics(settings)
-    common = dict(loader=loader, queue_size=settings.queue_size, max_batch=settings.max_batch,
+    metrics = Metrics(multiprocess=multiprocess) if len(devices) == 1 else Metrics(devices, multiprocess=multiprocess)
+    common = dict(loader=loader, finish_clip=encode_on_worker(metrics.encode), queue_size=settings.queue_size,
+                  max_batch=settings.max_batch,
                   batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
                   retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0,
                   pinned_idle_bytes=settings.pinned_idle_bytes)
     if len(devices) == 1:
         if settings.fail_worker:
             raise ValueError("fail_worker needs two or more devices (--devices)")
-        return ThreadExecutor(devices[0], metrics=Metrics(multiprocess=multiprocess), **common)
+        return ThreadExecutor(devices[0], metrics=metrics, **common)
     if not common.pop("warm"):
         log.warning("--no-warmup is ignored with several devices: each worker warms up before serving "
                     "(first launches from several threads at once are not safe in Warp)")
-    return MultiExecutor(devices, metrics=Metrics(devices, multiprocess=multiprocess), replicate_load=settings.replicate_load,
+    return MultiExecutor(devices, metrics=metrics, replicate_load=settings.replicate_load,
                          fault_at_batch=parse_fail_worker(settings.fail_worker), **common)
 
 

@@ -7,6 +7,7 @@ that the HTTP processes only move bytes).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Literal, Sequence
 
@@ -54,3 +55,33 @@ def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
         return encode_png(contact_sheet(clip, list(sources) if len(sources) <= MAX_SHEET_SOURCES else None))
     return codec.encode_clip_buffer(clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
                                     include_pts3d=enc.include_pts3d, alloc=alloc)
+
+
+def encode_on_worker(encode_metric=None) -> Callable:
+    """A ``finish_clip`` for :class:`~puzzles_warp.server.executor.ThreadExecutor`: the worker thread
+    encodes each safetensors body right after its batch, into ``result.body``.
+
+    Encoding on the thread that plans the batches, not in a pool of threads beside it, is faster in
+    total: every Warp launch and many NumPy calls release the GIL, and a thread that releases it waits
+    for another thread's switch interval to get it back. Planning a batch of 8 on the dev box took
+    5.9 ms alone, 21 ms with one thread encoding clips beside it and 85 ms with three, against
+    ~0.7 ms a clip to encode. Contact sheets (slow PNG compression) are left to the route's thread pool.
+
+    Args:
+        encode_metric: the histogram that records encoding times (``Metrics.encode``), if any.
+    """
+
+    def finish(job, result):
+        enc = job.encoding or ClipEncoding()
+        if enc.kind != "clip":
+            return result
+        result.clip.meta["scene_id"] = job.scene_id
+        t0 = time.perf_counter()
+        result.body = encode_body(result.clip, result.sources, enc)
+        result.encode_s = time.perf_counter() - t0
+        if encode_metric is not None:
+            encode_metric.observe(result.encode_s)
+        result.clip = None
+        return result
+
+    return finish

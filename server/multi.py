@@ -78,7 +78,7 @@ class MultiExecutor(Executor):
                  loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, delay_s: float = 0.0, replicate_load: int = 4, pinned_idle_bytes: int = 512 << 20,
-                 fault_at_batch: dict[int, int] | None = None):
+                 fault_at_batch: dict[int, int] | None = None, finish_clip: Callable | None = None):
         devices = [str(d) for d in devices]
         if not devices:
             raise ValueError("at least one device is required")
@@ -100,7 +100,7 @@ class MultiExecutor(Executor):
                            max_batch=max_batch, batch_window_s=batch_window_s, cache_bytes=cache_bytes,
                            retry_after_s=retry_after_s, warm=True, delay_s=delay_s, index=i,
                            on_fault=self._on_fault, fault_at_batch=fault_at_batch.get(i),
-                           pinned_idle_bytes=pinned_idle_bytes)
+                           pinned_idle_bytes=pinned_idle_bytes, finish_clip=finish_clip)
             for i, d in enumerate(devices)
         ]
         for w in self._workers:

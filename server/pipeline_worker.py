@@ -197,6 +197,14 @@ class PipelineWorker:
                 job = ClipJob(scene_id, self._clip_params(doc["params"]), int(doc["seed"]), deadline, frames=frames,
                               cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]))
                 result = await self.executor.submit(job)
+                if result.body_path is None:  # a contact sheet: encoded here, off the worker thread
+                    result.clip.meta["scene_id"] = scene_id
+                    self._bodies += 1
+                    result.body_path = os.path.join(self.handles.exchange,
+                                                    f"w{self.index}-{os.getpid()}-{self._bodies}.png")
+                    self._unclaimed[result.body_path] = time.monotonic()  # swept if this job is cancelled
+                    result.encode_s = await asyncio.to_thread(self._encode_to, result, job.encoding, result.body_path)
+                    self.metrics.encode.observe(result.encode_s)
                 body_path = result.body_path
                 self._unclaimed.pop(body_path, None)
                 answer = {"id": job_id, "ok": True, "path": body_path, "queue_s": result.queue_wait_s,
@@ -224,8 +232,11 @@ class PipelineWorker:
         return codec.decode_frames(take_file(path), max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
 
     def _encode_clip(self, job, result):
-        """The worker thread's last step for each clip: its body, encoded as asked, in a new file of
-        the exchange directory (``result.body_path``; the clip itself is dropped)."""
+        """The worker thread's last step for each clip: its safetensors body in a new file of the
+        exchange directory (``result.body_path``; the clip itself is dropped). Why on this thread:
+        :func:`~puzzles_warp.server.encoding.encode_on_worker`. Contact sheets are left to a thread."""
+        if (job.encoding or ClipEncoding()).kind != "clip":
+            return result
         result.clip.meta["scene_id"] = job.scene_id
         self._bodies += 1
         path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -63,3 +64,11 @@ def test_profile_service_summarizes_pyspy_samples(tmp_path, bench_script):
     assert "event loop (HTTP)" in text and "30.0%" in text and "encode (thread pool)" in text
     assert "sample_boxes (patches.py:99)" in text.split("top frames by self time:")[1]
     assert mod.summarize(tmp_path / "pyspy_gil_1.txt", 1).startswith("pyspy_gil_1.txt: 10 samples")
+
+
+def test_gil_convoy_times_planning_alone_and_beside_encoding_threads():
+    out = _run("bench_gil_convoy.py", "--batch", "2", "--threads", "1").stdout
+    times = {m.group(1): float(m.group(2)) for m in re.finditer(r"^(alone|with 1 encoding threads|alone again): plan ([\d.]+) ms$",
+                                                                   out, re.M)}
+    assert set(times) == {"alone", "with 1 encoding threads", "alone again"}, out
+    assert all(t > 0 for t in times.values())

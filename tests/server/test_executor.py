@@ -169,3 +169,43 @@ def test_warmup_sets_ready_and_a_bad_device_fails_at_start(h):
     assert h.run_executor(ex, go)
     with pytest.raises(Exception):
         ThreadExecutor("cuda:7", warm=False).start()
+
+
+def test_clips_are_encoded_on_the_worker_thread_when_asked(scenes, h):
+    from puzzles_warp import codec
+    from puzzles_warp.server.encoding import ClipEncoding, encode_on_worker
+    from puzzles_warp.server.errors import ApiError
+
+    threads = []
+    inner = encode_on_worker()
+
+    def finish(job, result):
+        import threading
+
+        threads.append(threading.current_thread().name)
+        if job.seed == 13:
+            raise ValueError("a broken encoder")
+        return inner(job, result)
+
+    ex = ThreadExecutor("cpu", warm=False, finish_clip=finish)
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        clip = await ex.submit(ClipJob(a, P2, 3, _far(), encoding=ClipEncoding(depth_dtype="float16")))
+        sheet = await ex.submit(ClipJob(a, P2, 3, _far(), encoding=ClipEncoding("png")))
+        with pytest.raises(ApiError) as broken:
+            await ex.submit(ClipJob(a, P2, 13, _far()))
+        return clip, sheet, broken.value
+
+    clip, sheet, broken = h.run_executor(ex, go)
+    assert set(threads) == {"puzzles-warp-worker-0"}
+    # The safetensors body is made there; the clip itself is dropped once encoded.
+    assert clip.clip is None and clip.body is not None and clip.encode_s > 0
+    aug = Augmentor("cpu")
+    want = aug.scene_clips(aug.scene(scenes[a]), P2, [3])[0]
+    want.meta["scene_id"] = a
+    assert h.same_clip(bytes(clip.body), codec.encode_clip(want, depth_dtype="float16"))
+    # Contact sheets stay with the route (slow PNG compression off the worker thread).
+    assert sheet.body is None and sheet.clip is not None
+    assert broken.status == 500 and broken.code == "internal"
