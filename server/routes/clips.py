@@ -3,7 +3,9 @@
 A clip request is JSON ``{"seed": int, "params": {...ClipParams}, "depth_dtype": "float32" |
 "float16", "include_valid": bool, "include_pts3d": bool}``. The answer is the clip as safetensors
 (``codec.CLIP_MEDIA_TYPE``), or its contact sheet as PNG for ``Accept: image/png``. The body is the
-encoded bytes as they are (no JSON wrapping); encoding runs in a thread, off the event loop.
+encoded bytes as they are (no JSON wrapping). The executor's worker encodes clip bodies right
+after their batch (``encoding.encode_on_worker``); contact sheets are drawn in a thread, off the
+event loop.
 """
 
 from __future__ import annotations
