@@ -724,7 +724,6 @@ class ThreadExecutor(Executor):
         dt = time.perf_counter() - t0
         self.metrics.compute.observe(dt)
         self.metrics.batch_size.observe(len(items))
-        self.metrics.jobs.labels("ok").inc(len(items))
         device = self.device
         for it, clip in zip(items, clips):
             result = ClipResult(clip=clip, sources=scene.frames, queue_wait_s=picked - it.enqueued,
@@ -733,12 +732,19 @@ class ThreadExecutor(Executor):
                 try:
                     result = self._finish_clip(it.job, result)
                 except InputError as e:
+                    self.metrics.jobs.labels("invalid").inc()
                     self._fail(it, from_input_error(e))
+                    continue
+                except ApiError as e:  # the finisher's own verdict (e.g. 503: no room for the body)
+                    self.metrics.jobs.labels("error").inc()
+                    self._fail(it, e)
                     continue
                 except Exception as e:
                     log.exception("finishing the clip of scene %s seed %d failed", it.job.scene_id, it.job.seed)
+                    self.metrics.jobs.labels("error").inc()
                     self._fail(it, ApiError(500, f"encoding the clip failed: {type(e).__name__}", code="internal"))
                     continue
+            self.metrics.jobs.labels("ok").inc()
             self._resolve(it, result)
 
     def _finish(self, it: _Pending) -> None:

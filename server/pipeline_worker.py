@@ -12,6 +12,7 @@ once every HTTP process has exited, or the loss of the supervisor, stops it afte
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import os
 import signal
@@ -19,6 +20,7 @@ import sys
 import threading
 import time
 from multiprocessing.connection import Connection
+from pathlib import Path
 
 from puzzles_warp import ClipParams, codec
 from puzzles_warp.errors import InputError
@@ -26,8 +28,8 @@ from puzzles_warp.types import MAX_SIDE
 
 from .encoding import ClipEncoding, encode_body
 from .errors import ApiError, SceneNotFound, from_input_error
-from .pool import (EXITED, FAILED, READY, STARTING, MappedFile, PoolHandles, error_doc, pack, read_doc, take_file,
-                   unlink_quietly, write_file)
+from .pool import (EXITED, FAILED, READY, STARTING, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
+                   take_file, unlink_quietly, write_file)
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
@@ -81,8 +83,9 @@ class PipelineWorker:
         self._params: dict[str, ClipParams] = {}
         self._unclaimed: dict[str, float] = {}
         """Bodies written on the worker thread that no job has picked up yet (path: when)."""
-        self._bodies = 0
+        self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
+        self.exit_code = 0
 
     def _load(self, scene_id: str):
         # Stored scenes passed the limits at upload (see Service.load_stored).
@@ -99,6 +102,7 @@ class PipelineWorker:
             log.error("pipeline worker %d cannot use its device: %s", self.index, e)
             return 3
         self.handles.set_device(self.index, self.executor.device)
+        self._remove_leftovers()
         path = self.handles.socket_path(self.index)
         unlink_quietly(path)  # a dead predecessor's socket
         server = await asyncio.start_unix_server(self._connection, path)
@@ -111,7 +115,7 @@ class PipelineWorker:
         await self.executor.close(self.settings.drain_timeout_s)
         unlink_quietly(path)
         self.metrics.refresh()
-        return 0
+        return self.exit_code
 
     def _watch_supervisor(self, loop: asyncio.AbstractEventLoop) -> None:
         try:
@@ -122,8 +126,14 @@ class PipelineWorker:
         log.error("pipeline worker %d: the supervisor is gone; stopping", self.index)
         loop.call_soon_threadsafe(self._stop.set)
 
+    def _remove_leftovers(self) -> None:
+        """Bodies a predecessor in this slot wrote and nobody claimed (it died meanwhile)."""
+        for leftover in Path(self.handles.exchange).glob(f"w{self.index}-*"):
+            unlink_quietly(str(leftover))
+
     async def _report(self) -> None:
-        """Publish the warm-up's outcome, then keep the shared gauges fresh."""
+        """Publish the warm-up's outcome, then keep the shared gauges fresh; exit (to be restarted)
+        if the worker stops working after a good warm-up."""
         told = False
         while True:
             ex = self.executor
@@ -134,6 +144,12 @@ class PipelineWorker:
                     self.conn.send(("ready", None) if ex.ready else ("failed", ex.failure))
                 except OSError:
                     pass
+            elif told and self.handles.status[self.index] == READY and not ex.healthy and not ex.draining:
+                log.error("pipeline worker %d: its worker stopped (%s); exiting to be restarted", self.index,
+                          ex.failure or "thread gone")
+                self.handles.status[self.index] = FAILED
+                self.exit_code = 1
+                self._stop.set()
             self._sweep()
             if self.metrics.multiprocess:
                 try:
@@ -199,11 +215,14 @@ class PipelineWorker:
                 result = await self.executor.submit(job)
                 if result.body_path is None:  # a contact sheet: encoded here, off the worker thread
                     result.clip.meta["scene_id"] = scene_id
-                    self._bodies += 1
                     result.body_path = os.path.join(self.handles.exchange,
-                                                    f"w{self.index}-{os.getpid()}-{self._bodies}.png")
+                                                    f"w{self.index}-{os.getpid()}-{next(self._bodies)}.png")
                     self._unclaimed[result.body_path] = time.monotonic()  # swept if this job is cancelled
-                    result.encode_s = await asyncio.to_thread(self._encode_to, result, job.encoding, result.body_path)
+                    try:
+                        result.encode_s = await asyncio.to_thread(self._encode_to, result, job.encoding,
+                                                                  result.body_path)
+                    except OSError as e:
+                        raise no_room(e, "the contact sheet", self.settings.retry_after_s) from None
                     self.metrics.encode.observe(result.encode_s)
                 body_path = result.body_path
                 self._unclaimed.pop(body_path, None)
@@ -238,9 +257,11 @@ class PipelineWorker:
         if (job.encoding or ClipEncoding()).kind != "clip":
             return result
         result.clip.meta["scene_id"] = job.scene_id
-        self._bodies += 1
-        path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{self._bodies}.body")
-        result.encode_s = self._encode_to(result, job.encoding or ClipEncoding(), path)
+        path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{next(self._bodies)}.body")
+        try:
+            result.encode_s = self._encode_to(result, job.encoding or ClipEncoding(), path)
+        except OSError as e:  # ENOSPC: the exchange directory (tmpfs) is full
+            raise no_room(e, "the clip body", self.settings.retry_after_s) from None
         self._unclaimed[path] = time.monotonic()
         self.metrics.encode.observe(result.encode_s)
         result.body_path = path

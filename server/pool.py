@@ -117,14 +117,24 @@ async def read_doc(reader: asyncio.StreamReader) -> dict:
 
 
 def write_file(path: str, data: bytes | memoryview) -> None:
-    """Write a new file (blocking; ``os.write`` releases the GIL during the copy)."""
+    """Write a new file (blocking; ``os.write`` releases the GIL during the copy). A failed write
+    (ENOSPC) leaves no file behind."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     try:
         view = memoryview(data).cast("B")
         while view.nbytes:
             view = view[os.write(fd, view):]
-    finally:
+    except BaseException:
         os.close(fd)
+        unlink_quietly(path)
+        raise
+    os.close(fd)
+
+
+def no_room(e: OSError, what: str, retry_after_s: int) -> ApiError:
+    """503 + Retry-After for an exchange directory that is full (a capacity limit, not a fault)."""
+    return ApiError(503, f"no room for {what} in the exchange directory ({e.strerror or e}); retry", None,
+                    code="unavailable", headers={"Retry-After": str(retry_after_s)})
 
 
 class MappedFile:
@@ -138,10 +148,16 @@ class MappedFile:
     def __call__(self, nbytes: int) -> memoryview:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         try:
-            os.ftruncate(fd, nbytes)
-            self._map = mmap.mmap(fd, nbytes) if nbytes else None
-        finally:
+            if nbytes:
+                # Reserve the pages now: a sparse file on a full tmpfs would fault (SIGBUS) on the
+                # first write into its map; this raises ENOSPC instead.
+                os.posix_fallocate(fd, 0, nbytes)
+                self._map = mmap.mmap(fd, nbytes)
+        except BaseException:
             os.close(fd)
+            unlink_quietly(self.path)
+            raise
+        os.close(fd)
         return memoryview(self._map) if self._map is not None else memoryview(b"")
 
     def close(self) -> None:
@@ -376,42 +392,54 @@ class PoolExecutor(Executor):
         job_id = self._next_id
         doc: dict[str, Any] = {"id": job_id, "scene": job.scene_id, "deadline": job.deadline, "enqueued": time.monotonic()}
         created = False
-        if isinstance(job, PrepareJob):
-            # Stored first: the worker loads it from the store, as every worker will.
-            if not self.store.exists(job.scene_id):
-                await asyncio.to_thread(self._save, job.scene_id, job.frames)
-                created = True
-            doc["op"] = "prepare"
-        else:
-            doc.update(op="clip", params=job.key[1], seed=job.seed, cache=job.cache,
-                       enc=(job.encoding or ClipEncoding()).to_wire())
-            if job.frames is not None and not (job.cache and self.store.exists(job.scene_id)):
-                path = os.path.join(self.handles.exchange, f"{self._prefix}{job_id}.frames")
-                await asyncio.to_thread(write_file, path, codec.encode_frames(job.frames))
-                doc["frames"] = path
-        if not link.connected:  # it broke while we wrote files
-            link = self._choose()
-        fut = asyncio.get_running_loop().create_future()
-        link.pending[job_id] = fut
-        link.writer.write(pack(doc))
+        frames_path = None
+        ok = False
         try:
-            wait = max(job.deadline - time.monotonic(), 0.0) + ANSWER_GRACE_S
-            answer = await asyncio.wait_for(fut, wait)
-        except asyncio.TimeoutError:
-            raise ApiError(503, f"pipeline worker {link.index} did not answer in time; retry", None, code="unavailable",
-                           headers={"Retry-After": str(self.retry_after_s)}) from None
-        except ApiError:
-            if created:
-                self.store.delete(job.scene_id)
-            raise
+            if isinstance(job, PrepareJob):
+                # Stored first: the worker loads it from the store, as every worker will.
+                if not self.store.exists(job.scene_id):
+                    await asyncio.to_thread(self._save, job.scene_id, job.frames)
+                    created = True
+                doc["op"] = "prepare"
+            else:
+                doc.update(op="clip", params=job.key[1], seed=job.seed, cache=job.cache,
+                           enc=(job.encoding or ClipEncoding()).to_wire())
+                if job.frames is not None and not (job.cache and self.store.exists(job.scene_id)):
+                    frames_path = os.path.join(self.handles.exchange, f"{self._prefix}{job_id}.frames")
+                    frames = job.frames
+                    # Encoded in the thread too: the frames of a large one-shot take a while.
+                    writing = asyncio.ensure_future(asyncio.to_thread(
+                        lambda: write_file(frames_path, codec.encode_frames(frames))))
+                    try:
+                        await asyncio.shield(writing)
+                    except asyncio.CancelledError:
+                        writing.add_done_callback(lambda _, path=frames_path: unlink_quietly(path))
+                        raise
+                    except OSError as e:
+                        raise no_room(e, "the frames", self.retry_after_s) from None
+                    doc["frames"] = frames_path
+            if not link.connected:  # it broke while we wrote files
+                link = self._choose()
+            fut = asyncio.get_running_loop().create_future()
+            link.pending[job_id] = fut
+            link.writer.write(pack(doc))
+            try:
+                wait = max(job.deadline - time.monotonic(), 0.0) + ANSWER_GRACE_S
+                answer = await asyncio.wait_for(fut, wait)
+            except asyncio.TimeoutError:
+                raise ApiError(503, f"pipeline worker {link.index} did not answer in time; retry", None,
+                               code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None
+            finally:
+                link.pending.pop(job_id, None)
+            if not answer.get("ok"):
+                raise error_of(answer)
+            ok = True
         finally:
-            link.pending.pop(job_id, None)
-            if doc.get("frames"):
-                unlink_quietly(doc["frames"])
-        if not answer.get("ok"):
-            if created:
-                self.store.delete(job.scene_id)
-            raise error_of(answer)
+            if frames_path is not None:
+                unlink_quietly(frames_path)  # read and removed by the worker, or left by a failure
+            if created and not ok:
+                # Refused (or abandoned): an upload that cannot be prepared is not kept.
+                await asyncio.shield(asyncio.to_thread(self.store.delete, job.scene_id))
         if isinstance(job, PrepareJob):
             info = SceneInfo(scene_id=job.scene_id, num_frames=int(answer["num_frames"]), height=int(answer["height"]),
                              width=int(answer["width"]), device_bytes=int(answer["device_bytes"]))

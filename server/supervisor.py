@@ -1,4 +1,7 @@
-"""Several HTTP worker processes (``--http-workers N``, N > 1): one supervisor, N copies of the service.
+"""Several HTTP worker processes (``--http-workers N``, N > 1) and/or shared pipeline workers
+(``--pipeline-workers P``, see :mod:`~puzzles_warp.server.pool`): one supervisor, N copies of the
+service, P pipeline processes. The pipeline workers are started, restarted and stopped as the HTTP
+workers are, except that they get SIGTERM only once every HTTP worker has exited.
 
 One process is bounded by its GIL: HTTP parsing, validation, encoding the clip bodies and the worker
 thread's host-side planning all share it, while the Warp work per clip is microseconds. With
@@ -335,7 +338,7 @@ class Supervisor:
             if self._stopping:
                 self._tell_pipelines()
             if self._stopping and not self._killed and now > self._stop_deadline:
-                log.error("HTTP workers still running %.0f s after the signal; killing them",
+                log.error("children still running %.0f s after the signal; killing them",
                           2 * self.settings.drain_timeout_s + 30.0)
                 self._send_all(signal.SIGKILL)
                 self._killed = True
@@ -418,6 +421,10 @@ class Supervisor:
             from .pool import EXITED
 
             self.pool.status[slot.index] = EXITED
+        elif self.pool is not None:
+            # One-shot frames the dead HTTP process wrote and no worker read.
+            for leftover in Path(self.pool.exchange).glob(f"{pid}-*"):
+                leftover.unlink(missing_ok=True)
         if self._stopping:
             log.info("%s (pid %d) exited (%s)", slot.label, pid, how)
             return
@@ -477,11 +484,24 @@ def _no_app(scope, receive, send):  # pragma: no cover - the supervisor's Config
     raise RuntimeError("the supervisor serves no HTTP")
 
 
+EXCHANGE_MIN_FREE = 1 << 30
+"""Free bytes ``/dev/shm`` needs to hold the exchange directory (a container's default 64 MiB does
+not: the temporary directory is used instead, and a warning says so)."""
+
+
 def _exchange_parent() -> str | None:
     """Where the pipeline workers' exchange directory goes: shared memory where it can (bodies are
     written and read back as memory copies), else the temporary directory."""
     shm = "/dev/shm"
-    return shm if os.path.isdir(shm) and os.access(shm, os.W_OK | os.X_OK) else None
+    if not (os.path.isdir(shm) and os.access(shm, os.W_OK | os.X_OK)):
+        return None
+    st = os.statvfs(shm)
+    if st.f_bavail * st.f_frsize < EXCHANGE_MIN_FREE:
+        log.warning("/dev/shm has %d MiB free (less than %d): the pipeline workers exchange clip bodies in the "
+                    "temporary directory instead; give the container a larger /dev/shm", st.f_bavail * st.f_frsize >> 20,
+                    EXCHANGE_MIN_FREE >> 20)
+        return None
+    return shm
 
 
 def serve(settings: Settings) -> int:
@@ -520,6 +540,9 @@ def serve(settings: Settings) -> int:
                  else "one shared listening socket")
         pool = None
         if settings.pipeline_workers:
+            if settings.devices not in (None, "all") and settings.pipeline_workers < len(settings.devices.split(",")):
+                log.warning("%d pipeline workers for %d devices: devices beyond the first %d stay idle",
+                            settings.pipeline_workers, len(settings.devices.split(",")), settings.pipeline_workers)
             from .pool import make_handles
 
             exchange = Path(tempfile.mkdtemp(prefix="puzzles-warp-exchange-", dir=_exchange_parent()))

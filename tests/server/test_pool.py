@@ -1,0 +1,82 @@
+"""Pieces of the shared pipeline workers in process: the link framing, body files, and what a full
+exchange directory (a small /dev/shm) gives: 503 with Retry-After and no file left, never a crash."""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import multiprocessing
+import os
+
+import pytest
+
+from puzzles_warp import Augmentor, ClipParams, codec
+from puzzles_warp.samples import sample_frames
+from puzzles_warp.server import pool
+from puzzles_warp.server.encoding import ClipEncoding
+from puzzles_warp.server.errors import ApiError
+from puzzles_warp.server.executor import ClipJob, ClipResult
+from puzzles_warp.server.pipeline_worker import PipelineWorker
+from puzzles_warp.server.settings import Settings
+
+
+def _enospc(*_args, **_kwargs):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_frames_round_trip_and_oversized_frames_are_refused():
+    async def go():
+        reader = asyncio.StreamReader()
+        reader.feed_data(pool.pack({"id": 3, "op": "clip"}) + pool.pack({"id": 4}))
+        first, second = await pool.read_doc(reader), await pool.read_doc(reader)
+        bad = asyncio.StreamReader()
+        bad.feed_data((pool.MAX_FRAME_BYTES + 1).to_bytes(4, "little"))
+        with pytest.raises(ConnectionError):
+            await pool.read_doc(bad)
+        return first, second
+
+    assert asyncio.run(go()) == ({"id": 3, "op": "clip"}, {"id": 4})
+
+
+def test_body_files_are_written_read_once_and_removed(tmp_path):
+    path = str(tmp_path / "b")
+    pool.write_file(path, memoryview(b"x" * 100_000))
+    assert pool.take_file(path) == b"x" * 100_000 and not os.path.exists(path)
+    target = pool.MappedFile(str(tmp_path / "m"))
+    view = target(16)
+    view[:] = b"0123456789abcdef"
+    view.release()
+    target.close()
+    assert pool.take_file(str(tmp_path / "m")) == b"0123456789abcdef"
+
+
+def test_a_failed_write_leaves_no_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(pool.os, "write", _enospc)
+    with pytest.raises(OSError):
+        pool.write_file(str(tmp_path / "b"), b"data")
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_full_exchange_directory_answers_503_not_a_crash(tmp_path, monkeypatch):
+    # On a full tmpfs a sparse file's map would fault (SIGBUS) on its first write; reserving the
+    # pages first turns that into ENOSPC, which the worker answers 503 with Retry-After.
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", retry_after_s=2)
+    worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    aug = Augmentor("cpu")
+    params = ClipParams(num_views=2, resolution=(32, 32))
+    frames = sample_frames(1, 48, 64)
+    clip = aug.scene_clips(aug.scene(frames), params, [0])[0]
+
+    def result():
+        return ClipResult(clip=clip, sources=frames, queue_wait_s=0.0, compute_s=0.0, batch_size=1)
+
+    job = ClipJob("a" * 32, params, 0, 1e18, encoding=ClipEncoding())
+    done = worker._encode_clip(job, result())
+    assert done.clip is None and codec.decode_clip(pool.take_file(done.body_path)).meta["scene_id"] == "a" * 32
+    monkeypatch.setattr(pool.os, "posix_fallocate", _enospc)
+    with pytest.raises(ApiError) as e:
+        worker._encode_clip(job, result())
+    assert e.value.status == 503 and e.value.code == "unavailable" and e.value.headers == {"Retry-After": "2"}
+    assert not list(exchange.iterdir())
