@@ -169,17 +169,23 @@ class PipelineWorker:
 
     # --- one HTTP process's link ----------------------------------------------------------------
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        tasks: set[asyncio.Task] = set()
+        tasks: dict[int, asyncio.Task] = {}
         try:
             while True:
                 doc = await read_doc(reader)
+                job_id = int(doc["id"])
+                if doc.get("op") == "cancel":  # its request went away: skip it if still queued
+                    task = tasks.get(job_id)
+                    if task is not None:
+                        task.cancel()
+                    continue
                 task = asyncio.ensure_future(self._job(doc, writer))
-                tasks.add(task)
-                task.add_done_callback(tasks.discard)
-        except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError):
+                tasks[job_id] = task
+                task.add_done_callback(lambda _, job_id=job_id: tasks.pop(job_id, None))
+        except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError, KeyError):
             pass  # the HTTP process closed its link (or died): nobody waits for its jobs any more
         finally:
-            for task in tasks:
+            for task in list(tasks.values()):
                 task.cancel()
             writer.close()
 

@@ -426,6 +426,11 @@ class PoolExecutor(Executor):
             try:
                 wait = max(job.deadline - time.monotonic(), 0.0) + ANSWER_GRACE_S
                 answer = await asyncio.wait_for(fut, wait)
+            except asyncio.CancelledError:
+                # The client went away: the worker skips the job if it is still queued.
+                if link.connected and job_id in link.pending:
+                    link.writer.write(pack({"id": job_id, "op": "cancel"}))
+                raise
             except asyncio.TimeoutError:
                 raise ApiError(503, f"pipeline worker {link.index} did not answer in time; retry", None,
                                code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None

@@ -80,3 +80,47 @@ def test_a_full_exchange_directory_answers_503_not_a_crash(tmp_path, monkeypatch
         worker._encode_clip(job, result())
     assert e.value.status == 503 and e.value.code == "unavailable" and e.value.headers == {"Retry-After": "2"}
     assert not list(exchange.iterdir())
+
+
+def test_a_cancel_frame_skips_a_queued_job(tmp_path):
+    import time
+
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", worker_delay_ms=400,
+                        warmup=False)
+    worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    frames = sample_frames(1, 48, 64)
+    sid = codec.scene_id(frames)
+    worker.store.save(sid, frames)
+    params = ClipParams(num_views=2, resolution=(32, 32)).model_dump_json()
+    path = str(exchange / "link.sock")
+
+    def job(job_id: int, seed: int) -> bytes:
+        return pool.pack({"id": job_id, "op": "clip", "scene": sid, "deadline": time.monotonic() + 60,
+                          "enqueued": time.monotonic(), "params": params, "seed": seed, "cache": True,
+                          "enc": ClipEncoding().to_wire()})
+
+    async def go():
+        worker.executor.start()
+        server = await asyncio.start_unix_server(worker._connection, path)
+        reader, writer = await asyncio.open_unix_connection(path)
+        writer.write(job(1, 0))
+        await asyncio.sleep(0.15)  # job 1 is in the worker's first batch, which sleeps 0.4 s
+        writer.write(job(2, 1))
+        await asyncio.sleep(0.05)  # job 2 is queued behind that batch
+        writer.write(pool.pack({"id": 2, "op": "cancel"}) + job(3, 2))
+        answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(2)]
+        writer.close()
+        server.close()
+        await worker.executor.close(10)
+        return answers
+
+    answers = asyncio.run(go())
+    assert sorted(a["id"] for a in answers) == [1, 3] and all(a["ok"] for a in answers)
+    for a in answers:
+        assert codec.decode_clip(pool.take_file(a["path"])).meta["seed"] == {1: 0, 3: 2}[a["id"]]
+    cancelled = worker.metrics.registry.get_sample_value("puzzles_warp_jobs_total", {"outcome": "cancelled"})
+    assert cancelled == 1  # skipped by the worker, never computed
+    assert worker.metrics.registry.get_sample_value("puzzles_warp_jobs_total", {"outcome": "ok"}) == 2
+    assert not [p for p in exchange.iterdir() if p.suffix == ".body"]
