@@ -170,6 +170,23 @@ def read_response(sock) -> bytes:
     return head + b"\r\n\r\n" + rest
 
 
+def clips_in_threads(url: str, scene_id: str, seeds, params) -> tuple[list, list]:
+    """Start one thread per seed, each asking for a clip on a new connection; returns the started
+    threads and the list their responses land in (join the threads before reading it)."""
+    import threading
+
+    results: list[httpx.Response] = []
+
+    def send(seed: int) -> None:
+        with httpx.Client(base_url=url, headers=AUTH, timeout=60, limits=httpx.Limits(max_keepalive_connections=0)) as c:
+            results.append(clip_request(c, scene_id, seed, params))
+
+    threads = [threading.Thread(target=send, args=(s,)) for s in seeds]
+    for t in threads:
+        t.start()
+    return threads, results
+
+
 def run_executor(ex, coro_fn):
     """Start an executor, await ``coro_fn()`` on a fresh event loop, then close it (drain 30 s)."""
     import asyncio
@@ -192,4 +209,5 @@ def h():
     return types.SimpleNamespace(TOKEN=TOKEN, AUTH=AUTH, PARAMS=PARAMS, LIMITS=LIMITS, upload=upload,
                                  clip_request=clip_request, assert_error=assert_error, request_counts=request_counts, server_errors=server_errors, faults=faults,
                                  metric=metric, views_consistent=views_consistent,
-                                 same_clip=same_clip, read_response=read_response, run_executor=run_executor)
+                                 same_clip=same_clip, read_response=read_response, run_executor=run_executor,
+                                 clips_in_threads=clips_in_threads)

@@ -257,16 +257,7 @@ def test_sigterm_drains_in_flight_requests_and_the_supervisor_exits_by_it(h, fra
         children = set(proc.ready_pids)
         with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
             sid = h.upload(c, frames1).json()["id"]
-        results: list[httpx.Response] = []
-
-        def send(seed: int) -> None:
-            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60,
-                              limits=httpx.Limits(max_keepalive_connections=0)) as c:
-                results.append(h.clip_request(c, sid, seed, PARAMS))
-
-        threads = [threading.Thread(target=send, args=(s,)) for s in range(3)]
-        for t in threads:
-            t.start()
+        threads, results = h.clips_in_threads(proc.url, sid, range(3), PARAMS)
         time.sleep(0.4)  # accepted, in a child's worker
         t_term = time.monotonic()
         proc.signal(signal.SIGTERM)

@@ -13,7 +13,6 @@ import os
 import re
 import struct
 import signal
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -196,16 +195,7 @@ def test_sigterm_drains_in_flight_clips_then_stops_the_workers(h, frames1):
         exchange = _exchange(proc)
         with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
             sid = h.upload(c, frames1).json()["id"]
-        results: list[httpx.Response] = []
-
-        def send(seed: int) -> None:
-            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60,
-                              limits=httpx.Limits(max_keepalive_connections=0)) as c:
-                results.append(h.clip_request(c, sid, seed, PARAMS))
-
-        threads = [threading.Thread(target=send, args=(s,)) for s in range(3)]
-        for t in threads:
-            t.start()
+        threads, results = h.clips_in_threads(proc.url, sid, range(3), PARAMS)
         time.sleep(0.4)
         proc.signal(signal.SIGTERM)
         for t in threads:
