@@ -57,19 +57,26 @@ def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
                                     include_pts3d=enc.include_pts3d, alloc=alloc)
 
 
-def encode_on_worker(encode_metric=None) -> Callable:
+def encode_on_worker(encode_metric=None, write: Callable | None = None) -> Callable:
     """A ``finish_clip`` for :class:`~puzzles_warp.server.executor.ThreadExecutor`: the worker thread
-    encodes each safetensors body right after its batch, into ``result.body``.
+    encodes each safetensors body right after its batch, and the clip itself is dropped.
 
     Encoding on the thread that plans the batches, not in a pool of threads beside it, is faster in
     total: every Warp launch and many NumPy calls release the GIL, and a thread that releases it waits
     for another thread's switch interval to get it back. Planning a batch of 8 on the dev box took
     5.9 ms alone, 21 ms with one thread encoding clips beside it and 85 ms with three, against
-    ~0.7 ms a clip to encode. Contact sheets (slow PNG compression) are left to the route's thread pool.
+    ~0.7 ms a clip to encode. Contact sheets (slow PNG compression) are left to the caller's thread pool.
 
     Args:
         encode_metric: the histogram that records encoding times (``Metrics.encode``), if any.
+        write: ``write(job, result, encoding)`` puts the body where it goes (a pipeline worker: a file
+            of the exchange directory, ``result.body_path``); default: in memory, ``result.body``.
     """
+
+    def in_memory(job, result, enc: ClipEncoding) -> None:
+        result.body = encode_body(result.clip, result.sources, enc)
+
+    put = write or in_memory
 
     def finish(job, result):
         enc = job.encoding or ClipEncoding()
@@ -77,7 +84,7 @@ def encode_on_worker(encode_metric=None) -> Callable:
             return result
         result.clip.meta["scene_id"] = job.scene_id
         t0 = time.perf_counter()
-        result.body = encode_body(result.clip, result.sources, enc)
+        put(job, result, enc)
         result.encode_s = time.perf_counter() - t0
         if encode_metric is not None:
             encode_metric.observe(result.encode_s)

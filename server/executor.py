@@ -476,14 +476,13 @@ class ThreadExecutor(Executor):
     def _scene(self, scene_id: str, frames: list[Frame] | None, cache: bool) -> Scene:
         with self._cond:
             s = self._cache.get(scene_id)
+            if s is not None:
+                self._cache.move_to_end(scene_id)
         if s is not None and frames is None and self._still_stored is not None and not self._still_stored(scene_id):
             log.info("scene %s was deleted from the store; dropped its resident copy", scene_id)
             self.drop_scene(scene_id)
             s = None
         if s is not None:
-            with self._cond:
-                if scene_id in self._cache:
-                    self._cache.move_to_end(scene_id)
             return s
         if frames is None and self._loader is not None:
             frames = self._loader(scene_id)

@@ -26,7 +26,7 @@ from puzzles_warp import ClipParams, codec
 from puzzles_warp.errors import InputError
 from puzzles_warp.types import MAX_SIDE
 
-from .encoding import ClipEncoding, encode_body
+from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
 from .pool import (EXITED, FAILED, READY, STARTING, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
                    take_file, unlink_quietly, write_file)
@@ -78,7 +78,7 @@ class PipelineWorker:
             queue_size=settings.queue_size, max_batch=settings.max_batch, batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
-            finish_clip=self._encode_clip)
+            finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body))
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         self._params: dict[str, ClipParams] = {}
         self._unclaimed: dict[str, float] = {}
@@ -221,14 +221,15 @@ class PipelineWorker:
                 result = await self.executor.submit(job)
                 if result.body_path is None:  # a contact sheet: encoded here, off the worker thread
                     result.clip.meta["scene_id"] = scene_id
-                    result.body_path = os.path.join(self.handles.exchange,
-                                                    f"w{self.index}-{os.getpid()}-{next(self._bodies)}.png")
-                    self._unclaimed[result.body_path] = time.monotonic()  # swept if this job is cancelled
+                    path = self._body_path("png")
+                    self._unclaimed[path] = time.monotonic()  # swept if this job is cancelled
+                    t0 = time.perf_counter()
                     try:
-                        result.encode_s = await asyncio.to_thread(self._encode_to, result, job.encoding,
-                                                                  result.body_path)
+                        await asyncio.to_thread(self._encode_to, result, job.encoding, path)
                     except OSError as e:
                         raise no_room(e, "the contact sheet", self.settings.retry_after_s) from None
+                    result.encode_s = time.perf_counter() - t0
+                    result.body_path = path
                     self.metrics.encode.observe(result.encode_s)
                 body_path = result.body_path
                 self._unclaimed.pop(body_path, None)
@@ -256,27 +257,22 @@ class PipelineWorker:
     def _frames_file(path: str):
         return codec.decode_frames(take_file(path), max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
 
-    def _encode_clip(self, job, result):
-        """The worker thread's last step for each clip: its safetensors body in a new file of the
-        exchange directory (``result.body_path``; the clip itself is dropped). Why on this thread:
-        :func:`~puzzles_warp.server.encoding.encode_on_worker`. Contact sheets are left to a thread."""
-        if (job.encoding or ClipEncoding()).kind != "clip":
-            return result
-        result.clip.meta["scene_id"] = job.scene_id
-        path = os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{next(self._bodies)}.body")
+    def _body_path(self, suffix: str) -> str:
+        return os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{next(self._bodies)}.{suffix}")
+
+    def _write_body(self, job, result, enc: ClipEncoding) -> None:
+        """Where the worker thread puts a safetensors body: a new file of the exchange directory
+        (``result.body_path``), built in place (see :func:`encode_on_worker` for why this thread)."""
+        path = self._body_path("body")
         try:
-            result.encode_s = self._encode_to(result, job.encoding or ClipEncoding(), path)
+            self._encode_to(result, enc, path)
         except OSError as e:  # ENOSPC: the exchange directory (tmpfs) is full
             raise no_room(e, "the clip body", self.settings.retry_after_s) from None
         self._unclaimed[path] = time.monotonic()
-        self.metrics.encode.observe(result.encode_s)
         result.body_path = path
-        result.clip = None
-        return result
 
     @staticmethod
-    def _encode_to(result, enc: ClipEncoding, path: str) -> float:
-        t0 = time.perf_counter()
+    def _encode_to(result, enc: ClipEncoding, path: str) -> None:
         target = MappedFile(path)
         try:
             body = encode_body(result.clip, result.sources, enc, alloc=target)
@@ -289,4 +285,3 @@ class PipelineWorker:
             raise
         finally:
             target.close()
-        return time.perf_counter() - t0

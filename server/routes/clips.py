@@ -123,10 +123,6 @@ def encoding_of(req: ClipRequest, kind: str) -> ClipEncoding:
     return ClipEncoding(kind, req.depth_dtype, req.include_valid, req.include_pts3d)
 
 
-def _encode(result: ClipResult, enc: ClipEncoding) -> bytes | memoryview:
-    return encode_body(result.clip, result.sources, enc)
-
-
 async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding) -> Response:
     if result.body is not None:
         # Made and encoded by a pipeline worker process (--pipeline-workers), which timed it.
@@ -134,7 +130,7 @@ async def respond(service: Service, scene_id: str, result: ClipResult, enc: Clip
     else:
         result.clip.meta["scene_id"] = scene_id
         t0 = time.perf_counter()
-        body = await run_in_threadpool(_encode, result, enc)
+        body = await run_in_threadpool(encode_body, result.clip, result.sources, enc)
         dt = time.perf_counter() - t0
         service.metrics.encode.observe(dt)
     headers = {

@@ -73,11 +73,11 @@ def test_a_full_exchange_directory_answers_503_not_a_crash(tmp_path, monkeypatch
         return ClipResult(clip=clip, sources=frames, queue_wait_s=0.0, compute_s=0.0, batch_size=1)
 
     job = ClipJob("a" * 32, params, 0, 1e18, encoding=ClipEncoding())
-    done = worker._encode_clip(job, result())
+    done = worker.executor._finish_clip(job, result())
     assert done.clip is None and codec.decode_clip(pool.take_file(done.body_path)).meta["scene_id"] == "a" * 32
     monkeypatch.setattr(pool.os, "posix_fallocate", _enospc)
     with pytest.raises(ApiError) as e:
-        worker._encode_clip(job, result())
+        worker.executor._finish_clip(job, result())
     assert e.value.status == 503 and e.value.code == "unavailable" and e.value.headers == {"Retry-After": "2"}
     assert not list(exchange.iterdir())
 
