@@ -57,7 +57,7 @@ class Service:
         """
         if not self.executor.has_scene(scene_id):
             return False
-        if self.shared and self.stale(scene_id, self.store.exists(scene_id)):
+        if self.shared and not self.executor.residency_is_storage and self.stale(scene_id, self.store.exists(scene_id)):
             self._drop_deleted(scene_id)
             return False
         return True

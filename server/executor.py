@@ -170,6 +170,10 @@ class Executor(abc.ABC):
         """Per-worker state of an executor with several workers; ``None`` for a single worker."""
         return None
 
+    residency_is_storage = False
+    """``has_scene`` asks the shared store itself (the pipeline workers' pool), so a copy it reports
+    cannot outlive a DELETE's removal of the file, and needs no second look at the store."""
+
 
 @dataclass(frozen=True)
 class WorkerStatus:

@@ -357,6 +357,8 @@ class PoolExecutor(Executor):
     def resident(self) -> tuple[int, int]:
         return 0, 0
 
+    residency_is_storage = True
+
     def has_scene(self, scene_id: str) -> bool:
         # Any worker can serve a stored scene (it loads it on its first job for it).
         return self.store.exists(scene_id)
