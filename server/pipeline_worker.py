@@ -28,7 +28,7 @@ from puzzles_warp.types import MAX_SIDE
 
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
-from .pool import (EXITED, FAILED, READY, STARTING, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
+from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
                    take_file, unlink_quietly, write_file)
 from .settings import Settings
 
@@ -51,8 +51,7 @@ def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Co
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     kernels.set_cpu_threads(settings.resolved_cpu_threads())
-    handles.status[index] = STARTING
-    try:
+    try:  # (the supervisor marked the slot STARTING before it spawned this process)
         code = asyncio.run(PipelineWorker(settings, index, handles, conn).serve())
     finally:
         handles.status[index] = EXITED

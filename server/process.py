@@ -45,11 +45,6 @@ def _count_option(name: str, args: Sequence[str], env: Mapping[str, str], defaul
         return default
 
 
-def _http_workers(args: Sequence[str], env: Mapping[str, str]) -> int:
-    """The ``--http-workers`` the server will run with (command line, else environment, else 1)."""
-    return _count_option("http-workers", args, env, 1)
-
-
 class ServerProcess:
     """A server child process.
 
@@ -75,7 +70,7 @@ class ServerProcess:
             command = [sys.executable, "-m", "puzzles_warp.server", "--host", "127.0.0.1", "--port", str(self.port or 0),
                        *args]
         self.command = list(command)
-        self.workers = workers if workers is not None else _http_workers(args, self.env)
+        self.workers = workers if workers is not None else _count_option("http-workers", args, self.env, 1)
         self.pipeline_workers = _count_option("pipeline-workers", args, self.env, 0)
         self.url: str | None = None if self.port is None else f"http://127.0.0.1:{self.port}"
         self.ready_pids: set[int] = set()

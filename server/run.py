@@ -134,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("binding %s, which is not a loopback address%s", settings.host,
                     "" if settings.token else "; no token is set, so anyone who can reach it may use it")
 
-    if settings.http_workers > 1 or settings.pipeline_workers > 0:
+    if settings.supervised:
         from .supervisor import serve
 
         return serve(settings)
