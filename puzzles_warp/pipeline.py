@@ -722,6 +722,7 @@ class _Plan:
             s0, s1 = int(self.offsets[c]), int(self.offsets[c + 1])
             if len(clips[c].views):
                 clips[c]._blocks = {"rgb": out["rgb"][s0:s1], "depth": out["depth"][s0:s1], "valid": out["valid"][s0:s1]}
+                clips[c]._block_views = [(v.rgb, v.depth, v.valid) for v in clips[c].views]
         for c, spec in enumerate(self.specs):
             clips[c].meta.update(
                 {

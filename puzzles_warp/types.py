@@ -143,6 +143,8 @@ class Clip:
     views: list[View]
     meta: dict[str, Any] = field(default_factory=dict)
     _blocks: dict[str, np.ndarray] | None = field(default=None, repr=False)
+    _block_views: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = field(default=None, repr=False)
+    """The (rgb, depth, valid) arrays each view had when ``_blocks`` was made of them."""
 
     def __len__(self) -> int:
         return len(self.views)
@@ -153,13 +155,10 @@ class Clip:
         Views made by the pipeline are consecutive slices of one batch array; while they still
         are (no view's array was replaced), their stacks are returned without a copy.
         """
-        b = self._blocks
-        if b is not None and len(b["rgb"]) == len(self.views) and all(
-            v.rgb.base is b["rgb"].base and v.depth.base is b["depth"].base and v.valid.base is b["valid"].base
-            and v.rgb.__array_interface__["data"][0] == b["rgb"][i].__array_interface__["data"][0]
-            and v.depth.__array_interface__["data"][0] == b["depth"][i].__array_interface__["data"][0]
-            and v.valid.__array_interface__["data"][0] == b["valid"][i].__array_interface__["data"][0]
-            for i, v in enumerate(self.views)
+        b, made = self._blocks, self._block_views
+        # Identity, not data pointers: comparing __array_interface__ cost 0.18 ms a clip of 8 views.
+        if b is not None and made is not None and len(made) == len(self.views) and all(
+            v.rgb is m[0] and v.depth is m[1] and v.valid is m[2] for v, m in zip(self.views, made)
         ):
             return {**b, "K": np.stack([v.K for v in self.views]), "camera_pose": np.stack([v.camera_pose for v in self.views])}
         return {

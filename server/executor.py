@@ -96,6 +96,9 @@ class ClipResult:
     """How long encoding ``body`` took."""
     body_path: str | None = None
     """Where ``finish_clip`` wrote the encoded body (pipeline worker processes)."""
+    body_span: tuple[int, int, int] | None = None
+    """Or the span of the body arena it built the body in: offset, span length, body bytes
+    (pipeline worker processes, :class:`~puzzles_warp.server.arena.BodyArena`)."""
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,12 @@ class Metrics:
                                      multiprocess_mode="livesum")
         self.resident_bytes = Gauge("puzzles_warp_resident_scene_bytes", "Device bytes of resident scenes", dev,
                                     registry=r, multiprocess_mode="livesum")
+        self.arena_bytes = Gauge("puzzles_warp_body_arena_bytes",
+                                 "Bytes of the pipeline workers' body arenas held by bodies not yet copied out",
+                                 registry=r, multiprocess_mode="livesum")
+        self.body_files = Counter("puzzles_warp_body_files",
+                                  "Clip bodies a pipeline worker sent through a file because its arena had no room",
+                                  registry=r)
         self.ready = Gauge("puzzles_warp_ready", "1 once kernels are compiled and the warm-up clip ran", registry=r,
                            multiprocess_mode="livemin")
         if devices is not None:
@@ -109,6 +115,10 @@ class Metrics:
         self._bind(self.resident_scenes.labels(*labels), lambda: float(resident()[0]))
         self._bind(self.resident_bytes.labels(*labels), lambda: float(resident()[1]))
         self._bind(self.worker_healthy.labels(*labels), lambda: 1.0 if healthy() else 0.0)
+
+    def bind_arena(self, used: Callable[[], int]) -> None:
+        """Read a pipeline worker's body arena at scrape time."""
+        self._bind(self.arena_bytes, lambda: float(used()))
 
     def _bind(self, gauge: Gauge, value: Callable[[], float]) -> None:
         if self.multiprocess:

@@ -3,8 +3,9 @@
 It owns one device's :class:`~puzzles_warp.server.executor.ThreadExecutor` (batching, deadlines,
 the resident scene LRU, device-fault handling: all as in one serving process) and serves jobs from
 the HTTP processes over a Unix socket: one connection per HTTP process, length-prefixed JSON frames
-both ways. It encodes each clip as its request asked, writes the body to a file in the exchange
-directory and answers with the file's path. It ignores SIGINT (a terminal's Ctrl+C reaches the whole
+both ways. It encodes each clip as its request asked, builds the body in a span of its shared body
+arena (:mod:`~puzzles_warp.server.arena`; a file of the exchange directory when the arena has no
+room, and for contact sheets) and answers with where the body is. It ignores SIGINT (a terminal's Ctrl+C reaches the whole
 process group, and the HTTP processes still draining need it); SIGTERM, which the supervisor sends
 once every HTTP process has exited, or the loss of the supervisor, stops it after its queue.
 """
@@ -16,6 +17,7 @@ import itertools
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -26,6 +28,7 @@ from puzzles_warp import ClipParams, codec
 from puzzles_warp.errors import InputError
 from puzzles_warp.types import MAX_SIDE
 
+from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
 from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
@@ -37,6 +40,8 @@ log = logging.getLogger("puzzles_warp.server")
 METRICS_REFRESH_S = 0.5
 UNCLAIMED_S = 10.0
 """A body not picked up by its job this long after it was written is removed (its job was cancelled)."""
+ARENA_FULL_WARN_S = 60.0
+"""At most one warning this often that the arena had no room (bodies then go to files)."""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -80,8 +85,17 @@ class PipelineWorker:
             finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body))
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         self._params: dict[str, ClipParams] = {}
-        self._unclaimed: dict[str, float] = {}
-        """Bodies written on the worker thread that no job has picked up yet (path: when)."""
+        self._unclaimed: dict[str | tuple, float] = {}
+        """Bodies written on the worker thread that no job has picked up yet (path or span: when)."""
+        self.arena: BodyArena | None = None
+        if settings.body_arena_mb:
+            try:
+                self.arena = BodyArena(settings.body_arena_mb << 20)
+            except OSError as e:
+                log.warning("pipeline worker %d: no body arena (%s); bodies go through files", index, e)
+        self._arena_full_warned = -ARENA_FULL_WARN_S
+        if self.arena is not None:
+            self.metrics.bind_arena(lambda: self.arena.used)
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
         self.exit_code = 0
@@ -112,6 +126,7 @@ class PipelineWorker:
         server.close()
         reporter.cancel()
         await self.executor.close(self.settings.drain_timeout_s)
+        # (the arena stays mapped until the process exits: HTTP processes may still copy from it)
         unlink_quietly(path)
         self.metrics.refresh()
         return self.exit_code
@@ -161,32 +176,66 @@ class PipelineWorker:
         """Remove bodies whose request went away while its clip was made (the job was cancelled after
         the worker thread wrote the file, so nobody claims it)."""
         old = time.monotonic() - UNCLAIMED_S
-        for path, made in list(self._unclaimed.items()):
+        for where, made in list(self._unclaimed.items()):
             if made < old:
-                self._unclaimed.pop(path, None)
-                unlink_quietly(path)
+                self._unclaimed.pop(where, None)
+                self._discard(where)
+
+    def _discard(self, where: str | tuple) -> None:
+        """Remove a body nobody will read: unlink its file or free its span."""
+        if isinstance(where, tuple):
+            self.arena.free(where[0], where[1])
+        else:
+            unlink_quietly(where)
 
     # --- one HTTP process's link ----------------------------------------------------------------
     async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         tasks: dict[int, asyncio.Task] = {}
+        spans: set[tuple[int, int]] = set()
+        """Spans of the arena answered on this link and not yet given back."""
         try:
+            self._hello(writer)
             while True:
                 doc = await read_doc(reader)
+                op = doc.get("op")
+                if op == "free":  # the HTTP process copied a body out of the arena
+                    span = (int(doc["span"][0]), int(doc["span"][1]))
+                    if span in spans:
+                        spans.discard(span)
+                        self.arena.free(*span)
+                    continue
                 job_id = int(doc["id"])
-                if doc.get("op") == "cancel":  # its request went away: skip it if still queued
+                if op == "cancel":  # its request went away: skip it if still queued
                     task = tasks.get(job_id)
                     if task is not None:
                         task.cancel()
                     continue
-                task = asyncio.ensure_future(self._job(doc, writer))
+                task = asyncio.ensure_future(self._job(doc, writer, spans))
                 tasks[job_id] = task
                 task.add_done_callback(lambda _, job_id=job_id: tasks.pop(job_id, None))
-        except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError, KeyError):
+        except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError, KeyError, TypeError, IndexError):
             pass  # the HTTP process closed its link (or died): nobody waits for its jobs any more
         finally:
             for task in list(tasks.values()):
                 task.cancel()
             writer.close()
+            # Its reads are over (it copies a body out before it reads the next answer).
+            for span in spans:
+                self.arena.free(*span)
+            spans.clear()
+
+    def _hello(self, writer: asyncio.StreamWriter) -> None:
+        """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""
+        # The transport's socket does not expose sendmsg: send on a duplicate of it, before the
+        # transport writes anything (a few bytes into an empty socket buffer: it does not block).
+        sock = socket.socket(fileno=os.dup(writer.get_extra_info("socket").fileno()))
+        try:
+            if self.arena is not None:
+                self.arena.send(sock)
+            else:
+                send_no_arena(sock)
+        finally:
+            sock.close()
 
     def _clip_params(self, text: str) -> ClipParams:
         params = self._params.get(text)
@@ -197,11 +246,11 @@ class PipelineWorker:
             self._params[text] = params
         return params
 
-    async def _job(self, doc: dict, writer: asyncio.StreamWriter) -> None:
+    async def _job(self, doc: dict, writer: asyncio.StreamWriter, spans: set) -> None:
         from .executor import ClipJob, PrepareJob
 
         job_id = int(doc["id"])
-        body_path = None
+        body_path = body_span = None
         try:
             scene_id, deadline = str(doc["scene"]), float(doc["deadline"])
             if doc["op"] == "prepare":
@@ -218,7 +267,8 @@ class PipelineWorker:
                 job = ClipJob(scene_id, self._clip_params(doc["params"]), int(doc["seed"]), deadline, frames=frames,
                               cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]))
                 result = await self.executor.submit(job)
-                if result.body_path is None:  # a contact sheet: encoded here, off the worker thread
+                if result.body_path is None and result.body_span is None:  # a contact sheet: encoded here,
+                    # off the worker thread
                     result.clip.meta["scene_id"] = scene_id
                     path = self._body_path("png")
                     self._unclaimed[path] = time.monotonic()  # swept if this job is cancelled
@@ -230,11 +280,16 @@ class PipelineWorker:
                     result.encode_s = time.perf_counter() - t0
                     result.body_path = path
                     self.metrics.encode.observe(result.encode_s)
-                body_path = result.body_path
-                self._unclaimed.pop(body_path, None)
-                answer = {"id": job_id, "ok": True, "path": body_path, "queue_s": result.queue_wait_s,
-                          "compute_s": result.compute_s, "encode_s": result.encode_s, "batch": result.batch_size,
-                          "device": result.device}
+                answer = {"id": job_id, "ok": True, "queue_s": result.queue_wait_s, "compute_s": result.compute_s,
+                          "encode_s": result.encode_s, "batch": result.batch_size, "device": result.device}
+                if result.body_span is not None:
+                    body_span = result.body_span
+                    self._unclaimed.pop(body_span[:2], None)
+                    answer["arena"] = list(body_span)
+                else:
+                    body_path = result.body_path
+                    self._unclaimed.pop(body_path, None)
+                    answer["path"] = body_path
         except ApiError as e:
             answer = error_doc(job_id, e)
         except InputError as e:
@@ -242,6 +297,8 @@ class PipelineWorker:
         except asyncio.CancelledError:
             if body_path is not None:
                 unlink_quietly(body_path)
+            if body_span is not None:
+                self.arena.free(*body_span[:2])
             raise
         except Exception as e:
             log.exception("pipeline worker %d: job %s failed", self.index, doc.get("op"))
@@ -249,7 +306,11 @@ class PipelineWorker:
         if writer.is_closing():
             if body_path is not None:
                 unlink_quietly(body_path)
+            if body_span is not None:
+                self.arena.free(*body_span[:2])
             return
+        if body_span is not None:
+            spans.add(body_span[:2])
         writer.write(pack(answer))
 
     @staticmethod
@@ -260,8 +321,11 @@ class PipelineWorker:
         return os.path.join(self.handles.exchange, f"w{self.index}-{os.getpid()}-{next(self._bodies)}.{suffix}")
 
     def _write_body(self, job, result, enc: ClipEncoding) -> None:
-        """Where the worker thread puts a safetensors body: a new file of the exchange directory
-        (``result.body_path``), built in place (see :func:`encode_on_worker` for why this thread)."""
+        """Where the worker thread puts a safetensors body: a span of the arena
+        (``result.body_span``), else a new file of the exchange directory (``result.body_path``),
+        built in place either way (see :func:`encode_on_worker` for why this thread)."""
+        if self.arena is not None and self._write_span(result, enc):
+            return
         path = self._body_path("body")
         try:
             self._encode_to(result, enc, path)
@@ -269,6 +333,39 @@ class PipelineWorker:
             raise no_room(e, "the clip body", self.settings.retry_after_s) from None
         self._unclaimed[path] = time.monotonic()
         result.body_path = path
+
+    def _write_span(self, result, enc: ClipEncoding) -> bool:
+        """Build the body in a span of the arena; False (nothing kept) when no free span fits."""
+        taken: list[tuple[int, int]] = []
+
+        def alloc(nbytes: int) -> memoryview:
+            span = self.arena.alloc(nbytes)
+            if span is None:
+                raise _NoRoom
+            taken.append(span)
+            return self.arena.view(span[0], nbytes)
+
+        try:
+            body = encode_body(result.clip, result.sources, enc, alloc=alloc)
+        except _NoRoom:
+            now = time.monotonic()
+            if now - self._arena_full_warned >= ARENA_FULL_WARN_S:
+                self._arena_full_warned = now
+                log.warning("pipeline worker %d: the body arena (%d MiB, %d MiB in use) has no room for a body;"
+                            " it goes through a file (raise --body-arena-mb)", self.index, self.arena.size >> 20,
+                            self.arena.used >> 20)
+            self.metrics.body_files.inc()
+            return False
+        except BaseException:
+            for span in taken:
+                self.arena.free(*span)
+            raise
+        nbytes = body.nbytes
+        body.release()
+        (span,) = taken
+        self._unclaimed[span] = time.monotonic()
+        result.body_span = (span[0], span[1], nbytes)
+        return True
 
     @staticmethod
     def _encode_to(result, enc: ClipEncoding, path: str) -> None:
@@ -284,3 +381,7 @@ class PipelineWorker:
             raise
         finally:
             target.close()
+
+
+class _NoRoom(Exception):
+    """The arena has no free span for a body."""

@@ -16,10 +16,12 @@ each owning one device's Warp pipeline, and the N HTTP processes only parse, rou
 * **Routing.** A job goes to the ready worker with the fewest of this process's jobs outstanding
   (round robin among equals). Every HTTP process spreads its jobs over all the workers, so a worker
   batches requests of every HTTP process: what queues while it computes one batch is its next batch.
-* **Bodies.** A worker encodes each clip as the request asked (safetensors or contact sheet) and
-  writes the body to a file in the exchange directory (tmpfs: a memory copy, without the GIL); the
-  HTTP process reads it back in a thread and unlinks it. Frames of a one-shot request travel the
-  other way in the same manner.
+* **Bodies.** A worker encodes each clip as the request asked. It builds a safetensors body in a
+  span of its shared memory arena (:mod:`~puzzles_warp.server.arena`, whose descriptor the HTTP
+  process received when it linked); the HTTP process copies the span out and gives it back with a
+  ``free`` frame. A contact sheet, or a body the arena has no room for, goes to a file in the
+  exchange directory instead, which the HTTP process reads back in a thread and unlinks. Frames of
+  a one-shot request travel the other way as a file too.
 * **Scenes** are shared through the store, as between HTTP processes: an upload is written to the
   store first, then prepared by one worker (so that a scene that cannot be prepared is refused and
   removed); any worker loads a scene from the store on its first job for it, and drops its resident
@@ -36,6 +38,7 @@ import json
 import logging
 import mmap
 import os
+import socket
 import struct
 import time
 from dataclasses import dataclass
@@ -43,6 +46,7 @@ from typing import Any
 
 from puzzles_warp import codec
 
+from .arena import receive_arena
 from .encoding import ClipEncoding
 from .errors import ApiError, Draining, QueueFull
 from .executor import ClipJob, ClipResult, Executor, PrepareJob, SceneInfo, WorkerStatus
@@ -61,6 +65,8 @@ MAX_FRAME_BYTES = 1 << 24
 """Largest control frame on a link (job and answer documents are a few hundred bytes)."""
 RECONNECT_S = 0.1
 """How often a broken or missing link is tried again."""
+HELLO_TIMEOUT_S = 5.0
+"""How long a new link waits for the worker's hello (it is sent as the connection is accepted)."""
 ANSWER_GRACE_S = 30.0
 """After a job's deadline, how long an HTTP process still waits for a worker's answer before it
 gives up with 503 (a worker answers 504 itself for a job still queued at its deadline; this bounds
@@ -185,6 +191,19 @@ def unlink_quietly(path: str) -> None:
         pass
 
 
+def _connect(path: str) -> tuple[socket.socket, mmap.mmap | None]:
+    """A new link to the worker listening at ``path``, past its hello (blocking: run in a thread)."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        sock.settimeout(HELLO_TIMEOUT_S)
+        sock.connect(path)
+        arena = receive_arena(sock)
+    except BaseException:
+        sock.close()
+        raise
+    return sock, arena
+
+
 def error_doc(job_id: int, e: ApiError) -> dict:
     return {"id": job_id, "ok": False, "status": e.status, "message": e.message, "field": e.field, "code": e.code,
             "headers": e.headers}
@@ -203,6 +222,8 @@ class _Link:
         self.index = index
         self.path = path
         self.writer: asyncio.StreamWriter | None = None
+        self.arena: mmap.mmap | None = None
+        """The worker's body arena, mapped read-only (None: it sends every body as a file)."""
         self.pending: dict[int, asyncio.Future] = {}
         self.task: asyncio.Task | None = None
 
@@ -266,11 +287,18 @@ class PoolExecutor(Executor):
         announced = False
         while not self._closing:
             try:
-                reader, writer = await asyncio.open_unix_connection(link.path)
-            except OSError:
+                sock, arena = await asyncio.to_thread(_connect, link.path)
+            except (OSError, ConnectionError):
                 await asyncio.sleep(RECONNECT_S)
                 continue
-            link.writer = writer
+            try:
+                reader, writer = await asyncio.open_unix_connection(sock=sock)
+            except BaseException:
+                sock.close()
+                if arena is not None:
+                    arena.close()
+                raise
+            link.writer, link.arena = writer, arena
             if announced:
                 log.info("pipeline worker %d: link up again", link.index)
             announced = True
@@ -278,6 +306,14 @@ class PoolExecutor(Executor):
                 while True:
                     doc = await read_doc(reader)
                     fut = link.pending.pop(int(doc["id"]), None)
+                    span = doc.get("arena")
+                    if span is not None:
+                        # Copied out at once (a plain memory copy, ~0.2 ms for 2.8 MB), so the span
+                        # goes back before the next answer is read.
+                        off, length, nbytes = (int(x) for x in span)
+                        if fut is not None and not fut.done():
+                            doc["body"] = link.arena[off:off + nbytes]
+                        writer.write(pack({"op": "free", "span": [off, length]}))
                     if fut is None or fut.done():  # the request went away: drop its body
                         if doc.get("path"):
                             unlink_quietly(doc["path"])
@@ -286,13 +322,16 @@ class PoolExecutor(Executor):
                         asyncio.ensure_future(self._deliver(fut, doc))
                     else:
                         fut.set_result(doc)
-            except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError) as e:
+            except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError, TypeError) as e:
                 if not self._closing:
                     log.warning("pipeline worker %d: link lost (%s); %d job(s) answered 503", link.index,
                                 type(e).__name__, len(link.pending))
             finally:
                 link.writer = None
                 writer.close()
+                if link.arena is not None:
+                    link.arena.close()
+                    link.arena = None
             self._fail_all(link, ApiError(503, f"pipeline worker {link.index} went away; retry", None,
                                           code="unavailable", headers={"Retry-After": str(self.retry_after_s)}))
             await asyncio.sleep(RECONNECT_S)

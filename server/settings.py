@@ -61,6 +61,13 @@ class Settings(BaseSettings):
     processes; the workers also encode the bodies. --queue-size, --max-batch and --cache-bytes then
     apply to each pipeline worker (and --queue-size also bounds each HTTP process's jobs in flight)."""
 
+    body_arena_mb: int = Field(256, ge=0, le=1 << 20)
+    """With --pipeline-workers: MiB of shared memory each pipeline worker builds clip bodies in and
+    the HTTP processes copy them out of, reused from body to body (a body that finds no room, and
+    every contact sheet, goes through a file of the exchange directory instead; 0: always files,
+    about 2 ms slower a body of 2.8 MB). It is reserved at start and counts against the
+    container's memory limit, P times; a body is held from its batch until it is copied out."""
+
     http_reuse_port: bool = True
     """With several HTTP workers: the supervisor binds one listening socket per child on the port
     (SO_REUSEPORT), so that the kernel spreads new connections evenly over the children. Off (or

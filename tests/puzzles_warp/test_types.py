@@ -247,3 +247,21 @@ def test_to_dust3r_views_collate(rng):
         assert views["instance"] == [f"1_{m}", f"2_{m}"]
         assert views["dataset"] == ["puzzles", "puzzles"]
         np.testing.assert_array_equal(views["depthmap"][1].numpy(), clips[1].views[m].depth)
+
+
+def test_pipeline_clip_stacks_without_a_copy_until_a_view_array_is_replaced():
+    from puzzles_warp import Augmentor, ClipParams
+    from puzzles_warp.samples import sample_frames
+
+    aug = Augmentor("cpu")
+    clip = aug.scene_clips(aug.scene(sample_frames(1, 48, 64)), ClipParams(num_views=3, resolution=(16, 24)), [5])[0]
+    s = clip.stacked()
+    for name in ("rgb", "depth", "valid"):
+        # The views are slices of one batch array: their stack is a slice of it too.
+        assert all(np.shares_memory(s[name], getattr(v, name)) for v in clip.views), name
+    replaced = clip.views[1].depth.copy()
+    replaced[0, 0] = 123.0
+    clip.views[1].depth = replaced
+    t = clip.stacked()
+    assert not np.shares_memory(t["depth"], s["depth"]) and t["depth"][1, 0, 0] == 123.0
+    np.testing.assert_array_equal(t["rgb"], s["rgb"])

@@ -96,8 +96,16 @@ def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(ser
         h.views_consistent(codec.decode_clip(answers[seed].content))
     timing = answers[0].headers["server-timing"]
     assert re.fullmatch(r"queue;dur=[\d.]+, compute;dur=[\d.]+, encode;dur=[\d.]+", timing), timing
-    # Every body file was read back and removed.
+    # The bodies came through the arenas, and every span went back; no body file was needed.
     assert not list(_exchange(server).glob("*.body")) and not list(_exchange(server).glob("*.frames"))
+    deadline = time.monotonic() + 10
+    while True:  # (the workers publish their gauges every half second)
+        text = fresh.get("/metrics").text
+        if h.metric(text, "puzzles_warp_body_arena_bytes") == 0 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert h.metric(text, "puzzles_warp_body_arena_bytes") == 0
+    assert h.metric(text, "puzzles_warp_body_files_total") == 0
 
 
 def test_encodings_travel_to_the_workers(server, fresh, h, frames1):

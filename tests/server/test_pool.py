@@ -62,8 +62,9 @@ def test_a_full_exchange_directory_answers_503_not_a_crash(tmp_path, monkeypatch
     # pages first turns that into ENOSPC, which the worker answers 503 with Retry-After.
     exchange = tmp_path / "exchange"
     exchange.mkdir()
-    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", retry_after_s=2)
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", retry_after_s=2, body_arena_mb=0)
     worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    assert worker.arena is None
     aug = Augmentor("cpu")
     params = ClipParams(num_views=2, resolution=(32, 32))
     frames = sample_frames(1, 48, 64)
@@ -83,6 +84,7 @@ def test_a_full_exchange_directory_answers_503_not_a_crash(tmp_path, monkeypatch
 
 
 def test_a_cancel_frame_skips_a_queued_job(tmp_path):
+    # Bodies come back in arena spans; the link's last free frame gives the arena back whole.
     import time
 
     exchange = tmp_path / "exchange"
@@ -104,14 +106,33 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
     async def go():
         worker.executor.start()
         server = await asyncio.start_unix_server(worker._connection, path)
-        reader, writer = await asyncio.open_unix_connection(path)
+        sock, arena = await asyncio.to_thread(pool._connect, path)
+        reader, writer = await asyncio.open_unix_connection(sock=sock)
         writer.write(job(1, 0))
         await asyncio.sleep(0.15)  # job 1 is in the worker's first batch, which sleeps 0.4 s
         writer.write(job(2, 1))
         await asyncio.sleep(0.05)  # job 2 is queued behind that batch
         writer.write(pool.pack({"id": 2, "op": "cancel"}) + job(3, 2))
         answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(2)]
+        for a in answers:
+            off, length, nbytes = a["arena"]
+            a["body"] = arena[off:off + nbytes]
+        # The first span is given back by a free frame, the second by closing the link.
+        first, second = answers[0]["arena"], answers[1]["arena"]
+        writer.write(pool.pack({"op": "free", "span": first[:2]}))
+        await writer.drain()
+        for _ in range(100):
+            if worker.arena.used == second[1]:
+                break
+            await asyncio.sleep(0.01)
+        assert worker.arena.used == second[1]
+        arena.close()
         writer.close()
+        for _ in range(100):
+            if worker.arena.used == 0:
+                break
+            await asyncio.sleep(0.01)
+        assert worker.arena.used == 0
         server.close()
         await worker.executor.close(10)
         return answers
@@ -119,8 +140,42 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
     answers = asyncio.run(go())
     assert sorted(a["id"] for a in answers) == [1, 3] and all(a["ok"] for a in answers)
     for a in answers:
-        assert codec.decode_clip(pool.take_file(a["path"])).meta["seed"] == {1: 0, 3: 2}[a["id"]]
+        assert "path" not in a and codec.decode_clip(a["body"]).meta["seed"] == {1: 0, 3: 2}[a["id"]]
     cancelled = worker.metrics.registry.get_sample_value("puzzles_warp_jobs_total", {"outcome": "cancelled"})
     assert cancelled == 1  # skipped by the worker, never computed
     assert worker.metrics.registry.get_sample_value("puzzles_warp_jobs_total", {"outcome": "ok"}) == 2
     assert not [p for p in exchange.iterdir() if p.suffix == ".body"]
+
+
+def test_a_body_the_arena_has_no_room_for_goes_through_a_file(tmp_path):
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", body_arena_mb=1)
+    worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    aug = Augmentor("cpu")
+    frames = sample_frames(1, 48, 64)
+    scene = aug.scene(frames)
+    job = ClipJob("b" * 32, ClipParams(num_views=2, resolution=(32, 32)), 0, 1e18, encoding=ClipEncoding())
+    big = ClipJob("b" * 32, ClipParams(num_views=12, resolution=(128, 128)), 0, 1e18, encoding=ClipEncoding())
+
+    def finish(j):
+        clip = aug.scene_clips(scene, j.params, [0])[0]
+        expected = codec.encode_clip(clip_with_id(clip))
+        done = worker.executor._finish_clip(j, ClipResult(clip=clip, sources=frames, queue_wait_s=0, compute_s=0,
+                                                          batch_size=1))
+        return done, expected
+
+    def clip_with_id(clip):
+        import copy
+        c = copy.deepcopy(clip)
+        c.meta["scene_id"] = "b" * 32
+        return c
+
+    small, small_bytes = finish(job)  # 2 views of 32x32: a span
+    off, length, nbytes = small.body_span
+    assert small.body_path is None and worker.arena.view(off, nbytes).tobytes() == small_bytes
+    assert worker.arena.used == length
+    large, large_bytes = finish(big)  # 12 views of 128x128 (1.4 MB) do not fit in 1 MiB
+    assert large.body_span is None and pool.take_file(large.body_path) == large_bytes
+    worker._discard(small.body_span[:2])
+    assert worker.arena.used == 0
