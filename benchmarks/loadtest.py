@@ -28,6 +28,7 @@ import asyncio
 import ipaddress
 import itertools
 import json
+import os
 import socket
 import sys
 import time
@@ -169,9 +170,27 @@ async def _drive(requesters: list, path: str, fields: dict, duration: float, max
             else:
                 errors[str(status)] += 1
 
+    cpu0 = time.process_time()
     await asyncio.gather(*(worker(r) for r in requesters))
     return {"latencies": latencies, "errors": dict(errors), "pids": sorted(pids), "sent": sent, "bytes": nbytes,
-            "timing": timing}
+            "timing": timing, "cpu_s": time.process_time() - cpu0}
+
+
+def host_cpu() -> tuple[int, int] | None:
+    """(busy, total) clock ticks of all CPUs so far, from /proc/stat (None where there is none)."""
+    try:
+        with open("/proc/stat") as f:
+            ticks = [int(x) for x in f.readline().split()[1:9]]  # user .. steal (guest is in user already)
+    except (OSError, ValueError):
+        return None
+    return sum(ticks) - ticks[3] - ticks[4], sum(ticks)  # less idle and iowait
+
+
+def busy_cores(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Cores the whole host kept busy between two :func:`host_cpu` readings."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1]) * (os.cpu_count() or 1)
 
 
 def clip_body(seed: int, fields: dict) -> bytes:
@@ -203,6 +222,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
     """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`)."""
     before = _batch_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
+    cpu_before = host_cpu()
     if procs <= 1:
         reqs = await _requesters(kind, client, url, headers or {}, timeout, concurrency)
         t0 = time.perf_counter()
@@ -232,6 +252,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
             # Every child has started and opened its connections before the level's clock starts.
             await loop.run_in_executor(None, collect, ready, children, 120)
             t0 = time.perf_counter()
+            cpu_before = host_cpu()
             start.set()
             raws = await loop.run_in_executor(None, collect, result, children, duration + timeout + 120)
             elapsed = time.perf_counter() - t0
@@ -240,6 +261,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
                 ch.join(timeout=30 if start.is_set() else 0)
                 if ch.is_alive():
                     ch.terminate()
+    cpu_after = host_cpu()
     after = _batch_totals((await client.get("/metrics")).text)
     latencies = sorted(x for r in raws for x in r["latencies"])
     errors: Counter = Counter()
@@ -270,6 +292,10 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "processes": len(pids) or None,
         # Means over the level's answers of the server's own stages (its Server-Timing header).
         **{f"server_{k}_ms": round(timing[k] / ok, 2) if ok and k in timing else None for k in ("queue", "compute", "encode")},
+        # Where the host's cores went: all of them, and the load generator's share (the rest is the
+        # server and the kernel's loopback work; on one host they compete for the same cores).
+        "host_busy_cores": None if (b := busy_cores(cpu_before, cpu_after)) is None else round(b, 2),
+        "client_cores": round(sum(r["cpu_s"] for r in raws) / elapsed, 2) if elapsed > 0 else None,
         "client": kind,
     }
 
@@ -317,7 +343,7 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
 
 def _header() -> str:
     return (f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'procs':>5} "
-            f"{'queue':>6} {'comp':>6} {'enc':>6} {'ok':>7}  errors")
+            f"{'queue':>6} {'comp':>6} {'enc':>6} {'host':>5} {'cli':>5} {'ok':>7}  errors")
 
 
 def _row(r: dict) -> str:
@@ -325,7 +351,8 @@ def _row(r: dict) -> str:
     errors = ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"
     return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
             f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {f(r['server_queue_ms']):>6} "
-            f"{f(r['server_compute_ms']):>6} {f(r['server_encode_ms']):>6} {r['ok']:>7}  {errors}")
+            f"{f(r['server_compute_ms']):>6} {f(r['server_encode_ms']):>6} {f(r.get('host_busy_cores')):>5} "
+            f"{f(r.get('client_cores')):>5} {r['ok']:>7}  {errors}")
 
 
 def parse_args(argv=None) -> argparse.Namespace:

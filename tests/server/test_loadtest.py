@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -38,6 +39,8 @@ def test_spawned_sweep_reports_every_level(tmp_path):
         # The server's stages, from its Server-Timing header: each took time, none more than the whole.
         for stage in ("queue", "compute", "encode"):
             assert 0 < lvl[f"server_{stage}_ms"] < lvl["p99_ms"]
+        # The host's busy cores include the load generator's own.
+        assert 0 < lvl["client_cores"] <= lvl["host_busy_cores"] + 0.25 <= os.cpu_count() + 0.25
     assert result["client"] == "raw"
 
 
