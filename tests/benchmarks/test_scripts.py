@@ -72,3 +72,11 @@ def test_gil_convoy_times_planning_alone_and_beside_encoding_threads():
                                                                    out, re.M)}
     assert set(times) == {"alone", "with 1 encoding threads", "alone again"}, out
     assert all(t > 0 for t in times.values())
+
+
+def test_encode_times_every_place_a_body_is_built():
+    out = _run("bench_encode.py", "--views", "2", "--resolution", "32", "32", "--repeat", "3", "--held", "2").stdout
+    times = {m.group(1): float(m.group(2)) for m in re.finditer(r"^(new memory|new exchange file|arena span|plain copy)"
+                                                                   r"[^:]*: ([\d.]+)$", out, re.M)}
+    assert set(times) == {"new memory", "new exchange file", "arena span", "plain copy"}, out
+    assert all(t > 0 for t in times.values())
