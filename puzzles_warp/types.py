@@ -149,6 +149,10 @@ class Clip:
     def __len__(self) -> int:
         return len(self.views)
 
+    def __getstate__(self) -> dict:
+        # A copy or an unpickled clip has its own view arrays, no longer slices of the batch's.
+        return {**self.__dict__, "_blocks": None, "_block_views": None}
+
     def stacked(self) -> dict[str, np.ndarray]:
         """Arrays stacked over views: rgb ``[M,H,W,3]``, depth ``[M,H,W]``, valid, K, camera_pose.
 

@@ -34,7 +34,8 @@ class BodyArena:
         nbytes: its size, rounded up to whole pages.
 
     Raises:
-        OSError: the memory cannot be had (the caller goes on without an arena).
+        OSError: the memory cannot be had (the caller goes on without an arena); AttributeError
+            where the platform has no memfd.
     """
 
     def __init__(self, nbytes: int):
@@ -49,6 +50,7 @@ class BodyArena:
             os.close(self.fd)
             raise
         self._free: list[list[int]] = [[0, self.size]]  # [offset, size], sorted by offset, never adjacent
+        self._live: dict[int, int] = {}  # offset -> length of every span given out
         self._lock = threading.Lock()
         self.used = 0
 
@@ -62,6 +64,7 @@ class BodyArena:
                         del self._free[i]
                     else:
                         self._free[i] = [off + need, size - need]
+                    self._live[off] = need
                     self.used += need
                     return off, need
         return None
@@ -70,6 +73,9 @@ class BodyArena:
         """Give a span from :meth:`alloc` back (twice, or a span it did not give, is a ValueError)."""
         offset, length = int(offset), int(length)
         with self._lock:
+            if self._live.get(offset) != length:
+                raise ValueError(f"span {offset}+{length} is not allocated")
+            del self._live[offset]
             free = self._free
             lo, hi = 0, len(free)
             while lo < hi:  # the first free span after this one
@@ -80,10 +86,6 @@ class BodyArena:
                     hi = mid
             prev = free[lo - 1] if lo else None
             nxt = free[lo] if lo < len(free) else None
-            if (length <= 0 or offset % PAGE or offset < 0 or offset + length > self.size
-                    or (prev is not None and prev[0] + prev[1] > offset)
-                    or (nxt is not None and offset + length > nxt[0])):
-                raise ValueError(f"span {offset}+{length} is not allocated")
             self.used -= length
             if prev is not None and prev[0] + prev[1] == offset:
                 prev[1] += length
@@ -122,7 +124,7 @@ def receive_arena(sock: socket.socket) -> mmap.mmap | None:
     Raises:
         ConnectionError: the peer sent something else, or closed the link.
     """
-    data, fds, _, _ = socket.recv_fds(sock, HELLO.size, 1, socket.MSG_WAITALL)
+    data, fds, _, _ = socket.recv_fds(sock, HELLO.size, 1, socket.MSG_WAITALL | getattr(socket, "MSG_CMSG_CLOEXEC", 0))
     try:
         if len(data) != HELLO.size:
             raise ConnectionError("the link closed before the pipeline worker's hello")
@@ -133,6 +135,8 @@ def receive_arena(sock: socket.socket) -> mmap.mmap | None:
             return None
         if not fds:
             raise ConnectionError("the pipeline worker's hello came without its arena")
+        if os.fstat(fds[0]).st_size < size:
+            raise ConnectionError("the pipeline worker's arena is smaller than its hello says")
         return mmap.mmap(fds[0], size, flags=mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0), prot=mmap.PROT_READ)
     finally:
         for fd in fds:

@@ -231,11 +231,13 @@ class _Pending:
     """In the batch a worker is running (counted in its load until answered)."""
 
 
-def answer(it: _Pending, value: Any = None, error: BaseException | None = None) -> None:
-    """Send a job's result or error to the event loop that awaits it (any thread)."""
+def answer(it: _Pending, value: Any = None, error: BaseException | None = None,
+           drop: Callable[[Any], None] | None = None) -> None:
+    """Send a job's result or error to the event loop that awaits it (any thread); ``drop(value)``
+    runs there instead if nobody awaits it any more."""
     it.answered = True
     try:
-        it.loop.call_soon_threadsafe(_settle, it.future, value, error)
+        it.loop.call_soon_threadsafe(_settle, it.future, value, error, drop)
     except RuntimeError:  # the event loop is closed: nobody waits any more
         pass
 
@@ -248,8 +250,11 @@ class _DeviceLost(Exception):
     """Raised inside a batch when the device itself failed (not the job); unwinds to ``_run``."""
 
 
-def _settle(fut: asyncio.Future, value: Any, error: BaseException | None) -> None:
+def _settle(fut: asyncio.Future, value: Any, error: BaseException | None,
+            drop: Callable[[Any], None] | None = None) -> None:
     if fut.done():
+        if drop is not None and error is None and value is not None:
+            drop(value)
         return
     if error is not None:
         fut.set_exception(error)
@@ -286,6 +291,9 @@ class ThreadExecutor(Executor):
             before it is answered (a pipeline worker process encodes the body there: on the one
             thread, encoding does not contend with the next batch's planning for the GIL). Its
             InputError is the job's 422; any other exception its 500.
+        drop_result: ``drop_result(result)``, run on the event loop for a finished result that
+            nobody awaits any more (its job was cancelled meanwhile): it releases what
+            ``finish_clip`` made for it (a pipeline worker's body).
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -295,8 +303,10 @@ class ThreadExecutor(Executor):
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
                  fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20,
                  still_stored: Callable[[str], bool] | None = None,
-                 finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None):
+                 finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None,
+                 drop_result: Callable[[ClipResult], None] | None = None):
         self._device_arg = device
+        self._drop_result = drop_result
         self._still_stored = still_stored
         self._finish_clip = finish_clip
         self._pinned_idle_bytes = int(pinned_idle_bytes)
@@ -400,7 +410,13 @@ class ThreadExecutor(Executor):
             raise ApiError(503, f"the worker on {self.device} has stopped: {self._failure or 'shut down'}",
                            code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None
         # If the awaiting request is cancelled, so is the future: the worker then skips the job.
-        return await item.future
+        try:
+            return await item.future
+        except asyncio.CancelledError:
+            fut = item.future  # its result may have come just before the cancellation
+            if self._drop_result is not None and fut.done() and not fut.cancelled() and fut.exception() is None:
+                self._drop_result(fut.result())
+            raise
 
     def enqueue(self, item: _Pending, *, bounded: bool) -> None:
         """Queue a pending job (any thread).
@@ -762,7 +778,7 @@ class ThreadExecutor(Executor):
 
     def _resolve(self, it: _Pending, value: Any) -> None:
         self._finish(it)
-        answer(it, value)
+        answer(it, value, drop=self._drop_result if isinstance(value, ClipResult) else None)
 
     def _fail(self, it: _Pending, error: BaseException) -> None:
         self._finish(it)

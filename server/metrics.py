@@ -75,6 +75,8 @@ class Metrics:
         self.arena_bytes = Gauge("puzzles_warp_body_arena_bytes",
                                  "Bytes of the pipeline workers' body arenas held by bodies not yet copied out",
                                  registry=r, multiprocess_mode="livesum")
+        self.arena_bodies = Counter("puzzles_warp_body_arena_bodies",
+                                    "Clip bodies a pipeline worker built in its body arena", registry=r)
         self.body_files = Counter("puzzles_warp_body_files",
                                   "Clip bodies a pipeline worker sent through a file because its arena had no room",
                                   registry=r)

@@ -31,8 +31,8 @@ from puzzles_warp.types import MAX_SIDE
 from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
-from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, error_doc, no_room, pack, read_doc,
-                   take_file, unlink_quietly, write_file)
+from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, no_room, pack,
+                   read_doc, take_file, unlink_quietly, write_file)
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
@@ -82,16 +82,17 @@ class PipelineWorker:
             queue_size=settings.queue_size, max_batch=settings.max_batch, batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
-            finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body))
+            finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body)
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         self._params: dict[str, ClipParams] = {}
         self._unclaimed: dict[str | tuple, float] = {}
-        """Bodies written on the worker thread that no job has picked up yet (path or span: when)."""
+        """Body files written on the worker thread that no job has picked up yet, and arena spans of
+        links this worker dropped (path or span: when); removed after :data:`UNCLAIMED_S`."""
         self.arena: BodyArena | None = None
         if settings.body_arena_mb:
             try:
                 self.arena = BodyArena(settings.body_arena_mb << 20)
-            except OSError as e:
+            except (OSError, AttributeError) as e:  # (no memfd on this platform)
                 log.warning("pipeline worker %d: no body arena (%s); bodies go through files", index, e)
         self._arena_full_warned = -ARENA_FULL_WARN_S
         if self.arena is not None:
@@ -173,13 +174,26 @@ class PipelineWorker:
             await asyncio.sleep(0.02 if not told else METRICS_REFRESH_S)
 
     def _sweep(self) -> None:
-        """Remove bodies whose request went away while its clip was made (the job was cancelled after
-        the worker thread wrote the file, so nobody claims it)."""
+        """A backstop: remove body files nobody claimed (a job whose result was dropped has its body
+        removed at once, :meth:`_drop_body`), and free the spans of links this worker dropped."""
         old = time.monotonic() - UNCLAIMED_S
         for where, made in list(self._unclaimed.items()):
             if made < old:
                 self._unclaimed.pop(where, None)
-                self._discard(where)
+                try:
+                    self._discard(where)
+                except ValueError:  # a span already back: never worth stopping the reports for
+                    log.exception("pipeline worker %d: sweeping %s", self.index, where)
+
+    def _drop_body(self, result) -> None:
+        """The executor's ``drop_result``: a finished clip whose job was cancelled meanwhile."""
+        if result.body_span is not None:
+            self.arena.free(*result.body_span[:2])
+            result.body_span = None
+        elif result.body_path is not None:
+            self._unclaimed.pop(result.body_path, None)
+            unlink_quietly(result.body_path)
+            result.body_path = None
 
     def _discard(self, where: str | tuple) -> None:
         """Remove a body nobody will read: unlink its file or free its span."""
@@ -213,16 +227,24 @@ class PipelineWorker:
                 task = asyncio.ensure_future(self._job(doc, writer, spans))
                 tasks[job_id] = task
                 task.add_done_callback(lambda _, job_id=job_id: tasks.pop(job_id, None))
-        except (asyncio.IncompleteReadError, ConnectionError, OSError, ValueError, KeyError, TypeError, IndexError):
-            pass  # the HTTP process closed its link (or died): nobody waits for its jobs any more
+        except (asyncio.IncompleteReadError, ConnectionResetError, BrokenPipeError):
+            peer_closed = True  # the HTTP process closed its link (or died): nobody waits for its jobs any more
+        except (ProtocolError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            log.error("pipeline worker %d: dropping a link that sent a bad frame (%s: %s)", self.index,
+                      type(e).__name__, e)
+            peer_closed = False
         finally:
             for task in list(tasks.values()):
                 task.cancel()
             writer.close()
-            # Its reads are over (it copies a body out before it reads the next answer).
+        if peer_closed:  # its reads are over (it copies a body out before it reads the next answer)
             for span in spans:
                 self.arena.free(*span)
-            spans.clear()
+        else:  # it may still read the answers it has: free their spans later
+            now = time.monotonic()
+            for span in spans:
+                self._unclaimed[span] = now
+        spans.clear()
 
     def _hello(self, writer: asyncio.StreamWriter) -> None:
         """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""
@@ -284,7 +306,6 @@ class PipelineWorker:
                           "encode_s": result.encode_s, "batch": result.batch_size, "device": result.device}
                 if result.body_span is not None:
                     body_span = result.body_span
-                    self._unclaimed.pop(body_span[:2], None)
                     answer["arena"] = list(body_span)
                 else:
                     body_path = result.body_path
@@ -295,10 +316,8 @@ class PipelineWorker:
         except InputError as e:
             answer = error_doc(job_id, from_input_error(e))
         except asyncio.CancelledError:
-            if body_path is not None:
+            if body_path is not None:  # (a contact sheet being encoded; a span is never awaited past)
                 unlink_quietly(body_path)
-            if body_span is not None:
-                self.arena.free(*body_span[:2])
             raise
         except Exception as e:
             log.exception("pipeline worker %d: job %s failed", self.index, doc.get("op"))
@@ -363,8 +382,9 @@ class PipelineWorker:
         nbytes = body.nbytes
         body.release()
         (span,) = taken
-        self._unclaimed[span] = time.monotonic()
+        # Claimed by its job (_job) or, when that was cancelled meanwhile, freed by _drop_body.
         result.body_span = (span[0], span[1], nbytes)
+        self.metrics.arena_bodies.inc()
         return True
 
     @staticmethod

@@ -109,6 +109,10 @@ def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
     return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS))
 
 
+class ProtocolError(ConnectionError):
+    """The other end of a link sent something that is not a frame of ours (the link is dropped)."""
+
+
 def pack(doc: dict) -> bytes:
     data = json.dumps(doc, separators=(",", ":")).encode()
     return _LEN.pack(len(data)) + data
@@ -118,7 +122,7 @@ async def read_doc(reader: asyncio.StreamReader) -> dict:
     """The next frame of a link. Raises ``asyncio.IncompleteReadError`` at EOF."""
     (n,) = _LEN.unpack(await reader.readexactly(_LEN.size))
     if n > MAX_FRAME_BYTES:
-        raise ConnectionError(f"a link frame of {n} bytes")
+        raise ProtocolError(f"a link frame of {n} bytes")
     return json.loads(await reader.readexactly(n))
 
 
@@ -285,12 +289,19 @@ class PoolExecutor(Executor):
     async def _maintain(self, link: _Link) -> None:
         """Keep the link up: connect, read answers until it breaks, fail what was sent on it, retry."""
         announced = False
+        complaint = None
         while not self._closing:
             try:
                 sock, arena = await asyncio.to_thread(_connect, link.path)
-            except (OSError, ConnectionError):
+            except (OSError, ConnectionError) as e:
+                # Nobody listening yet (a worker starting or being replaced) is the normal case;
+                # anything else is said once, until it changes.
+                if not isinstance(e, (FileNotFoundError, ConnectionRefusedError)) and str(e) != complaint:
+                    complaint = str(e)
+                    log.warning("pipeline worker %d: cannot link (%s: %s); retrying", link.index, type(e).__name__, e)
                 await asyncio.sleep(RECONNECT_S)
                 continue
+            complaint = None
             try:
                 reader, writer = await asyncio.open_unix_connection(sock=sock)
             except BaseException:
@@ -311,6 +322,8 @@ class PoolExecutor(Executor):
                         # Copied out at once (a plain memory copy, ~0.2 ms for 2.8 MB), so the span
                         # goes back before the next answer is read.
                         off, length, nbytes = (int(x) for x in span)
+                        if link.arena is None or not 0 <= off < off + nbytes <= min(off + length, len(link.arena)):
+                            raise ProtocolError(f"an answer names the span {span} of an arena it did not send")
                         if fut is not None and not fut.done():
                             doc["body"] = link.arena[off:off + nbytes]
                         writer.write(pack({"op": "free", "span": [off, length]}))

@@ -265,3 +265,18 @@ def test_pipeline_clip_stacks_without_a_copy_until_a_view_array_is_replaced():
     t = clip.stacked()
     assert not np.shares_memory(t["depth"], s["depth"]) and t["depth"][1, 0, 0] == 123.0
     np.testing.assert_array_equal(t["rgb"], s["rgb"])
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_pipeline_clip_stacks_its_own_views(how):
+    import copy
+    import pickle
+
+    from puzzles_warp import Augmentor, ClipParams
+    from puzzles_warp.samples import sample_frames
+
+    aug = Augmentor("cpu")
+    clip = aug.scene_clips(aug.scene(sample_frames(1, 48, 64)), ClipParams(num_views=2, resolution=(16, 24)), [3])[0]
+    twin = copy.deepcopy(clip) if how == "deepcopy" else pickle.loads(pickle.dumps(clip))
+    twin.views[0].rgb[...] = 7  # in place, in the copy only
+    assert np.all(twin.stacked()["rgb"][0] == 7) and not np.all(clip.stacked()["rgb"][0] == 7)

@@ -32,6 +32,15 @@ def test_freeing_a_span_twice_or_one_never_given_is_refused():
         with pytest.raises(ValueError):
             arena.free(*bad)
     assert arena.used == 0
+    # Only a span exactly as given: not two neighbours at once, nor a part of one.
+    a, b = arena.alloc(PAGE), arena.alloc(2 * PAGE)
+    for bad in ((0, 3 * PAGE), (PAGE, PAGE), (2 * PAGE, PAGE)):
+        with pytest.raises(ValueError):
+            arena.free(*bad)
+    assert arena.used == 3 * PAGE
+    arena.free(*a)
+    arena.free(*b)
+    assert arena.used == 0
     arena.close()
 
 

@@ -106,6 +106,7 @@ def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(ser
         time.sleep(0.2)
     assert h.metric(text, "puzzles_warp_body_arena_bytes") == 0
     assert h.metric(text, "puzzles_warp_body_files_total") == 0
+    assert h.metric(text, "puzzles_warp_body_arena_bodies_total") >= len(seeds)
 
 
 def test_encodings_travel_to_the_workers(server, fresh, h, frames1):

@@ -179,3 +179,87 @@ def test_a_body_the_arena_has_no_room_for_goes_through_a_file(tmp_path):
     assert large.body_span is None and pool.take_file(large.body_path) == large_bytes
     worker._discard(small.body_span[:2])
     assert worker.arena.used == 0
+
+
+def test_a_body_made_for_a_job_cancelled_meanwhile_is_freed_at_once(tmp_path):
+    # The request goes away while its clip is being encoded: the span must come back without
+    # waiting for the sweep (which never frees spans a job may still claim).
+    import threading
+    import time
+
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", warmup=False)
+    worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    encoding = threading.Event()
+    finish = worker.executor._finish_clip
+
+    def slow_finish(job, result):
+        encoding.set()
+        time.sleep(0.3)
+        return finish(job, result)
+
+    worker.executor._finish_clip = slow_finish
+    frames = sample_frames(1, 48, 64)
+    sid = codec.scene_id(frames)
+    worker.store.save(sid, frames)
+
+    async def go():
+        worker.executor.start()
+        job = ClipJob(sid, ClipParams(num_views=2, resolution=(32, 32)), 0, time.monotonic() + 60, encoding=ClipEncoding())
+        task = asyncio.ensure_future(worker.executor.submit(job))
+        while not encoding.is_set():
+            await asyncio.sleep(0.01)
+        task.cancel()  # while the worker thread encodes
+        for _ in range(100):
+            await asyncio.sleep(0.02)
+            if worker.metrics.registry.get_sample_value("puzzles_warp_body_arena_bodies_total") == 1:
+                break
+        await asyncio.sleep(0.05)  # the answer reaches the loop and is dropped there
+        await worker.executor.close(10)
+
+    asyncio.run(go())
+    assert worker.metrics.registry.get_sample_value("puzzles_warp_body_arena_bodies_total") == 1
+    assert worker.arena.used == 0 and not worker._unclaimed
+
+
+def test_a_link_that_sends_a_bad_frame_keeps_its_spans_until_the_sweep(tmp_path, monkeypatch):
+    # The worker drops the link, but the HTTP process may still read the answers it has: their
+    # spans are freed only by the sweep, later.
+    import time
+
+    from puzzles_warp.server import pipeline_worker
+
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", warmup=False)
+    worker = PipelineWorker(settings, 0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    frames = sample_frames(1, 48, 64)
+    sid = codec.scene_id(frames)
+    worker.store.save(sid, frames)
+    path = str(exchange / "link.sock")
+
+    async def go():
+        worker.executor.start()
+        server = await asyncio.start_unix_server(worker._connection, path)
+        sock, arena = await asyncio.to_thread(pool._connect, path)
+        reader, writer = await asyncio.open_unix_connection(sock=sock)
+        writer.write(pool.pack({"id": 1, "op": "clip", "scene": sid, "deadline": time.monotonic() + 60,
+                                "enqueued": time.monotonic(), "params": ClipParams(num_views=2, resolution=(32, 32))
+                                .model_dump_json(), "seed": 4, "cache": True, "enc": ClipEncoding().to_wire()}))
+        answer = await asyncio.wait_for(pool.read_doc(reader), 30)
+        writer.write((pool.MAX_FRAME_BYTES + 1).to_bytes(4, "little"))  # not a frame of ours
+        assert await reader.read() == b""  # the worker closed the link
+        held = worker.arena.used
+        body = arena[answer["arena"][0]:answer["arena"][0] + answer["arena"][2]]  # still readable
+        arena.close()
+        writer.close()
+        server.close()
+        await worker.executor.close(10)
+        return held, body
+
+    held, body = asyncio.run(go())
+    assert held > 0 and codec.decode_clip(body).meta["seed"] == 4
+    monkeypatch.setattr(pipeline_worker, "UNCLAIMED_S", 0.0)
+    worker._sweep()
+    assert worker.arena.used == 0 and not worker._unclaimed
