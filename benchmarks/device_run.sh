@@ -47,6 +47,10 @@ case ",$steps," in *,loadtest,*)
     --frame-size 480 640 --views 8 --resolution 224 224 \
     --json "$OUT/loadtest.json" 2>&1 | tail -20 | tee "$OUT/loadtest.txt";;
 esac
+case ",$steps," in *,floors,*)
+  python3 benchmarks/bench_floors.py --connections ${CONNECTIONS:-1,4,8} --json "$OUT/floors.json" 2>&1 | grep -v "^Module\|^Warp" \
+    | tee "$OUT/floors.txt";;
+esac
 case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
