@@ -31,8 +31,8 @@ from puzzles_warp.types import MAX_SIDE
 from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
-from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, no_room, pack,
-                   read_doc, take_file, unlink_quietly, write_file)
+from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, labels_workers, no_room,
+                   pack, read_doc, take_file, unlink_quietly, write_file)
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
@@ -76,14 +76,22 @@ class PipelineWorker:
         self.conn = conn
         self.store = SceneStore(settings.store, clean=False)
         devices = settings.resolved_devices()
-        self.metrics = Metrics(multiprocess=multiprocess_metrics(settings))
+        if labels_workers(settings):  # labelled by pipeline worker (index) and its device
+            names = [str(devices[i % len(devices)]) for i in range(handles.count)]
+            self.metrics = Metrics(names, multiprocess=multiprocess_metrics(settings))
+            recorder = self.metrics.for_worker(index)
+        else:
+            self.metrics = recorder = Metrics(multiprocess=multiprocess_metrics(settings))
         self.executor = ThreadExecutor(
-            devices[index % len(devices)], metrics=self.metrics, loader=self._load, still_stored=self.store.exists,
+            devices[index % len(devices)], metrics=recorder, loader=self._load, still_stored=self.store.exists,
             queue_size=settings.queue_size, max_batch=settings.max_batch, batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
             finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body)
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
+        if self.metrics.per_device:
+            self.metrics.bind_worker(index, self.executor.queue_depth, self.executor.resident,
+                                     lambda: self.executor.healthy)
         self._params: dict[str, ClipParams] = {}
         self._unclaimed: dict[str | tuple, float] = {}
         """Body files written on the worker thread that no job has picked up yet, and arena spans of

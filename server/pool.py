@@ -109,6 +109,22 @@ def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
     return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS))
 
 
+def labels_workers(settings) -> bool:
+    """Whether the pipeline workers' per-device metrics carry ``worker`` and ``device`` labels: when
+    ``--devices`` lists several devices or is ``all``, as a process with several devices labels its
+    workers. Decided from the setting as given, so that the HTTP processes, which never start Warp,
+    agree with the workers without resolving ``all``."""
+    return settings.devices is not None and (settings.devices == "all" or "," in settings.devices)
+
+
+def http_metrics(settings, multiprocess: bool):
+    """The metrics of an HTTP process of the pipeline-worker layout: the same names and labels as
+    the workers' (it records only the request metrics)."""
+    from .metrics import Metrics
+
+    return Metrics([] if labels_workers(settings) else None, multiprocess=multiprocess)
+
+
 class ProtocolError(ConnectionError):
     """The other end of a link sent something that is not a frame of ours (the link is dropped)."""
 

@@ -100,13 +100,12 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=N
     executor = None
     if pool is not None:
         from .app import multiprocess_metrics
-        from .metrics import Metrics
-        from .pool import PoolExecutor
+        from .pool import PoolExecutor, http_metrics
         from .store import SceneStore
 
         executor = PoolExecutor(pool, SceneStore(settings.store, clean=False), queue_size=settings.queue_size,
                                 retry_after_s=settings.retry_after_s,
-                                metrics=Metrics(multiprocess=multiprocess_metrics(settings)))
+                                metrics=http_metrics(settings, multiprocess_metrics(settings)))
     server = build_server(settings, executor=executor)
     if server is None:
         sys.exit(2)

@@ -51,6 +51,20 @@ def _pipeline_pids(server) -> dict[int, int]:
     return pids
 
 
+def _clips_at_once(url: str, h, frames, seeds) -> list[httpx.Response]:
+    """Upload ``frames``, then ask for a clip of each seed, 8 requests at a time, each on its own
+    connection."""
+    with httpx.Client(base_url=url, headers=h.AUTH, timeout=60) as c:
+        sid = h.upload(c, frames).json()["id"]
+
+    def one(seed):
+        with httpx.Client(base_url=url, headers=h.AUTH, timeout=60) as c:
+            return h.clip_request(c, sid, seed, PARAMS)
+
+    with ThreadPoolExecutor(8) as pool:
+        return list(pool.map(one, seeds))
+
+
 def _reference(frames, seed: int, scene_id: str) -> bytes:
     """The clip made in this process, as one serving process would make it."""
     aug = Augmentor("cpu")
@@ -228,15 +242,8 @@ def test_a_full_queue_is_answered_429(h, frames1):
                          env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
     proc.start()
     try:
-        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
-            sid = h.upload(c, frames1).json()["id"]
-
-        def one(seed):
-            with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
-                return h.clip_request(c, sid, seed, PARAMS)
-
-        with ThreadPoolExecutor(6) as pool:
-            answers = list(pool.map(one, range(6)))
+        answers = _clips_at_once(proc.url, h, frames1, range(6))
+        sid = codec.scene_id(frames1)
         codes = sorted(r.status_code for r in answers)
         assert 200 in codes and 429 in codes and set(codes) <= {200, 429}, codes
         for r in answers:
@@ -247,6 +254,29 @@ def test_a_full_queue_is_answered_429(h, frames1):
             assert h.clip_request(c, sid, 9, PARAMS).status_code == 200
     finally:
         proc.close()
+
+
+def test_with_several_devices_the_workers_metrics_are_labelled_by_worker_and_device(h, frames1):
+    proc = ServerProcess(["--devices", "cpu,cpu", "--http-workers", "2", "--pipeline-workers", "2",
+                          "--batch-window-ms", "5"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
+    proc.start()
+    try:
+        answers = _clips_at_once(proc.url, h, frames1, range(16))
+        assert all(r.status_code == 200 for r in answers)
+        served = {r.headers["x-worker"] for r in answers}
+        time.sleep(1.2)  # the workers publish their gauges every half second
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            text = c.get("/metrics").text
+    finally:
+        proc.close()
+    ok = {m.group(1): float(m.group(2)) for m in re.finditer(
+        r'^puzzles_warp_jobs_total\{device="cpu",outcome="ok",worker="(\d)"\} ([\d.e+]+)$', text, re.M)}
+    assert set(ok) == served and sum(ok.values()) == 16 + 1, ok  # (one job prepared the upload's scene)
+    for name in ("puzzles_warp_queue_depth", "puzzles_warp_batch_size_count", "puzzles_warp_compute_seconds_count",
+                 "puzzles_warp_worker_healthy"):
+        assert re.search(rf'^{name}\{{device="cpu",worker="\d"\}} ', text, re.M), name
+        assert not re.search(rf"^{name} ", text, re.M), name  # no unlabelled series beside them
+    assert re.search(r'^puzzles_warp_worker_healthy\{device="cpu",worker="0"\} 1\.0$', text, re.M)
 
 
 def test_pipeline_worker_settings():
