@@ -173,6 +173,11 @@ class Executor(abc.ABC):
         """Per-worker state of an executor with several workers; ``None`` for a single worker."""
         return None
 
+    async def residency(self, scene_id: str) -> tuple[bool, int | None] | None:
+        """For an executor whose scenes are resident in other processes (the pipeline workers):
+        whether one of them holds the scene, and its device bytes. None: :meth:`scene_info` says it."""
+        return None
+
     residency_is_storage = False
     """``has_scene`` asks the shared store itself (the pipeline workers' pool), so a copy it reports
     cannot outlive a DELETE's removal of the file, and needs no second look at the store."""

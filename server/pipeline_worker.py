@@ -232,6 +232,11 @@ class PipelineWorker:
                     if task is not None:
                         task.cancel()
                     continue
+                if op == "info":  # a scene summary: is it resident here?
+                    info = self.executor.scene_info(str(doc["scene"]))
+                    writer.write(pack({"id": job_id, "ok": True, "resident": info is not None,
+                                       "device_bytes": None if info is None else info.device_bytes}))
+                    continue
                 task = asyncio.ensure_future(self._job(doc, writer, spans))
                 tasks[job_id] = task
                 task.add_done_callback(lambda _, job_id=job_id: tasks.pop(job_id, None))

@@ -65,6 +65,8 @@ MAX_FRAME_BYTES = 1 << 24
 """Largest control frame on a link (job and answer documents are a few hundred bytes)."""
 RECONNECT_S = 0.1
 """How often a broken or missing link is tried again."""
+INFO_TIMEOUT_S = 2.0
+"""How long a scene summary waits for each worker to say whether it holds the scene."""
 HELLO_TIMEOUT_S = 5.0
 """How long a new link waits for the worker's hello (it is sent as the connection is accepted)."""
 ANSWER_GRACE_S = 30.0
@@ -424,6 +426,26 @@ class PoolExecutor(Executor):
 
     def resident(self) -> tuple[int, int]:
         return 0, 0
+
+    async def residency(self, scene_id: str) -> tuple[bool, int | None]:
+        """Asks every linked worker (a worker that does not answer in time counts as not holding it)."""
+        answers = await asyncio.gather(*(self._ask(link, {"op": "info", "scene": scene_id})
+                                         for link in self.links if link.connected), return_exceptions=True)
+        for a in answers:
+            if isinstance(a, dict) and a.get("resident"):
+                return True, int(a["device_bytes"])
+        return False, None
+
+    async def _ask(self, link: _Link, doc: dict) -> dict:
+        self._next_id += 1
+        job_id = self._next_id
+        fut = asyncio.get_running_loop().create_future()
+        link.pending[job_id] = fut
+        try:
+            link.writer.write(pack({"id": job_id, **doc}))
+            return await asyncio.wait_for(fut, INFO_TIMEOUT_S)
+        finally:
+            link.pending.pop(job_id, None)
 
     residency_is_storage = True
 

@@ -127,6 +127,9 @@ async def get_scene(scene_id: str, service: Service = Depends(get_service)) -> J
     summary = await run_in_threadpool(service.summary, scene_id)
     if summary is None:
         raise ApiError(404, f"unknown scene {scene_id}", "scene_id", code="scene_not_found")
+    elsewhere = await service.executor.residency(scene_id)
+    if elsewhere is not None:  # the pipeline workers hold the scenes
+        summary["resident"], summary["device_bytes"] = elsewhere
     return JSONResponse(summary)
 
 

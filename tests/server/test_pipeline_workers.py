@@ -159,6 +159,13 @@ def test_upload_is_idempotent_and_delete_reaches_every_worker(server, fresh, h):
     # Both pipeline workers hold it after enough clips.
     made = {h.clip_request(fresh, sid, s, PARAMS).headers["x-worker"] for s in range(12)}
     assert made == {"0", "1"}
+    # Every HTTP process says so, not only the one that took the upload: it asks the workers.
+    summaries = [fresh.get(f"/v1/scenes/{sid}") for _ in range(8)]
+    assert len({r.headers["x-worker-pid"] for r in summaries}) == 2
+    for r in summaries:
+        body = r.json()
+        assert body["resident"] is True and body["device_bytes"] == first.json()["device_bytes"] > 0, body
+        assert (body["num_frames"], body["height"], body["width"], body["stored"]) == (1, 64, 96, True)
     assert fresh.delete(f"/v1/scenes/{sid}").status_code == 204
     for seed in range(6):  # both HTTP processes, both workers
         h.assert_error(h.clip_request(fresh, sid, seed, PARAMS), 404, code="scene_not_found")
