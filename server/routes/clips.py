@@ -10,8 +10,9 @@ event loop.
 
 from __future__ import annotations
 
+import asyncio
 import time
-from typing import Any, Literal
+from typing import Any, Awaitable, Literal
 
 from fastapi import APIRouter, Depends, Request, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
@@ -123,6 +124,39 @@ def encoding_of(req: ClipRequest, kind: str) -> ClipEncoding:
     return ClipEncoding(kind, req.depth_dtype, req.include_valid, req.include_pts3d)
 
 
+CLIENT_GONE = 499
+"""Status recorded (nginx's convention) for a request whose client disconnected before its clip was
+made; nobody reads it."""
+
+
+async def unless_disconnected(request: Request, work: Awaitable[ClipResult]) -> ClipResult:
+    """Await ``work``, cancelling it when the client disconnects meanwhile.
+
+    uvicorn does not cancel a handler whose client went away. Cancelled here, the job is skipped by
+    the executor if it is still queued (with pipeline workers a cancel frame tells the worker), so
+    a trainer that gives up on a slow server does not leave its work behind.
+    """
+    job = asyncio.ensure_future(work)
+    watcher = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait((job, watcher), return_when=asyncio.FIRST_COMPLETED)
+        if job.done():
+            return job.result()
+        job.cancel()
+        raise ApiError(CLIENT_GONE, "the client disconnected before its clip was made", None, code="client_closed")
+    finally:
+        watcher.cancel()
+        if not job.done():
+            job.cancel()
+
+
+async def _disconnected(request: Request) -> None:
+    # The body was read already: the next ASGI message is the disconnect (uvicorn sends it when the
+    # connection closes, or once the response is complete; by then this task is cancelled).
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
 async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding) -> Response:
     if result.body is not None:
         # Made and encoded by a pipeline worker process (--pipeline-workers), which timed it.
@@ -165,8 +199,8 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
         if frames is None:
             raise SceneNotFound(scene_id)
     enc = encoding_of(req, kind)
-    result = await service.executor.submit(ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True,
-                                                   encoding=enc))
+    result = await unless_disconnected(request, service.executor.submit(
+        ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True, encoding=enc)))
     return await respond(service, scene_id, result, enc)
 
 
@@ -198,7 +232,7 @@ async def one_shot_clip(request: Request, service: Service = Depends(get_service
         raise ApiError(422, "the one-shot request needs a 'request' JSON part", "request")
     req, params = parse_clip_request(parse_json(extras["request"].data, "request"), settings, prefix="request.")
     enc = encoding_of(req, kind)
-    result = await service.executor.submit(ClipJob(sid, params, req.seed, deadline, frames=frames, cache=False,
-                                                   encoding=enc))
+    result = await unless_disconnected(request, service.executor.submit(
+        ClipJob(sid, params, req.seed, deadline, frames=frames, cache=False, encoding=enc)))
     return await respond(service, sid, result, enc)
 

@@ -76,6 +76,33 @@ def test_expired_job_is_answered_504_without_computing(slow, slow_scene, h):
     assert compute(after) == compute(before) + 1, "only the first job was computed"
 
 
+def test_a_client_that_disconnects_while_queued_leaves_no_work_behind(slow, slow_scene, h):
+    # uvicorn does not cancel a handler whose client went away; the route watches for the
+    # disconnect and cancels the job, which the worker then skips.
+    host, port = slow.url.removeprefix("http://").split(":")
+    jobs = lambda t, outcome: float(next((l.split()[1] for l in t.splitlines()
+                                          if l.startswith(f'puzzles_warp_jobs_total{{outcome="{outcome}"}}')), 0))
+    with httpx.Client(base_url=slow.url, headers=h.AUTH, timeout=60) as c:
+        before = c.get("/metrics").text
+        with cf.ThreadPoolExecutor(1) as pool:
+            first = pool.submit(h.clip_request, c, slow_scene, 11)
+            time.sleep(0.2)  # the first job is in the worker now
+            body = b'{"seed": 12, "params": {"num_views": 2, "resolution": [32, 32]}}'
+            with socket.create_connection((host, int(port))) as s:
+                s.sendall(b"POST /v1/scenes/%s/clips HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer %s\r\n"
+                          b"Content-Type: application/json\r\nContent-Length: %d\r\n\r\n%s"
+                          % (slow_scene.encode(), h.TOKEN.encode(), len(body), body))
+                time.sleep(0.2)  # queued behind the first job
+            assert first.result().status_code == 200
+        time.sleep(DELAY_MS / 1000 + 0.3)  # past the moment the queued job would have run
+        after = c.get("/metrics").text
+        assert h.clip_request(c, slow_scene, 13).status_code == 200  # and the server carries on
+    assert jobs(after, "cancelled") == jobs(before, "cancelled") + 1
+    assert jobs(after, "ok") == jobs(before, "ok") + 1  # only the first was made
+    assert h.request_counts(after).get(("/v1/scenes/{scene_id}/clips", "POST", "499"), 0) == \
+        h.request_counts(before).get(("/v1/scenes/{scene_id}/clips", "POST", "499"), 0) + 1
+
+
 def test_client_retries_through_429_and_gets_the_same_clips(slow, slow_scene, frames1, h):
     """Four concurrent clients against a queue of one: all succeed after honouring Retry-After,
     with exactly the clips an in-process Augmentor makes for the same seeds."""
