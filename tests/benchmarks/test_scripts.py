@@ -90,3 +90,10 @@ def test_floors_measure_copy_loopback_and_launch(tmp_path):
     assert [r["floor"] for r in rows] == ["copy", "loopback", "loopback", "launch"]
     assert [r.get("connections") for r in rows[1:3]] == [1, 2] and rows[3]["device"] == "cpu"
     assert all(r["value"] > 0 for r in rows) and rows[1]["bodies_per_s"] > 0
+
+
+def test_count_warp_calls_tabulates_a_batch():
+    out = _run("count_warp_calls.py", "--batches", "1,2", "--views", "2", "--resolution", "32", "32").stdout
+    rows = re.findall(r"^\| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|$", out, re.M)
+    assert [r[0] for r in rows] == ["1", "2"], out
+    assert all(int(r[1]) > 0 for r in rows) and "kernels of the last batch:" in out

@@ -1,0 +1,56 @@
+"""Warp calls one batch of Image-to-Clips makes: kernel launches, arrays made from host data, other
+arrays, and copies. Each costs tens of microseconds of Python whatever the batch size, so together
+they are the fixed host cost of a batch (benchmarks/NOTES.md, the service).
+
+    python benchmarks/count_warp_calls.py [--device cpu] [--batches 1,5,16]
+"""
+import argparse
+import collections
+
+import warp as wp
+
+from puzzles_warp import Augmentor, ClipParams
+from puzzles_warp.samples import sample_frames
+
+ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+ap.add_argument("--device", default="cpu")
+ap.add_argument("--batches", default="1,5,16")
+ap.add_argument("--views", type=int, default=8)
+ap.add_argument("--resolution", type=int, nargs=2, default=(224, 224))
+args = ap.parse_args()
+
+aug = Augmentor(args.device)
+scene = aug.scene(sample_frames(1, 480, 640))
+params = ClipParams(num_views=args.views, resolution=tuple(args.resolution))
+aug.scene_clips(scene, params, [0, 1])  # compile and warm up before counting
+
+counts: collections.Counter = collections.Counter()
+launch, copy, init = wp.launch, wp.copy, wp.array.__init__
+
+
+def counted_launch(kernel, *a, **k):
+    counts["launches"] += 1
+    counts["kernel " + getattr(kernel, "key", str(kernel))] += 1
+    return launch(kernel, *a, **k)
+
+
+def counted_copy(*a, **k):
+    counts["copies"] += 1
+    return copy(*a, **k)
+
+
+def counted_init(self, *a, **k):
+    data = k.get("data", a[0] if a else None)
+    counts["arrays from host data" if data is not None and not isinstance(data, wp.array) else "other arrays"] += 1
+    return init(self, *a, **k)
+
+
+wp.launch, wp.copy, wp.array.__init__ = counted_launch, counted_copy, counted_init
+print(f"device {aug.device}, {args.views} views of {args.resolution[0]}x{args.resolution[1]} from 640x480")
+print("| batch | launches | arrays from host data | other arrays | copies |")
+print("|---|---|---|---|---|")
+for b in [int(x) for x in args.batches.split(",")]:
+    counts.clear()
+    aug.scene_clips(scene, params, list(range(100, 100 + b)))
+    print(f"| {b} | {counts['launches']} | {counts['arrays from host data']} | {counts['other arrays']} | {counts['copies']} |")
+print("kernels of the last batch:", ", ".join(f"{k[7:]} {v}" for k, v in sorted(counts.items()) if k.startswith("kernel ")))
