@@ -51,6 +51,10 @@ case ",$steps," in *,floors,*)
   python3 benchmarks/bench_floors.py --connections ${CONNECTIONS:-1,4,8} --json "$OUT/floors.json" 2>&1 | grep -v "^Module\|^Warp" \
     | tee "$OUT/floors.txt";;
 esac
+case ",$steps," in *,count,*)
+  python3 benchmarks/count_warp_calls.py --device cuda:0 --batches ${BATCHES:-1,5,16,64} 2>&1 | grep -v "^Module\|^Warp" \
+    | tee "$OUT/count_warp_calls.txt";;
+esac
 case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
