@@ -247,6 +247,9 @@ class _Link:
         self.arena: mmap.mmap | None = None
         """The worker's body arena, mapped read-only (None: it sends every body as a file)."""
         self.pending: dict[int, asyncio.Future] = {}
+        """Jobs sent on the link and not answered yet (this process's load on the worker)."""
+        self.asks: dict[int, asyncio.Future] = {}
+        """Questions sent on it (scene summaries): answered like jobs, but no load."""
         self.task: asyncio.Task | None = None
 
     @property
@@ -334,7 +337,7 @@ class PoolExecutor(Executor):
             try:
                 while True:
                     doc = await read_doc(reader)
-                    fut = link.pending.pop(int(doc["id"]), None)
+                    fut = link.pending.pop(int(doc["id"]), None) or link.asks.pop(int(doc["id"]), None)
                     span = doc.get("arena")
                     if span is not None:
                         # Copied out at once (a plain memory copy, ~0.2 ms for 2.8 MB), so the span
@@ -380,7 +383,8 @@ class PoolExecutor(Executor):
 
     def _fail_all(self, link: _Link, error: ApiError) -> None:
         pending, link.pending = link.pending, {}
-        for fut in pending.values():
+        asks, link.asks = link.asks, {}
+        for fut in [*pending.values(), *asks.values()]:
             if not fut.done():
                 fut.set_exception(error)
 
@@ -440,12 +444,12 @@ class PoolExecutor(Executor):
         self._next_id += 1
         job_id = self._next_id
         fut = asyncio.get_running_loop().create_future()
-        link.pending[job_id] = fut
+        link.asks[job_id] = fut
         try:
             link.writer.write(pack({"id": job_id, **doc}))
             return await asyncio.wait_for(fut, INFO_TIMEOUT_S)
         finally:
-            link.pending.pop(job_id, None)
+            link.asks.pop(job_id, None)
 
     residency_is_storage = True
 

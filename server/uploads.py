@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 from python_multipart.multipart import MultipartParser, parse_options_header
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
 from puzzles_warp import codec
 from puzzles_warp.errors import InputError
@@ -73,13 +73,25 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise _too_large(limit)
     chunks: list[bytes] = []
     size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise _too_large(limit)
-        if chunk:
-            chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise _too_large(limit)
+            if chunk:
+                chunks.append(chunk)
+    except ClientDisconnect:
+        raise client_gone("before its request body arrived") from None
     return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+
+CLIENT_GONE = 499
+"""Status recorded (nginx's convention) for a request whose client disconnected before it was
+answered; nobody reads it."""
+
+
+def client_gone(when: str) -> ApiError:
+    return ApiError(CLIENT_GONE, f"the client disconnected {when}", None, code="client_closed")
 
 
 def _too_large(limit: int) -> ApiError:

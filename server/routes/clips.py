@@ -27,7 +27,7 @@ from ..errors import ApiError, Draining, SceneNotFound, from_input_error
 from ..encoding import PNG, ClipEncoding, encode_body
 from ..executor import ClipJob, ClipResult
 from ..settings import Settings
-from ..uploads import JSON_TYPES, parse_json, read_body, require_media_type
+from ..uploads import JSON_TYPES, client_gone, parse_json, read_body, require_media_type
 from .scenes import ERROR_RESPONSES, decode_upload
 
 router = APIRouter(tags=["clips"])
@@ -124,11 +124,6 @@ def encoding_of(req: ClipRequest, kind: str) -> ClipEncoding:
     return ClipEncoding(kind, req.depth_dtype, req.include_valid, req.include_pts3d)
 
 
-CLIENT_GONE = 499
-"""Status recorded (nginx's convention) for a request whose client disconnected before its clip was
-made; nobody reads it."""
-
-
 async def unless_disconnected(request: Request, work: Awaitable[ClipResult]) -> ClipResult:
     """Await ``work``, cancelling it when the client disconnects meanwhile.
 
@@ -143,7 +138,10 @@ async def unless_disconnected(request: Request, work: Awaitable[ClipResult]) -> 
         if job.done():
             return job.result()
         job.cancel()
-        raise ApiError(CLIENT_GONE, "the client disconnected before its clip was made", None, code="client_closed")
+        # An answer that came in the same loop step may still win over the cancellation: it is
+        # nobody's now, so take it off the task (else asyncio logs it as never retrieved).
+        job.add_done_callback(lambda t: t.cancelled() or t.exception())
+        raise client_gone("before its clip was made")
     finally:
         watcher.cancel()
         if not job.done():

@@ -103,6 +103,24 @@ def test_a_client_that_disconnects_while_queued_leaves_no_work_behind(slow, slow
         h.request_counts(before).get(("/v1/scenes/{scene_id}/clips", "POST", "499"), 0) + 1
 
 
+def test_a_client_that_disconnects_while_sending_its_body_is_a_499_not_a_500(slow, slow_scene, h):
+    host, port = slow.url.removeprefix("http://").split(":")
+    route = ("/v1/scenes/{scene_id}/clips", "POST")
+    with httpx.Client(base_url=slow.url, headers=h.AUTH, timeout=60) as c:
+        before = h.request_counts(c.get("/metrics").text)
+        with socket.create_connection((host, int(port))) as s:
+            s.sendall(b"POST /v1/scenes/%s/clips HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer %s\r\n"
+                      b"Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{\"seed\": 1"
+                      % (slow_scene.encode(), h.TOKEN.encode()))
+            time.sleep(0.2)  # the handler is reading the body
+        time.sleep(0.3)
+        after = h.request_counts(c.get("/metrics").text)
+        assert c.get("/healthz").status_code == 200
+    assert after.get((*route, "500"), 0) == before.get((*route, "500"), 0)
+    assert after.get((*route, "499"), 0) == before.get((*route, "499"), 0) + 1
+    assert "Exception in ASGI application" not in slow.log() and "ClientDisconnect" not in slow.log()
+
+
 def test_client_retries_through_429_and_gets_the_same_clips(slow, slow_scene, frames1, h):
     """Four concurrent clients against a queue of one: all succeed after honouring Retry-After,
     with exactly the clips an in-process Augmentor makes for the same seeds."""
