@@ -290,6 +290,16 @@ class PoolExecutor(Executor):
         for link in self.links:
             if link.task is None:
                 link.task = asyncio.ensure_future(self._maintain(link))
+        if self.metrics is not None and self.metrics.per_device:
+            self.metrics.add_refresher(self._publish_health)
+
+    def _publish_health(self) -> None:
+        """``puzzles_warp_worker_healthy`` of every pipeline worker as this process sees its slot, so
+        that a dead worker reads 0 (its own series goes with it) until its replacement runs."""
+        for i in range(len(self.links)):
+            device = self.handles.device(i)
+            if device:  # (named by the worker once it started: the label the worker uses too)
+                self.metrics.worker_healthy.labels(str(i), device).set(1.0 if self._state(i) in (STARTING, READY) else 0.0)
 
     def begin_drain(self) -> None:
         self._draining = True

@@ -263,3 +263,27 @@ def test_a_link_that_sends_a_bad_frame_keeps_its_spans_until_the_sweep(tmp_path,
     monkeypatch.setattr(pipeline_worker, "UNCLAIMED_S", 0.0)
     worker._sweep()
     assert worker.arena.used == 0 and not worker._unclaimed
+
+
+def test_http_processes_publish_each_pipeline_workers_health_from_its_slot(tmp_path):
+    # With labelled metrics, a dead worker's own series goes with it; the HTTP processes' 0 stays.
+    from puzzles_warp.server.store import SceneStore
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 3, str(tmp_path))
+    handles.set_device(0, "cuda:0")
+    handles.set_device(1, "cuda:1")  # worker 2 never started: no device name, no series yet
+    handles.status[0], handles.status[1] = pool.READY, pool.EXITED
+    settings = Settings(store=tmp_path / "store", pipeline_workers=3, devices="cuda:0,cuda:1")
+    metrics = pool.http_metrics(settings, multiprocess=False)
+    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"), metrics=metrics)
+
+    async def go():
+        executor.start()
+        text = metrics.exposition().decode()
+        await executor.close(0)
+        return text
+
+    text = asyncio.run(go())
+    assert 'puzzles_warp_worker_healthy{device="cuda:0",worker="0"} 1.0' in text
+    assert 'puzzles_warp_worker_healthy{device="cuda:1",worker="1"} 0.0' in text
+    assert 'worker="2"' not in text
