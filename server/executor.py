@@ -436,10 +436,20 @@ class ThreadExecutor(Executor):
         with self._cond:
             if self._gone:
                 raise WorkerGone(self.index)
-            if bounded and len(self._queue) >= self.queue_size:
+            if bounded and len(self._queue) >= self.queue_size and not self._purge_cancelled():
                 raise QueueFull(self.retry_after_s)
             self._queue.append(item)
             self._cond.notify()
+
+    def _purge_cancelled(self) -> int:
+        """Drop queued jobs whose requests went away (called with the lock held, when the queue is
+        full): a burst of disconnects must not hold slots that live requests need."""
+        kept = [it for it in self._queue if not it.future.cancelled()]
+        dropped = len(self._queue) - len(kept)
+        if dropped:
+            self._queue = collections.deque(kept)
+            self.metrics.jobs.labels("cancelled").inc(dropped)
+        return dropped
 
     # --- scene cache --------------------------------------------------------------------------
     def queue_depth(self) -> int:

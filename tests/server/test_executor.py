@@ -88,6 +88,28 @@ def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="cancelled") == 1
 
 
+def test_a_full_queue_of_cancelled_jobs_makes_room_for_a_live_one(scenes, h):
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, queue_size=1)
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        hold = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 0, _far())))
+        await asyncio.sleep(0.1)  # computing: the queue is empty again
+        gone = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 1, _far())))
+        await asyncio.sleep(0.02)  # queued: the queue is full
+        gone.cancel()
+        await asyncio.sleep(0)
+        live = await ex.submit(ClipJob(a, P2, 2, _far()))  # not QueueFull: the cancelled job is purged
+        await hold
+        return live
+
+    live = h.run_executor(ex, go)
+    assert live.clip.meta["seed"] == 2
+    assert _sample(ex, "puzzles_warp_jobs_total", outcome="cancelled") == 1  # counted once
+    assert _sample(ex, "puzzles_warp_jobs_total", outcome="ok") == 3  # prepare, hold, live
+
+
 def test_queue_bound_raises_queue_full_and_drain_refuses_new_jobs(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, queue_size=1, retry_after_s=3)
     a = "a" * 32
