@@ -123,6 +123,46 @@ def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(ser
     assert h.metric(text, "puzzles_warp_body_arena_bodies_total") >= len(seeds)
 
 
+def test_clients_that_vanish_mid_request_leave_the_arenas_whole_and_the_server_healthy(server, fresh, h, frames1):
+    # 48 requests (a third for contact sheets) whose clients close their sockets at random moments:
+    # before, during and after their clip is made. Nothing may leak, crash or answer 500.
+    import random
+    import socket
+    import threading
+
+    sid = h.upload(fresh, frames1).json()["id"]
+    route = ("/v1/scenes/{scene_id}/clips", "POST")
+    before = h.request_counts(fresh.get("/metrics").text)
+    rng = random.Random(5)
+    waits = [rng.random() * 0.08 for _ in range(48)]
+    host, port = server.url.removeprefix("http://").split(":")
+
+    def vanish(i: int) -> None:
+        body = json.dumps({"seed": 1000 + i, "params": PARAMS}).encode()
+        accept = b"Accept: image/png\r\n" if i % 3 == 0 else b""
+        with socket.create_connection((host, int(port))) as s:
+            s.sendall(b"POST /v1/scenes/%s/clips HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer %s\r\n"
+                      b"Content-Type: application/json\r\n%sContent-Length: %d\r\n\r\n%s"
+                      % (sid.encode(), h.TOKEN.encode(), accept, len(body), body))
+            time.sleep(waits[i])
+
+    threads = [threading.Thread(target=vanish, args=(i,)) for i in range(48)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    deadline = time.monotonic() + 15
+    while True:  # every span back (the workers publish the gauge every half second)
+        text = fresh.get("/metrics").text
+        if h.metric(text, "puzzles_warp_body_arena_bytes") == 0 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert h.metric(text, "puzzles_warp_body_arena_bytes") == 0
+    after = h.request_counts(text)
+    assert after.get((*route, "500"), 0) == before.get((*route, "500"), 0)
+    assert "Traceback" not in server.log()
+    assert h.clip_request(fresh, sid, 7, PARAMS).status_code == 200
+    assert not list(_exchange(server).glob("*.body"))
+
+
 def test_encodings_travel_to_the_workers(server, fresh, h, frames1):
     sid = h.upload(fresh, frames1).json()["id"]
     r = h.clip_request(fresh, sid, 3, PARAMS, depth_dtype="float16", include_valid=True, include_pts3d=True)
