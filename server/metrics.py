@@ -45,7 +45,6 @@ class Metrics:
             raise ValueError("multiprocess metrics need PROMETHEUS_MULTIPROC_DIR (set by the HTTP worker supervisor)")
         self.multiprocess = bool(multiprocess)
         self._refreshers: list[Callable[[], None]] = []
-        self._late: list[Callable[[], None]] = []
         r = self.registry = CollectorRegistry()
         self.devices = None if devices is None else [str(d) for d in devices]
         dev = [] if devices is None else ["worker", "device"]
@@ -132,21 +131,19 @@ class Metrics:
     def add_refresher(self, refresh: Callable[[], None]) -> None:
         """Run ``refresh`` before every scrape of this process (and, in multiprocess mode, with the
         periodic refresh): for gauges whose label sets are only known later."""
-        self._late.append(refresh)
+        self._refreshers.append(refresh)
 
     def refresh(self) -> None:
         """Set the bound gauges from their callbacks (multiprocess mode: other processes read the
-        values from this process's files, so they must be written, not computed at scrape time)."""
+        values from this process's files, so they must be written, not computed at scrape time), and
+        run the :meth:`add_refresher` ones."""
         for refresh in self._refreshers:
-            refresh()
-        for refresh in self._late:
             refresh()
 
     def exposition(self) -> bytes:
         """The Prometheus text page: this registry, or, in multiprocess mode, every process's files."""
         if not self.multiprocess:
-            for refresh in self._late:
-                refresh()
+            self.refresh()  # (only add_refresher's: bound gauges read their callbacks themselves here)
             return generate_latest(self.registry)
         from prometheus_client.multiprocess import MultiProcessCollector
 

@@ -302,8 +302,7 @@ class PipelineWorker:
                 job = ClipJob(scene_id, self._clip_params(doc["params"]), int(doc["seed"]), deadline, frames=frames,
                               cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]))
                 result = await self.executor.submit(job)
-                if result.body_path is None and result.body_span is None:  # a contact sheet: encoded here,
-                    # off the worker thread
+                if job.encoding.kind == "png":  # a contact sheet: encoded here, off the worker thread
                     result.clip.meta["scene_id"] = scene_id
                     path = self._body_path("png")
                     self._unclaimed[path] = time.monotonic()  # swept if this job is cancelled

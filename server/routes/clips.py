@@ -157,7 +157,7 @@ async def _disconnected(request: Request) -> None:
 
 async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding) -> Response:
     if result.body is not None:
-        # Made and encoded by a pipeline worker process (--pipeline-workers), which timed it.
+        # Encoded by the worker thread (encoding.encode_on_worker) or a pipeline worker, which timed it.
         body, dt = result.body, result.encode_s
     else:
         result.clip.meta["scene_id"] = scene_id
