@@ -55,6 +55,11 @@ case ",$steps," in *,count,*)
   python3 benchmarks/count_warp_calls.py --device cuda:0 --batches ${BATCHES:-1,5,16,64} 2>&1 | grep -v "^Module\|^Warp" \
     | tee "$OUT/count_warp_calls.txt";;
 esac
+case ",$steps," in *,host,*)
+  # cProfile of the host side of small batches: where a batch's fixed cost goes.
+  python3 benchmarks/profile_host.py --device cuda:0 --batches ${HOST_BATCHES:-1,5} --calls ${HOST_CALLS:-50} --top ${HOST_TOP:-45} \
+    2>&1 | grep -v "^Module\|^Warp" | tee "$OUT/profile_host${TAG:-}.txt";;
+esac
 case ",$steps," in *,scaling,*)
   python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac

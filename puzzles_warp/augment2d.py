@@ -70,14 +70,15 @@ def sample(view_keys: np.ndarray, params: ClipParams, K_views: np.ndarray) -> Au
     """Draw the 2D augmentation of views with keys ``[V]`` and intrinsics ``K_views [V, 3, 3]``."""
     Hout, Wout = params.resolution
     V = len(view_keys)
-    affine = rng.uniform(view_keys, rng.AFF_GATE) < params.affine_prob
-    roll = (rng.uniform(view_keys, rng.AFF_ROT) * 2 - 1) * params.affine_rotation_deg
-    shift_u = rng.uniform(view_keys, rng.AFF_SHIFT, 2) * 2 - 1
-    shift = shift_u * params.affine_shift * np.array([Wout, Hout], dtype=np.float64)
+    # The one-number streams in one draw, the two-number streams in another.
+    u_gate, u_roll, u_scale, u_persp = rng.uniforms(view_keys, (rng.AFF_GATE, rng.AFF_ROT, rng.AFF_SCALE, rng.PERSP_GATE))
+    shift_u, pu = rng.uniforms(view_keys, (rng.AFF_SHIFT, rng.PERSP), 2)
+    affine = u_gate < params.affine_prob
+    roll = (u_roll * 2 - 1) * params.affine_rotation_deg
+    shift = (shift_u * 2 - 1) * params.affine_shift * np.array([Wout, Hout], dtype=np.float64)
     lo, hi = params.affine_scale
-    scale = lo + (hi - lo) * rng.uniform(view_keys, rng.AFF_SCALE)
-    perspective = rng.uniform(view_keys, rng.PERSP_GATE) < params.perspective_prob
-    pu = rng.uniform(view_keys, rng.PERSP, 2)
+    scale = lo + (hi - lo) * u_scale
+    perspective = u_persp < params.perspective_prob
     beta = 2 * np.pi * pu[:, 0]
     axis = np.stack([np.cos(beta), np.sin(beta), np.zeros(V)], axis=-1)
     # torchvision's RandomPerspective moves corners by up to distortion * half-size. Tilting a

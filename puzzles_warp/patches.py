@@ -93,7 +93,7 @@ def sample_boxes(
     Hout, Wout = params.resolution
     schedule = iou_schedule(params, M)
     # Every random number of every view at once ([B, M, K] each).
-    U = [rng.uniform(view_keys, stream, K) for stream in (rng.BOX_SCALE, rng.BOX_POS_X, rng.BOX_POS_Y, rng.BOX_REF)]
+    U = rng.uniforms(view_keys, (rng.BOX_SCALE, rng.BOX_POS_X, rng.BOX_POS_Y, rng.BOX_REF), K)
     choose = choose_boxes_reference if reference else choose_boxes
     boxes, ref, ious, ok, vfrac = choose(
         *U, np.asarray(frame_hw), np.asarray(sats), np.asarray(frame_of_clip), schedule,

@@ -292,10 +292,11 @@ class _Plan:
         qx, qy = np.broadcast_arrays(qx, qy)
         qx = qx.reshape(V, -1)
         qy = qy.reshape(V, -1)
-        fi = self.frame_of[:, None]
-        self.s_pts = scene.pts3d[fi, qy, qx].astype(np.float64)  # [V, G*G, 3]
-        self.s_nrm = scene.normals[fi, qy, qx]
-        self.s_depth = scene.depth[fi, qy, qx].astype(np.float64)
+        # One flat index and take(): several times faster than three-array fancy indexing.
+        flat = ((self.frame_of[:, None] * scene.height + qy) * scene.width + qx).ravel()
+        self.s_pts = scene.pts3d.reshape(-1, 3).take(flat, axis=0).reshape(V, -1, 3).astype(np.float64)  # [V, G*G, 3]
+        self.s_nrm = scene.normals.reshape(-1, 3).take(flat, axis=0).reshape(V, -1, 3)
+        self.s_depth = scene.depth.reshape(-1).take(flat).reshape(V, -1).astype(np.float64)
         self.s_valid = self.s_depth > 0
         self.s_q = np.stack([qx, qy], -1).astype(np.float64)
         n_valid = self.s_valid.sum(axis=1)

@@ -72,16 +72,35 @@ def uniform(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     return (h >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
+def uniforms(keys: np.ndarray, streams, n: int | None = None) -> np.ndarray:
+    """``uniform(keys, s, n)`` for every stream ``s`` of ``streams``, stacked on a leading axis
+    (``[S, *keys.shape(, n)]``): the same numbers, drawn with the NumPy calls of one stream."""
+    keys = np.asarray(keys, np.uint64)
+    consts = np.array([_const(int(s) * int(_M2)) for s in streams], np.uint64).reshape((-1,) + (1,) * keys.ndim)
+    k = mix64(keys[None] ^ consts)
+    if n is None:
+        h = mix64(k + _GOLDEN)
+    else:
+        c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
+        h = mix64(k[..., None] + c)
+    return (h >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def _box_muller(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+
+
 def normal(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Standard normal floats (Box-Muller on two streams derived from ``stream``)."""
-    u1 = uniform(keys, stream * 2 + 1000, n)
-    u2 = uniform(keys, stream * 2 + 1001, n)
-    return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+    u1, u2 = uniforms(keys, (stream * 2 + 1000, stream * 2 + 1001), n)
+    return _box_muller(u1, u2)
 
 
 def unit_vectors(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Uniform random unit 3-vectors (normalised Gaussian, paper: n ~ N(0, I), |n| = 1)."""
-    g = np.stack([normal(keys, stream * 3 + k, n) for k in range(3)], axis=-1)
+    # Coordinate k is normal(keys, 3 * stream + k, n); its six uniform streams drawn at once.
+    u = uniforms(keys, [(stream * 3 + k) * 2 + 1000 + j for k in range(3) for j in (0, 1)], n)
+    g = np.stack([_box_muller(u[2 * k], u[2 * k + 1]) for k in range(3)], axis=-1)
     norm = np.linalg.norm(g, axis=-1, keepdims=True)
     # A zero-length Gaussian draw has probability 0 but would give NaN; map it to +z.
     return np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), np.array([0.0, 0.0, 1.0]))

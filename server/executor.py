@@ -1,7 +1,8 @@
 """Execution: one worker thread owns the Augmentor (the Warp device) and runs batches of jobs.
 
 Requests never touch the device: a route builds a job and awaits ``Executor.submit(job)``. The
-worker takes up to ``max_batch`` queued jobs (or what arrives within ``batch_window``), answers
+worker takes up to ``max_batch`` queued jobs (an idle worker also what arrives within
+``batch_window`` of its first), answers
 expired and cancelled ones without computing, prepares scenes, groups clip jobs by
 ``(scene id, params)`` and makes every group's clips with one ``Augmentor.scene_clips`` call.
 Prepared scenes stay on the device in a byte-bounded LRU owned by the worker.
@@ -277,7 +278,8 @@ class ThreadExecutor(Executor):
         loader: ``loader(scene_id) -> frames | None`` for scenes not resident (the disk store).
         queue_size: bound of the queue (429 beyond it).
         max_batch: most jobs per batch.
-        batch_window_s: how long to wait for more jobs once one is held.
+        batch_window_s: how long a worker that was idle waits for more jobs once one is held (jobs
+            that queued while a batch ran are taken at once).
         cache_bytes: device bytes of the resident scene LRU.
         retry_after_s: Retry-After of 429 and 503 answers.
         warm: run :func:`warmup` before serving.
@@ -649,6 +651,9 @@ class ThreadExecutor(Executor):
     def _take(self) -> list[_Pending] | None:
         """The next batch; ``[]`` when woken only to release dropped scenes; ``None`` to stop."""
         with self._cond:
+            # Jobs that queued while the previous batch ran have waited already: they go at once.
+            # Only a worker that found nothing to do waits the window, to batch a burst's arrivals.
+            idle = not self._queue
             while not self._queue and not self._stopping and not self._retired:
                 self._cond.wait()
             if not self._queue:
@@ -658,7 +663,7 @@ class ThreadExecutor(Executor):
                     return None
                 return []
             batch = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
-            if self.batch_window_s > 0 and not self._stopping:
+            if idle and self.batch_window_s > 0 and not self._stopping:
                 end = time.monotonic() + self.batch_window_s
                 while len(batch) < self.max_batch:
                     if not self._queue:

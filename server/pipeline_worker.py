@@ -107,6 +107,8 @@ class PipelineWorker:
             self.metrics.bind_arena(lambda: self.arena.used)
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
+        self._holding = 0
+        handles.load[index] = 0  # (a dead predecessor in this slot may have left a count)
         self.exit_code = 0
 
     def _load(self, scene_id: str):
@@ -239,7 +241,8 @@ class PipelineWorker:
                     continue
                 task = asyncio.ensure_future(self._job(doc, writer, spans))
                 tasks[job_id] = task
-                task.add_done_callback(lambda _, job_id=job_id: tasks.pop(job_id, None))
+                self._held(+1)
+                task.add_done_callback(lambda _, job_id=job_id: (tasks.pop(job_id, None), self._held(-1)))
         except (asyncio.IncompleteReadError, ConnectionResetError, BrokenPipeError):
             peer_closed = True  # the HTTP process closed its link (or died): nobody waits for its jobs any more
         except (ProtocolError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
@@ -258,6 +261,12 @@ class PipelineWorker:
             for span in spans:
                 self._unclaimed[span] = now
         spans.clear()
+
+    def _held(self, change: int) -> None:
+        """Count a job received (+1) or answered or dropped (-1) in the shared load the HTTP processes
+        route by (only this loop writes this worker's entry)."""
+        self._holding += change
+        self.handles.load[self.index] = self._holding
 
     def _hello(self, writer: asyncio.StreamWriter) -> None:
         """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""

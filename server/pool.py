@@ -13,9 +13,11 @@ each owning one device's Warp pipeline, and the N HTTP processes only parse, rou
   fails the jobs sent on it at once with 503 ``unavailable`` and ``Retry-After`` (a clip is a pure
   function of scene, params and seed, so the retry gives the same clip), and the HTTP process
   connects again when the supervisor's replacement listens.
-* **Routing.** A job goes to the ready worker with the fewest of this process's jobs outstanding
-  (round robin among equals). Every HTTP process spreads its jobs over all the workers, so a worker
-  batches requests of every HTTP process: what queues while it computes one batch is its next batch.
+* **Routing.** A job goes to the ready worker holding the fewest jobs (round robin among equals):
+  each worker publishes how many it holds from all HTTP processes in a shared array, and an HTTP
+  process counts its own jobs still on their way as well. Every HTTP process spreads its jobs over
+  all the workers, so a worker batches requests of every HTTP process: what queues while it
+  computes one batch is its next batch.
 * **Bodies.** A worker encodes each clip as the request asked. It builds a safetensors body in a
   span of its shared memory arena (:mod:`~puzzles_warp.server.arena`, whose descriptor the HTTP
   process received when it linked); the HTTP process copies the span out and gives it back with a
@@ -84,11 +86,14 @@ class PoolHandles:
         exchange: directory of the workers' sockets and of the body files.
         status: one state per worker (:data:`STARTING` ... :data:`EXITED`), a lock-free shared array.
         devices: each worker's device name (:data:`DEVICE_CHARS` bytes each, NUL-padded).
+        load: jobs each worker holds (received and not yet answered, from every HTTP process),
+            written by that worker alone; the HTTP processes route by it.
     """
 
     exchange: str
     status: Any
     devices: Any
+    load: Any
 
     @property
     def count(self) -> int:
@@ -108,7 +113,8 @@ class PoolHandles:
 
 def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
     """Shared state for ``count`` workers (``ctx``: the multiprocessing context the children use)."""
-    return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS))
+    return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS),
+                       load=ctx.RawArray("i", count))
 
 
 def labels_workers(settings) -> bool:
@@ -483,8 +489,12 @@ class PoolExecutor(Executor):
         if not usable:
             raise ApiError(503, "no pipeline worker is available", None, code="unavailable",
                            headers={"Retry-After": str(self.retry_after_s)})
-        least = min(len(link.pending) for link in usable)
-        tied = [link for link in usable if len(link.pending) == least]
+        # A worker's shared count covers every HTTP process's jobs it has received; this process's
+        # own outstanding jobs also cover those still on their way to it.
+        load = self.handles.load
+        score = {link.index: max(load[link.index], len(link.pending)) for link in usable}
+        least = min(score.values())
+        tied = [link for link in usable if score[link.index] == least]
         self._turn += 1
         return tied[self._turn % len(tied)]
 

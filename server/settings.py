@@ -123,7 +123,8 @@ class Settings(BaseSettings):
     """Most queued jobs the worker takes into one batch."""
 
     batch_window_ms: float = Field(2.0, ge=0.0, le=1000.0)
-    """How long the worker waits for more jobs once it holds one, before running the batch."""
+    """How long an idle worker waits for more jobs once it holds one, before running the batch. A
+    worker that finishes a batch with jobs queued runs them at once: they have waited already."""
 
     request_timeout_s: float = Field(30.0, gt=0.0)
     """Deadline of a job from its arrival; a job still queued past it is answered 504 without being

@@ -62,6 +62,35 @@ def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes, h):
     assert _sample(ex, "puzzles_warp_batch_size_sum") == 1 + 5 + 2 + 3
 
 
+def test_only_an_idle_worker_waits_the_batch_window(scenes, h):
+    # An idle worker holds its first job for the window and batches what arrives meanwhile; jobs
+    # that queued while a batch ran have waited already and go at once, without a second window.
+    window = 1.5
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=window)
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        t0 = time.monotonic()
+        first = [asyncio.ensure_future(ex.submit(ClipJob(a, P2, s, _far()))) for s in (1, 2)]
+        await asyncio.sleep(0.2)
+        first.append(asyncio.ensure_future(ex.submit(ClipJob(a, P2, 3, _far()))))  # inside the window
+        await asyncio.sleep(window)  # the worker now runs that batch (0.3 s of delay)
+        queued = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 4, _far())))
+        done_first = await asyncio.gather(*first)
+        t_first = time.monotonic() - t0
+        done_queued = await queued
+        return done_first, t_first, done_queued, time.monotonic() - t0
+
+    done_first, t_first, done_queued, t_all = h.run_executor(ex, go)
+    assert [r.batch_size for r in done_first] == [3, 3, 3]
+    assert t_first >= window  # the idle worker waited the whole window for company
+    assert done_queued.batch_size == 1
+    # It queued while the first batch ran, so it started right after that batch: without the rule
+    # it would wait a second window (t_all >= 2 * window).
+    assert t_all < window + 1.2, (t_first, t_all)
+
+
 def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0)
     a = "a" * 32

@@ -112,6 +112,8 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
         await asyncio.sleep(0.15)  # job 1 is in the worker's first batch, which sleeps 0.4 s
         writer.write(job(2, 1))
         await asyncio.sleep(0.05)  # job 2 is queued behind that batch
+        await asyncio.sleep(0.05)
+        held = worker.handles.load[0]  # the shared load the HTTP processes route by
         writer.write(pool.pack({"id": 2, "op": "cancel"}) + job(3, 2))
         answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(2)]
         for a in answers:
@@ -135,9 +137,10 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
         assert worker.arena.used == 0
         server.close()
         await worker.executor.close(10)
-        return answers
+        return answers, held, worker.handles.load[0]
 
-    answers = asyncio.run(go())
+    answers, held, left = asyncio.run(go())
+    assert (held, left) == (2, 0)  # jobs 1 and 2 held; every job answered or dropped counts back
     assert sorted(a["id"] for a in answers) == [1, 3] and all(a["ok"] for a in answers)
     for a in answers:
         assert "path" not in a and codec.decode_clip(a["body"]).meta["seed"] == {1: 0, 3: 2}[a["id"]]
@@ -287,3 +290,25 @@ def test_http_processes_publish_each_pipeline_workers_health_from_its_slot(tmp_p
     assert 'puzzles_warp_worker_healthy{device="cuda:0",worker="0"} 1.0' in text
     assert 'puzzles_warp_worker_healthy{device="cuda:1",worker="1"} 0.0' in text
     assert 'worker="2"' not in text
+
+
+def test_jobs_go_to_the_worker_holding_fewest_jobs_of_all_http_processes(tmp_path):
+    # Worker 0 holds many jobs of other HTTP processes, which this process's own count cannot see.
+    from puzzles_warp.server.store import SceneStore
+
+    class Open:  # a link's writer that is connected
+        def is_closing(self):
+            return False
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 3, str(tmp_path))
+    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+    for link in executor.links:
+        handles.status[link.index] = pool.READY
+        link.writer = Open()
+    handles.load[0], handles.load[1], handles.load[2] = 9, 2, 4
+    assert {executor._choose().index for _ in range(6)} == {1}
+    # Its own jobs on their way count too: five sent to worker 1, which has counted two so far.
+    executor.links[1].pending.update({i: None for i in range(5)})
+    assert {executor._choose().index for _ in range(6)} == {2}
+    handles.load[2] = 5
+    assert {executor._choose().index for _ in range(6)} == {1, 2}  # equals take turns
