@@ -6,7 +6,10 @@ loopback TCP bandwidth for clip-sized bodies, and Warp's launch latency.
   to a reader thread that receives them into a reused buffer for ``--seconds`` (GB/s summed, and
   the bodies a second that makes at 2.82 MB a clip);
 * ``launch``: an empty Warp kernel of one thread launched ``--launches`` times on each device
-  (microseconds a launch, the Python and driver cost every launch pays; median of 5 rounds).
+  (microseconds a launch, the Python and driver cost every launch pays; median of 5 rounds);
+* ``array from host``, ``empty array``, ``to host (sync)``: the other calls a batch makes many
+  times (eight cameras uploaded into a new array; a new ``[8, 224, 224]`` array; a small array
+  brought back, which waits for the device), microseconds each.
 
     python benchmarks/bench_floors.py [--connections 1,4] [--devices cpu,cuda:0] [--json out.json]
 
@@ -110,6 +113,32 @@ def launch_floor(device: str) -> float:
     return float(np.median(rounds) * 1e6)
 
 
+def small_floors(device: str) -> dict[str, float]:
+    """Microseconds of the other fixed costs a batch pays per call: an array made from a small host
+    array (a camera: allocation and upload), an empty array, and a small array brought back to the
+    host (a device synchronisation and a download)."""
+    K = np.eye(3, dtype=np.float32)[None].repeat(8, 0)
+    back = wp.zeros(16, dtype=wp.float32, device=device)
+    cases = {
+        "array from host": lambda: wp.array(K, dtype=wp.mat33, device=device),
+        "empty array": lambda: wp.empty((8, 224, 224), dtype=wp.float32, device=device),
+        "to host (sync)": lambda: back.numpy(),
+    }
+    out = {}
+    for name, fn in cases.items():
+        fn()
+        wp.synchronize_device(device)
+        rounds = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(args.launches // 4):
+                fn()
+            wp.synchronize_device(device)
+            rounds.append((time.perf_counter() - t0) / (args.launches // 4))
+        out[name] = float(np.median(rounds) * 1e6)
+    return out
+
+
 gbs = copy_floor()
 rows.append({"floor": "copy", "what": f"{args.copy_mb:g} MB NumPy copy", "value": round(gbs, 2), "unit": "GB/s"})
 print(f"copy: {gbs:.2f} GB/s ({args.copy_mb:g} MB, best of {args.repeat})")
@@ -124,6 +153,9 @@ for d in devices:
     us = launch_floor(d)
     rows.append({"floor": "launch", "device": d, "value": round(us, 2), "unit": "us"})
     print(f"launch on {d}: {us:.2f} us (empty kernel, median of 5 rounds of {args.launches})")
+    for name, us in small_floors(d).items():
+        rows.append({"floor": name, "device": d, "value": round(us, 2), "unit": "us"})
+        print(f"{name} on {d}: {us:.2f} us (median of 5 rounds of {args.launches // 4})")
 if args.json:
     with open(args.json, "w") as f:
         json.dump({"rows": rows}, f, indent=2)

@@ -82,13 +82,14 @@ def test_encode_times_every_place_a_body_is_built():
     assert all(t > 0 for t in times.values())
 
 
-def test_floors_measure_copy_loopback_and_launch(tmp_path):
+def test_floors_measure_copy_loopback_launch_and_small_calls(tmp_path):
     out = tmp_path / "floors.json"
     _run("bench_floors.py", "--copy-mb", "4", "--body-mb", "0.5", "--connections", "1,2", "--seconds", "0.2",
          "--launches", "50", "--devices", "cpu", "--json", str(out))
     rows = json.loads(out.read_text())["rows"]
-    assert [r["floor"] for r in rows] == ["copy", "loopback", "loopback", "launch"]
-    assert [r.get("connections") for r in rows[1:3]] == [1, 2] and rows[3]["device"] == "cpu"
+    assert [r["floor"] for r in rows] == ["copy", "loopback", "loopback", "launch", "array from host", "empty array",
+                                          "to host (sync)"]
+    assert [r.get("connections") for r in rows[1:3]] == [1, 2] and all(r["device"] == "cpu" for r in rows[3:])
     assert all(r["value"] > 0 for r in rows) and rows[1]["bodies_per_s"] > 0
 
 
