@@ -14,7 +14,11 @@ import asyncio
 from urllib.parse import urlsplit
 
 MAX_HEAD = 64 << 10
-"""Largest response head accepted (status line and headers)."""
+"""Largest response head accepted (status line and headers), and largest chunk-size or trailer line."""
+READ_LIMIT = 16 << 20
+"""The stream's buffer limit. A clip body must fit under it: with a limit of a head's size the stream
+pauses the socket every 128 KiB, which made reading a 2.82 MB body twice as costly (dev box, uvloop:
+8.4-10 ms against 3.9-4.3 ms). Heads and lines are held to :data:`MAX_HEAD` separately."""
 
 
 class HTTPProtocolError(Exception):
@@ -45,7 +49,7 @@ class RawConnection:
 
     async def open(self) -> None:
         if self._writer is None:
-            self._reader, self._writer = await asyncio.open_connection(self.host, self.port, limit=MAX_HEAD)
+            self._reader, self._writer = await asyncio.open_connection(self.host, self.port, limit=READ_LIMIT)
 
     async def close(self, *, abort: bool = False) -> None:
         """Close the connection; ``abort`` drops it at once (after a failure the peer may not be
@@ -76,10 +80,7 @@ class RawConnection:
 
     async def _read_head(self) -> tuple[str, int, dict[str, str]]:
         assert self._reader is not None
-        try:
-            head = await self._reader.readuntil(b"\r\n\r\n")
-        except asyncio.LimitOverrunError:
-            raise HTTPProtocolError(f"response head over {MAX_HEAD} bytes") from None
+        head = await self._line(b"\r\n\r\n", "response head")
         lines = head[:-4].decode("latin-1").split("\r\n")
         status_line = lines[0].split(" ", 2)
         if len(status_line) < 2 or not status_line[0].startswith("HTTP/1.") or not status_line[1].isdigit():
@@ -118,24 +119,32 @@ class RawConnection:
             await self.close()
         return status, headers, data
 
+    async def _line(self, sep: bytes, what: str) -> bytes:
+        """Read through ``sep``; a head or line over :data:`MAX_HEAD` bytes is a protocol error."""
+        assert self._reader is not None
+        try:
+            line = await self._reader.readuntil(sep)
+        except asyncio.LimitOverrunError:
+            line = b""
+        if not line or len(line) > MAX_HEAD:
+            raise HTTPProtocolError(f"{what} over {MAX_HEAD} bytes")
+        return line
+
     async def _chunked(self) -> bytes:
         assert self._reader is not None
         parts = []
-        try:
-            while True:
-                size_line = (await self._reader.readuntil(b"\r\n"))[:-2].split(b";")[0].strip()
-                if not size_line or any(c not in b"0123456789abcdefABCDEF" for c in size_line):
-                    raise HTTPProtocolError(f"bad chunk size {size_line[:40]!r}")
-                size = int(size_line, 16)
-                if size == 0:
-                    while (await self._reader.readuntil(b"\r\n")) != b"\r\n":  # trailers
-                        pass
-                    return b"".join(parts)
-                parts.append(await self._reader.readexactly(size))
-                if await self._reader.readexactly(2) != b"\r\n":
-                    raise HTTPProtocolError("chunk not terminated by CRLF")
-        except asyncio.LimitOverrunError:
-            raise HTTPProtocolError(f"chunk-size or trailer line over {MAX_HEAD} bytes") from None
+        while True:
+            size_line = (await self._line(b"\r\n", "chunk-size line"))[:-2].split(b";")[0].strip()
+            if not size_line or any(c not in b"0123456789abcdefABCDEF" for c in size_line):
+                raise HTTPProtocolError(f"bad chunk size {size_line[:40]!r}")
+            size = int(size_line, 16)
+            if size == 0:
+                while (await self._line(b"\r\n", "trailer line")) != b"\r\n":
+                    pass
+                return b"".join(parts)
+            parts.append(await self._reader.readexactly(size))
+            if await self._reader.readexactly(2) != b"\r\n":
+                raise HTTPProtocolError("chunk not terminated by CRLF")
 
 
 def run(coro):
