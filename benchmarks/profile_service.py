@@ -75,6 +75,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="seconds recorded (the load runs 6 s longer)")
     ap.add_argument("--rate", type=int, default=250, help="py-spy samples per second")
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--views", type=int, default=8)
+    ap.add_argument("--resolution", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
+    ap.add_argument("--frame-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
     ap.add_argument("--out", default="profile_service")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(HERE.parent))
@@ -94,8 +97,8 @@ def main(argv=None) -> int:
                        (pool[-1], "pipeline_cpu", [])]
         load = subprocess.Popen(
             [sys.executable, str(HERE / "loadtest.py"), "--url", server.url, "--levels", str(args.concurrency),
-             "--client-procs", str(args.client_procs), "--duration", str(args.seconds + 6), "--frame-size", "480", "640",
-             "--views", "8", "--resolution", "224", "224"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             "--client-procs", str(args.client_procs), "--duration", str(args.seconds + 6),
+             "--frame-size", *map(str, args.frame_size), "--views", str(args.views), "--resolution", *map(str, args.resolution)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         time.sleep(4)  # the level's connections open and the processes reach a steady state
         spies = []
         for pid, name, extra in targets:

@@ -127,7 +127,8 @@ class Service:
         }
 
 
-def get_service(request: Request) -> Service:
+async def get_service(request: Request) -> Service:
+    # async: FastAPI runs a plain-def dependency in its thread pool, a thread hop on every request.
     return request.app.state.service
 
 

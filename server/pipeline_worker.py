@@ -57,10 +57,21 @@ def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Co
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
     kernels.set_cpu_threads(settings.resolved_cpu_threads())
     try:  # (the supervisor marked the slot STARTING before it spawned this process)
-        code = asyncio.run(PipelineWorker(settings, index, handles, conn).serve())
+        code = _run(PipelineWorker(settings, index, handles, conn).serve())
     finally:
         handles.status[index] = EXITED
     sys.exit(code)
+
+
+def _run(coro):
+    """``asyncio.run`` on uvloop where it is installed, as uvicorn runs the HTTP processes: the
+    link loop shares this process's GIL with the planning thread (py-spy, dev box: the default
+    loop's selector and callbacks were ~9 % of a pipeline worker's CPU)."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
 
 
 class PipelineWorker:
