@@ -46,6 +46,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from puzzles_warp import codec
 
 from .arena import receive_arena
@@ -71,6 +73,10 @@ INFO_TIMEOUT_S = 2.0
 """How long a scene summary waits for each worker to say whether it holds the scene."""
 HELLO_TIMEOUT_S = 5.0
 """How long a new link waits for the worker's hello (it is sent as the connection is accepted)."""
+INLINE_COPY_BYTES = 8 << 20
+"""Arena bodies up to this size are copied out on the event loop (~0.2 ms for a 2.82 MB clip,
+less than a thread hop); larger ones (many views of large resolutions: up to hundreds of MB) in a
+thread, whose NumPy copy releases the GIL, so the loop serves other requests meanwhile."""
 ANSWER_GRACE_S = 30.0
 """After a job's deadline, how long an HTTP process still waits for a worker's answer before it
 gives up with 503 (a worker answers 504 itself for a job still queued at its deadline; this bounds
@@ -109,6 +115,12 @@ class PoolHandles:
     def set_device(self, index: int, name: str) -> None:
         raw = name.encode("ascii", "replace")[:DEVICE_CHARS].ljust(DEVICE_CHARS, b"\0")
         self.devices[index * DEVICE_CHARS:(index + 1) * DEVICE_CHARS] = raw
+
+
+def _copy_out(arena: mmap.mmap, off: int, nbytes: int) -> np.ndarray:
+    out = np.empty(nbytes, np.uint8)
+    np.copyto(out, np.frombuffer(arena, np.uint8, nbytes, off))
+    return out
 
 
 def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
@@ -356,13 +368,15 @@ class PoolExecutor(Executor):
                     fut = link.pending.pop(int(doc["id"]), None) or link.asks.pop(int(doc["id"]), None)
                     span = doc.get("arena")
                     if span is not None:
-                        # Copied out at once (a plain memory copy, ~0.2 ms for 2.8 MB), so the span
-                        # goes back before the next answer is read.
+                        # Copied out before the next answer is read, so the span goes back at once.
                         off, length, nbytes = (int(x) for x in span)
                         if link.arena is None or not 0 <= off < off + nbytes <= min(off + length, len(link.arena)):
                             raise ProtocolError(f"an answer names the span {span} of an arena it did not send")
                         if fut is not None and not fut.done():
-                            doc["body"] = link.arena[off:off + nbytes]
+                            if nbytes <= INLINE_COPY_BYTES:
+                                doc["body"] = link.arena[off:off + nbytes]
+                            else:
+                                doc["body"] = memoryview(await asyncio.to_thread(_copy_out, link.arena, off, nbytes))
                         writer.write(pack({"op": "free", "span": [off, length]}))
                     if fut is None or fut.done():  # the request went away: drop its body
                         if doc.get("path"):

@@ -312,3 +312,55 @@ def test_jobs_go_to_the_worker_holding_fewest_jobs_of_all_http_processes(tmp_pat
     assert {executor._choose().index for _ in range(6)} == {2}
     handles.load[2] = 5
     assert {executor._choose().index for _ in range(6)} == {1, 2}  # equals take turns
+
+
+@pytest.mark.parametrize("inline", [True, False], ids=["inline copy", "copy in a thread"])
+def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_path, monkeypatch, inline):
+    # Bodies above INLINE_COPY_BYTES are copied out in a thread (the loop keeps serving); either way
+    # the HTTP process's executor returns the worker's exact body and every span comes back.
+    import time
+
+    from puzzles_warp.server.store import SceneStore
+
+    if not inline:
+        monkeypatch.setattr(pool, "INLINE_COPY_BYTES", 0)
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    settings = Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", warmup=False)
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange))
+    worker = PipelineWorker(settings, 0, handles, None)
+    frames = sample_frames(1, 48, 64)
+    sid = codec.scene_id(frames)
+    worker.store.save(sid, frames)
+    params = ClipParams(num_views=3, resolution=(40, 48))
+
+    async def go():
+        worker.executor.start()
+        server = await asyncio.start_unix_server(worker._connection, handles.socket_path(0))
+        handles.status[0] = pool.READY
+        executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+        executor.start()
+        for _ in range(200):
+            if executor.ready:
+                break
+            await asyncio.sleep(0.01)
+        results = await asyncio.gather(*(executor.submit(ClipJob(sid, params, s, time.monotonic() + 60,
+                                                                 encoding=ClipEncoding())) for s in range(4)))
+        for _ in range(100):
+            if worker.arena.used == 0:
+                break
+            await asyncio.sleep(0.01)
+        used = worker.arena.used
+        await executor.close(1)
+        server.close()
+        await worker.executor.close(10)
+        return results, used
+
+    results, used = asyncio.run(go())
+    aug = Augmentor("cpu")
+    want = aug.scene_clips(aug.scene(frames), params, list(range(4)))
+    for r, w in zip(results, want):
+        w.meta["scene_id"] = sid
+        assert isinstance(r.body, (memoryview, bytes)) and bytes(r.body) == codec.encode_clip(w)
+        assert isinstance(r.body, memoryview) != inline
+    assert used == 0
