@@ -19,6 +19,13 @@ spec:
   volumes:
     - name: scenes
       emptyDir: {}
+    # The pipeline workers' exchange directory (contact sheets, bodies the arenas have no room
+    # for) is made on /dev/shm; a container's default one is 64 MiB. Memory-backed volumes count
+    # against the container's memory limit.
+    - name: shm
+      emptyDir:
+        medium: Memory
+        sizeLimit: 1Gi
   initContainers:
     - name: puzzles-warp
       image: ghcr.io/example/puzzles-warp:0.1.0
@@ -34,6 +41,12 @@ spec:
           value: /scenes
         - name: PUZZLES_WARP_CACHE_BYTES
           value: "17179869184"
+        # The layout measured fastest on one H100 and a 16-core host (benchmarks/RESULTS.md): six
+        # HTTP processes in front of five pipeline worker processes sharing the GPU.
+        - name: PUZZLES_WARP_HTTP_WORKERS
+          value: "6"
+        - name: PUZZLES_WARP_PIPELINE_WORKERS
+          value: "5"
         - name: PUZZLES_WARP_DRAIN_TIMEOUT_S
           value: "30"
         - name: PUZZLES_WARP_TOKEN
@@ -45,9 +58,12 @@ spec:
         limits:
           # A GPU of its own: the device plugin gives each container exclusive GPUs.
           nvidia.com/gpu: 1
+          # Each pipeline worker maps a body arena (--body-arena-mb, 256 MiB) and keeps up to
+          # --pinned-idle-bytes (512 MiB) of page-locked staging; /dev/shm above counts too.
           memory: 24Gi
         requests:
-          cpu: "4"
+          # Measured under full load: 8-11 of 16 cores busy, the load generator's ~2 included.
+          cpu: "10"
           memory: 16Gi
       securityContext:
         runAsNonRoot: true
@@ -58,6 +74,8 @@ spec:
       volumeMounts:
         - name: scenes
           mountPath: /scenes
+        - name: shm
+          mountPath: /dev/shm
       # The trainer starts only once this succeeds: kernels compiled, warm-up clip made.
       startupProbe:
         exec:

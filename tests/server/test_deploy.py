@@ -142,3 +142,14 @@ def test_pod_example_agrees_with_the_image_and_settings():
     assert sidecar["securityContext"]["runAsNonRoot"] and sidecar["securityContext"]["runAsUser"] != 0
     mounts = {m["name"]: m["mountPath"] for m in sidecar["volumeMounts"]}
     assert env["PUZZLES_WARP_STORE"]["value"] == mounts["scenes"]
+    settings = Settings(**{name[len("PUZZLES_WARP_"):].lower(): e["value"] for name, e in env.items() if "value" in e})
+    if settings.pipeline_workers:
+        # Their exchange directory is on /dev/shm: a memory-backed volume there, not the 64 MiB default.
+        volumes = {v["name"]: v for v in pod["spec"]["volumes"]}
+        (shm,) = [name for name, path in mounts.items() if path == "/dev/shm"]
+        assert volumes[shm]["emptyDir"]["medium"] == "Memory"
+        # The arenas and the page-locked staging of every worker fit in the memory limit with room.
+        limit = sidecar["resources"]["limits"]["memory"]
+        assert limit.endswith("Gi")
+        per_worker = (settings.body_arena_mb << 20) + settings.pinned_idle_bytes
+        assert settings.pipeline_workers * per_worker < int(limit[:-2]) * (1 << 30) / 2
