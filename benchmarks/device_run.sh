@@ -76,6 +76,16 @@ case ",$steps," in *,profile-service,*)
     --pipeline-workers ${PIPELINE_WORKERS:-0} \
     --concurrency ${CONC:-32} --seconds 8 --out "$OUT/pyspy" 2>&1 | tail -80 | tee "$OUT/profile_service.txt";;
 esac
+case ",$steps," in *,loadtest-ab,*)
+  # The service at this tree and at BASE (a copy of an earlier commit: git archive C | tar -x -C out/base,
+  # carried), alternately on one machine, both driven by this tree's load generator client.
+  base=${BASE:-out/base}
+  cp benchmarks/rawhttp.py "$base/benchmarks/rawhttp.py"; ln -sfn "$PWD/.whl" "$base/.whl"
+  for round in ${AB_ROUNDS:-1}; do for tree in head base; do
+    d=$PWD; [ $tree = base ] && d=$(cd "$base" && pwd)
+    ( cd "$d" && TAG=_${tree}_r$round bash benchmarks/device_run.sh loadtest-mp )
+  done; done;;
+esac
 case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
   # and several load-generating processes (one Python process cannot read ~1 GB/s of bodies).
