@@ -86,9 +86,9 @@ def test_only_an_idle_worker_waits_the_batch_window(scenes, h):
     assert [r.batch_size for r in done_first] == [3, 3, 3]
     assert t_first >= window  # the idle worker waited the whole window for company
     assert done_queued.batch_size == 1
-    # It queued while the first batch ran, so it started right after that batch: without the rule
-    # it would wait a second window (t_all >= 2 * window).
-    assert t_all < window + 1.2, (t_first, t_all)
+    # It queued while the first batch ran, so it started right after that batch (its own batch:
+    # 0.3 s of delay); without the rule it would wait a second window first.
+    assert t_all - t_first < window - 0.3, (t_first, t_all)
 
 
 def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
