@@ -14,6 +14,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 steps=${1:-tests,kernels,pipeline}
 case ",$steps," in *,tests,*)
   python3 -m pytest -p no:cacheprovider -q tests/kernels tests/puzzles_warp/test_batch.py tests/puzzles_warp/test_staging.py \
+    tests/puzzles_warp/test_pipeline.py \
     -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
 esac
 case ",$steps," in *,kernels,*)

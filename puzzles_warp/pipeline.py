@@ -41,6 +41,9 @@ MAX_AUTO_RADIUS = 4
 CULL_SPLAT = True
 """On the CPU, splat each rendered view's frames only over the rows that can reach it
 (:meth:`_Plan._row_bands`); switching it off changes no output (a test pins that), only the work."""
+UPLOAD_FIRST: bool | None = None
+"""Upload every host input of a render pass before its first launch (:meth:`_Plan._render`);
+``None``: on CUDA devices only. The clips are the same either way (a test pins that)."""
 
 
 @dataclass
@@ -462,12 +465,23 @@ class _Plan:
         return out
 
     def _render(self, idx: np.ndarray, out: dict, device) -> None:
+        """Render views ``idx`` into their slots of ``out``: the rendered views (``splat``) first,
+        then the exact homographies.
+
+        On CUDA every host array of the pass goes to the device before the first launch. An upload
+        from pageable memory first waits for the work already queued on the stream, so an upload
+        between launches stalls the host until the device catches up (and, with several processes
+        on one GPU, until the device turns to this one). The splat's ranges and radii are uploaded
+        by the splat call itself, before its launch; the one intended wait is the hole count.
+        """
         scene = self.scene
         Hout, Wout = self.res
         hs = idx[~self.splat[idx]]
         ss = idx[self.splat[idx]]
         K32 = self.K_final
         P32 = self.pose_final
+        # (On the CPU NumPy inputs cost nothing, and the taps balance the launch threads.)
+        up = device.is_cuda if UPLOAD_FIRST is None else UPLOAD_FIRST
         if len(hs):
             f = self.frame_of[hs]
             Hm = homography(scene.K[f], scene.pose[f, :3, :3], K32[hs], P32[hs, :3, :3]).astype(np.float32)
@@ -475,40 +489,46 @@ class _Plan:
             taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
             # Cameras and frame indices go to the device once per pass (the planning validated
             # them), not once per kernel call.
-            wK, wP = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
-            wf = to_warp(f, wp.int32, device, "frame_index")
-            rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, Hm, wf, Hout, Wout, taps=taps, device=device)
-            _, _, stats = kernels.agreement(
-                depth, wK, wP, wf, scene.d_depth, scene.d_K, scene.d_pose,
-                rel_tol=EXACT_TOL, neighbourhood=False, device=device,
-            )
-            self._place(out, hs, rgb, depth, valid)
-            out["pending"].append((hs, stats, "exact"))
+            h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
+            h_f = to_warp(f, wp.int32, device, "frame_index")
+            h_H, h_taps = (to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")) if up \
+                else (Hm, taps)
+            h_nb = wp.zeros(len(hs), dtype=wp.bool, device=device) if up else False
+            h_slots = self._slots(hs, device)
         if len(ss):
-            f = self.frame_of[ss]
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
-            wK, wP = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
+            s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
+            s_nb = wp.array(np.ones(len(ss), bool), dtype=wp.bool, device=device) if up else True
+            s_slots = self._slots(ss, device)
             _, splat_depth, _, index = kernels.splat(
-                scene.d_points, scene.d_colors, wK, wP, Hout, Wout, radius=radius,
+                scene.d_points, scene.d_colors, s_K, s_P, Hout, Wout, radius=radius,
                 point_ranges=ranges, return_index=True, device=device,
             )
             depth, rgb, valid, source = kernels.resolve_surface(
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
-                scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, wK, wP, device=device,
+                scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, s_K, s_P, device=device,
             )
             # Holes: pixels that no point covered and no neighbour's surface filled.
             covered = _np(kernels.count_per_view(source, device=device))
             self.hole_fraction[ss] = 1.0 - covered / float(Hout * Wout)
             agree, _, pre = kernels.agreement(
-                depth, wK, wP, source, scene.d_depth, scene.d_K, scene.d_pose,
-                rel_tol=EXACT_TOL, neighbourhood=True, device=device,
+                depth, s_K, s_P, source, scene.d_depth, scene.d_K, scene.d_pose,
+                rel_tol=EXACT_TOL, neighbourhood=s_nb, device=device,
             )
             # Resolved pixels lie on source triangles, so all should agree; any that do not are
             # masked invalid, and the view reports the agreement of what it returns.
             kernels.mask_disagreeing(agree, depth, valid, device=device)
-            self._place(out, ss, rgb, depth, valid)
+            self._place(out, s_slots, rgb, depth, valid)
             out["pending"].append((ss, pre, "surface"))
+        if len(hs):
+            rgb, depth, valid = kernels.resample(scene.d_rgb, scene.d_depth, h_H, h_f, Hout, Wout, taps=h_taps, device=device)
+            _, _, stats = kernels.agreement(
+                depth, h_K, h_P, h_f, scene.d_depth, scene.d_K, scene.d_pose,
+                rel_tol=EXACT_TOL, neighbourhood=h_nb, device=device,
+            )
+            self._place(out, h_slots, rgb, depth, valid)
+            out["pending"].append((hs, stats, "exact"))
 
     @staticmethod
     def _settle(out: dict) -> None:
@@ -526,11 +546,14 @@ class _Plan:
                 out["masked"][idx] = (st[:, 0] - post[:, 0]).astype(np.int64)
 
     @staticmethod
-    def _place(out: dict, idx: np.ndarray, rgb, depth, valid) -> None:
+    def _slots(idx: np.ndarray, device) -> Any:
+        """Views' slots in the batch arrays: one upload for the three scatters on CUDA (the CPU
+        copies with NumPy slots directly)."""
         slots = idx.astype(np.int32)
-        if out["rgb"].device.is_cuda:
-            # One upload for the three scatters (the CPU copies with NumPy slots directly).
-            slots = wp.array(slots, dtype=wp.int32, device=out["rgb"].device)
+        return wp.array(slots, dtype=wp.int32, device=device) if device.is_cuda else slots
+
+    @staticmethod
+    def _place(out: dict, slots: Any, rgb, depth, valid) -> None:
         kernels.scatter_views(rgb, slots, out["rgb"])
         kernels.scatter_views(depth, slots, out["depth"])
         kernels.scatter_views(valid, slots, out["valid"])

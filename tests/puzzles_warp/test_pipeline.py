@@ -234,3 +234,62 @@ def test_splat_row_culling_culls(aug, monkeypatch):
     aug.image_to_clips(scene, ClipParams(num_views=8, resolution=(32, 32), rotation_prob=0.9), list(range(8)))
     frac = np.concatenate(tried)
     assert frac.size and frac.max() <= 1.0 and frac.mean() < 0.95 and frac.min() < 0.8
+
+
+@pytest.mark.parametrize("case", ["image_to_clips", "clips_to_clips"])
+def test_render_passes_upload_before_their_first_launch(device, monkeypatch, case):
+    """On CUDA an upload from pageable memory waits for the work queued before it, so a render
+    pass makes every array from host data before its first launch (UPLOAD_FIRST, CUDA's default);
+    the clips are identical with it on and off."""
+    import warp as wp
+
+    from puzzles_warp import kernels
+    from puzzles_warp import pipeline as pl
+
+    aug = Augmentor(device)
+    frames = sample_frames(3, 96, 128, seed=6, kind="orbit")
+    # No hole limit: one pass, so that the whole render is that pass.
+    params = ClipParams(num_views=6, resolution=(40, 56), rotation_prob=0.9, fixed_intrinsics_prob=0.6,
+                        max_hole_fraction=1.0)
+    scene = aug.scene(frames[0] if case == "image_to_clips" else frames)
+    make = aug.image_to_clips if case == "image_to_clips" else aug.clips_to_clips_many
+    before = kernels.cpu_threads()
+    kernels.set_cpu_threads(1)  # (the CPU's thread split makes per-thread slices and work lists)
+    monkeypatch.setattr(pl, "CULL_SPLAT", False)
+    try:
+        monkeypatch.setattr(pl, "UPLOAD_FIRST", False)
+        want = _all_arrays_and_meta(make(scene, params, list(range(6))))
+        monkeypatch.setattr(pl, "UPLOAD_FIRST", True)
+        events = []
+        launch, init, render = wp.launch, wp.array.__init__, pl._Plan.render_all
+
+        def counted_launch(*a, **k):
+            events.append("launch")
+            return launch(*a, **k)
+
+        def counted_init(self, *a, **k):
+            data = k.get("data", a[0] if a else None)
+            if data is not None and not isinstance(data, wp.array):
+                events.append("upload")
+            return init(self, *a, **k)
+
+        def traced_render(self, dev):
+            monkeypatch.setattr(wp, "launch", counted_launch)
+            monkeypatch.setattr(wp.array, "__init__", counted_init)
+            try:
+                return render(self, dev)
+            finally:
+                monkeypatch.setattr(wp, "launch", launch)
+                monkeypatch.setattr(wp.array, "__init__", init)
+
+        monkeypatch.setattr(pl._Plan, "render_all", traced_render)
+        got = _all_arrays_and_meta(make(scene, params, list(range(6))))
+    finally:
+        kernels.set_cpu_threads(before)
+    assert "launch" in events and "upload" in events
+    assert "upload" not in events[events.index("launch"):], events
+    assert len(got) == len(want) == 36
+    for g, w in zip(got, want):
+        for a, b in zip(g[:5], w[:5]):
+            np.testing.assert_array_equal(a, b)
+        assert g[5] == w[5]
