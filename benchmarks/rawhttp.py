@@ -16,9 +16,10 @@ from urllib.parse import urlsplit
 MAX_HEAD = 64 << 10
 """Largest response head accepted (status line and headers), and largest chunk-size or trailer line."""
 READ_LIMIT = 16 << 20
-"""The stream's buffer limit. A clip body must fit under it: with a limit of a head's size the stream
-pauses the socket every 128 KiB, which made reading a 2.82 MB body twice as costly (dev box, uvloop:
-8.4-10 ms against 3.9-4.3 ms). Heads and lines are held to :data:`MAX_HEAD` separately."""
+"""The stream's buffer limit: bodies up to twice this are read without pausing the socket. With a
+head-sized limit the stream paused it every 128 KiB, which made reading a 2.82 MB body twice as
+costly (dev box, uvloop: 8.4-10 ms against 3.9-4.3 ms). Heads and lines are held to
+:data:`MAX_HEAD` separately."""
 
 
 class HTTPProtocolError(Exception):
