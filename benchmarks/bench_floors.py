@@ -131,10 +131,10 @@ def small_floors(device: str) -> dict[str, float]:
         rounds = []
         for _ in range(5):
             t0 = time.perf_counter()
-            for _ in range(args.launches // 4):
+            for _ in range(max(1, args.launches // 4)):
                 fn()
             wp.synchronize_device(device)
-            rounds.append((time.perf_counter() - t0) / (args.launches // 4))
+            rounds.append((time.perf_counter() - t0) / (max(1, args.launches // 4)))
         out[name] = float(np.median(rounds) * 1e6)
     return out
 
@@ -155,7 +155,7 @@ for d in devices:
     print(f"launch on {d}: {us:.2f} us (empty kernel, median of 5 rounds of {args.launches})")
     for name, us in small_floors(d).items():
         rows.append({"floor": name, "device": d, "value": round(us, 2), "unit": "us"})
-        print(f"{name} on {d}: {us:.2f} us (median of 5 rounds of {args.launches // 4})")
+        print(f"{name} on {d}: {us:.2f} us (median of 5 rounds of {max(1, args.launches // 4)})")
 if args.json:
     with open(args.json, "w") as f:
         json.dump({"rows": rows}, f, indent=2)

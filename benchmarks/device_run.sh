@@ -81,9 +81,10 @@ case ",$steps," in *,loadtest-ab,*)
   # The service at this tree and at BASE (a copy of an earlier commit: git archive C | tar -x -C out/base,
   # carried), alternately on one machine, both driven by this tree's load generator client.
   base=${BASE:-out/base}
+  [ -f "$base/server/pool.py" ] || { echo "loadtest-ab: no base tree at $base (carry it)" >&2; exit 1; }
   cp benchmarks/rawhttp.py "$base/benchmarks/rawhttp.py"; ln -sfn "$PWD/.whl" "$base/.whl"
   for round in ${AB_ROUNDS:-1}; do for tree in head base; do
-    d=$PWD; [ $tree = base ] && d=$(cd "$base" && pwd)
+    d=$PWD; if [ $tree = base ]; then d=$(cd "$base" && pwd) || exit 1; fi
     ( cd "$d" && TAG=_${tree}_r$round bash benchmarks/device_run.sh loadtest-mp )
   done; done;;
 esac

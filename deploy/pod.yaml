@@ -39,8 +39,10 @@ spec:
           value: "cuda:0"
         - name: PUZZLES_WARP_STORE
           value: /scenes
+        # Device bytes of resident scenes, per pipeline worker: every worker may hold every hot
+        # scene, so 5 x 2 GiB of the GPU's memory at most.
         - name: PUZZLES_WARP_CACHE_BYTES
-          value: "17179869184"
+          value: "2147483648"
         # The layout measured fastest on one H100 and a 16-core host (benchmarks/RESULTS.md): six
         # HTTP processes in front of five pipeline worker processes sharing the GPU.
         - name: PUZZLES_WARP_HTTP_WORKERS
@@ -62,8 +64,9 @@ spec:
           # --pinned-idle-bytes (512 MiB) of page-locked staging; /dev/shm above counts too.
           memory: 24Gi
         requests:
-          # Measured under full load: 8-11 of 16 cores busy, the load generator's ~2 included.
-          cpu: "10"
+          # Measured under full load: 8-11 of 16 cores busy, of which ~2 were the load generator's
+          # (the trainer's side here).
+          cpu: "8"
           memory: 16Gi
       securityContext:
         runAsNonRoot: true

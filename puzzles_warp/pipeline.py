@@ -25,7 +25,7 @@ from ._version import __version__
 from .batch import ClipBatch
 from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
-from .kernels._common import to_warp
+from .kernels._common import check_finite, to_warp
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
 from .patches import sample_boxes
@@ -491,8 +491,14 @@ class _Plan:
             # them), not once per kernel call.
             h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
             h_f = to_warp(f, wp.int32, device, "frame_index")
-            h_H, h_taps = (to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")) if up \
-                else (Hm, taps)
+            if up:
+                # resample checks NumPy inputs only: check here what goes up as Warp arrays.
+                check_finite("homography", Hm)
+                if taps.size and (taps.min() < 1 or taps.max() > MAX_TAPS):
+                    raise ValueError(f"taps: values must lie in [1, {MAX_TAPS}]")
+                h_H, h_taps = to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")
+            else:
+                h_H, h_taps = Hm, taps
             h_nb = wp.zeros(len(hs), dtype=wp.bool, device=device) if up else False
             h_slots = self._slots(hs, device)
         if len(ss):

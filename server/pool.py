@@ -394,7 +394,10 @@ class PoolExecutor(Executor):
                 link.writer = None
                 writer.close()
                 if link.arena is not None:
-                    link.arena.close()
+                    try:
+                        link.arena.close()
+                    except BufferError:  # a thread still copies a body out (at shutdown): the map
+                        pass             # closes when that copy's view is collected
                     link.arena = None
             self._fail_all(link, ApiError(503, f"pipeline worker {link.index} went away; retry", None,
                                           code="unavailable", headers={"Retry-After": str(self.retry_after_s)}))
@@ -450,7 +453,7 @@ class PoolExecutor(Executor):
             state = self._state(link.index)
             out.append(WorkerStatus(worker=link.index, device=self.handles.device(link.index),
                                     healthy=state in (STARTING, READY), ready=state == READY and link.connected,
-                                    load=len(link.pending), resident_scenes=0,
+                                    load=max(self.handles.load[link.index], len(link.pending)), resident_scenes=0,
                                     failure=None if state in (STARTING, READY) else _STATE_NAMES[state]))
         return out
 

@@ -153,3 +153,6 @@ def test_pod_example_agrees_with_the_image_and_settings():
         assert limit.endswith("Gi")
         per_worker = (settings.body_arena_mb << 20) + settings.pinned_idle_bytes
         assert settings.pipeline_workers * per_worker < int(limit[:-2]) * (1 << 30) / 2
+        # Every worker may hold every hot scene: their caches together stay well inside one GPU
+        # (a quarter of an 80 GB H100, for the contexts and the batches).
+        assert settings.pipeline_workers * settings.cache_bytes <= 20 << 30

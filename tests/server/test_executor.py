@@ -65,17 +65,22 @@ def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes, h):
 def test_only_an_idle_worker_waits_the_batch_window(scenes, h):
     # An idle worker holds its first job for the window and batches what arrives meanwhile; jobs
     # that queued while a batch ran have waited already and go at once, without a second window.
-    window = 1.5
-    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=window)
+    window, delay = 1.5, 0.8
+    ex = ThreadExecutor("cpu", warm=False, delay_s=delay, batch_window_s=window)
     a = "a" * 32
 
     async def go():
         await ex.submit(PrepareJob(a, scenes[a], _far()))
+        # The prepare's answer comes before its batch ends: let the worker go back to waiting idle.
+        while ex._in_flight:
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
         t0 = time.monotonic()
         first = [asyncio.ensure_future(ex.submit(ClipJob(a, P2, s, _far()))) for s in (1, 2)]
         await asyncio.sleep(0.2)
         first.append(asyncio.ensure_future(ex.submit(ClipJob(a, P2, 3, _far()))))  # inside the window
-        await asyncio.sleep(window)  # the worker now runs that batch (0.3 s of delay)
+        # The window ends at ~1.5 s and the batch then runs for at least the delay (to ~2.3 s).
+        await asyncio.sleep(window + 0.3 - 0.2)
         queued = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 4, _far())))
         done_first = await asyncio.gather(*first)
         t_first = time.monotonic() - t0
@@ -84,11 +89,11 @@ def test_only_an_idle_worker_waits_the_batch_window(scenes, h):
 
     done_first, t_first, done_queued, t_all = h.run_executor(ex, go)
     assert [r.batch_size for r in done_first] == [3, 3, 3]
-    assert t_first >= window  # the idle worker waited the whole window for company
+    assert t_first >= window + delay  # the idle worker waited the whole window for company
     assert done_queued.batch_size == 1
-    # It queued while the first batch ran, so it started right after that batch (its own batch:
-    # 0.3 s of delay); without the rule it would wait a second window first.
-    assert t_all - t_first < window - 0.3, (t_first, t_all)
+    # It queued while the first batch ran, so its own batch (the delay, ~0.8 s) began as that one
+    # ended; waiting a second window first would make this >= window + delay (2.3 s).
+    assert t_all - t_first < window, (t_first, t_all)
 
 
 def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
