@@ -99,18 +99,25 @@ def _nothing(a: wp.array(dtype=wp.float32)):
     a[wp.tid()] = 0.0
 
 
-def launch_floor(device: str) -> float:
-    a = wp.zeros(1, dtype=wp.float32, device=device)
-    wp.launch(_nothing, dim=1, inputs=[a], device=device)
+def per_call_us(fn, device: str, calls: int) -> float:
+    """Microseconds a call of ``fn``: median of 5 rounds of ``calls``, the device synchronised
+    after each round (after one call to warm up)."""
+    calls = max(1, calls)
+    fn()
     wp.synchronize_device(device)
     rounds = []
     for _ in range(5):
         t0 = time.perf_counter()
-        for _ in range(args.launches):
-            wp.launch(_nothing, dim=1, inputs=[a], device=device)
+        for _ in range(calls):
+            fn()
         wp.synchronize_device(device)
-        rounds.append((time.perf_counter() - t0) / args.launches)
+        rounds.append((time.perf_counter() - t0) / calls)
     return float(np.median(rounds) * 1e6)
+
+
+def launch_floor(device: str) -> float:
+    a = wp.zeros(1, dtype=wp.float32, device=device)
+    return per_call_us(lambda: wp.launch(_nothing, dim=1, inputs=[a], device=device), device, args.launches)
 
 
 def small_floors(device: str) -> dict[str, float]:
@@ -124,19 +131,7 @@ def small_floors(device: str) -> dict[str, float]:
         "empty array": lambda: wp.empty((8, 224, 224), dtype=wp.float32, device=device),
         "to host (sync)": lambda: back.numpy(),
     }
-    out = {}
-    for name, fn in cases.items():
-        fn()
-        wp.synchronize_device(device)
-        rounds = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            for _ in range(max(1, args.launches // 4)):
-                fn()
-            wp.synchronize_device(device)
-            rounds.append((time.perf_counter() - t0) / (max(1, args.launches // 4)))
-        out[name] = float(np.median(rounds) * 1e6)
-    return out
+    return {name: per_call_us(fn, device, args.launches // 4) for name, fn in cases.items()}
 
 
 gbs = copy_floor()

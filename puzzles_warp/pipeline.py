@@ -491,21 +491,18 @@ class _Plan:
             # them), not once per kernel call.
             h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
             h_f = to_warp(f, wp.int32, device, "frame_index")
-            if up:
-                # resample checks NumPy inputs only: check here what goes up as Warp arrays.
-                check_finite("homography", Hm)
-                if taps.size and (taps.min() < 1 or taps.max() > MAX_TAPS):
-                    raise ValueError(f"taps: values must lie in [1, {MAX_TAPS}]")
-                h_H, h_taps = to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")
-            else:
-                h_H, h_taps = Hm, taps
+            # resample checks NumPy inputs only, and these may go up as Warp arrays. (The taps are
+            # clipped into range; a NaN ratio, the one escape, comes with a NaN homography.)
+            check_finite("homography", Hm)
+            h_H, h_taps = (to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")) if up \
+                else (Hm, taps)
             h_nb = wp.zeros(len(hs), dtype=wp.bool, device=device) if up else False
             h_slots = self._slots(hs, device)
         if len(ss):
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
             s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
-            s_nb = wp.array(np.ones(len(ss), bool), dtype=wp.bool, device=device) if up else True
+            s_nb = wp.full(len(ss), True, dtype=wp.bool, device=device) if up else True
             s_slots = self._slots(ss, device)
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, s_K, s_P, Hout, Wout, radius=radius,

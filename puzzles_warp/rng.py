@@ -62,14 +62,7 @@ def view_keys(clip_key: np.ndarray, num_views: int) -> np.ndarray:
 
 def uniform(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Uniform floats in ``[0, 1)``: shape ``keys.shape`` (n None) or ``keys.shape + (n,)``."""
-    keys = np.asarray(keys, np.uint64)
-    k = mix64(keys ^ _const(stream * int(_M2)))
-    if n is None:
-        h = mix64((k.reshape(-1) + _GOLDEN).reshape(k.shape))
-    else:
-        c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
-        h = mix64(k[..., None] + c)
-    return (h >> _S11).astype(np.float64) * (1.0 / 9007199254740992.0)
+    return uniforms(keys, (stream,), n)[0]
 
 
 def uniforms(keys: np.ndarray, streams, n: int | None = None) -> np.ndarray:

@@ -118,9 +118,7 @@ class PoolHandles:
 
 
 def _copy_out(arena: mmap.mmap, off: int, nbytes: int) -> np.ndarray:
-    out = np.empty(nbytes, np.uint8)
-    np.copyto(out, np.frombuffer(arena, np.uint8, nbytes, off))
-    return out
+    return np.frombuffer(arena, np.uint8, nbytes, off).copy()
 
 
 def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
@@ -453,7 +451,7 @@ class PoolExecutor(Executor):
             state = self._state(link.index)
             out.append(WorkerStatus(worker=link.index, device=self.handles.device(link.index),
                                     healthy=state in (STARTING, READY), ready=state == READY and link.connected,
-                                    load=max(self.handles.load[link.index], len(link.pending)), resident_scenes=0,
+                                    load=self._load(link), resident_scenes=0,
                                     failure=None if state in (STARTING, READY) else _STATE_NAMES[state]))
         return out
 
@@ -498,6 +496,11 @@ class PoolExecutor(Executor):
         return self._infos.pop(scene_id, None) is not None
 
     # --- submission ---------------------------------------------------------------------------
+    def _load(self, link: _Link) -> int:
+        """Jobs the link's worker holds: its shared count covers every HTTP process's jobs it has
+        received; this process's outstanding jobs also cover those still on their way to it."""
+        return max(self.handles.load[link.index], len(link.pending))
+
     def _choose(self) -> _Link:
         usable = self._usable()
         if not usable:
@@ -506,10 +509,7 @@ class PoolExecutor(Executor):
         if not usable:
             raise ApiError(503, "no pipeline worker is available", None, code="unavailable",
                            headers={"Retry-After": str(self.retry_after_s)})
-        # A worker's shared count covers every HTTP process's jobs it has received; this process's
-        # own outstanding jobs also cover those still on their way to it.
-        load = self.handles.load
-        score = {link.index: max(load[link.index], len(link.pending)) for link in usable}
+        score = {link.index: self._load(link) for link in usable}
         least = min(score.values())
         tied = [link for link in usable if score[link.index] == least]
         self._turn += 1
