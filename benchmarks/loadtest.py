@@ -5,7 +5,8 @@ connection each) sending ``POST /v1/scenes/{id}/clips`` with distinct seeds for 
 and reports clips/s, body throughput, p50/p95/p99 latency, errors and the server's mean batch size
 per level, the means of the server's own stages (queue wait, compute, encode: its ``Server-Timing``
 header), and how many server processes answered (``X-Worker-Pid``; with ``--http-workers`` each
-connection stays with the child that accepted it). Connections are the minimal keep-alive client of
+connection stays with the child that accepted it), and the garbage collector's pauses in the serving
+processes (``gc/s``: ms of pause a second; ``gc2``: full collections and their mean pause). Connections are the minimal keep-alive client of
 ``rawhttp.py`` (``--client raw``, the default), so that reading the bodies costs the generator
 little, or httpx (``--client httpx``), the library of the trainers' ``Client``.
 
@@ -69,14 +70,25 @@ def percentile(sorted_values: list[float], q: float) -> float | None:
     return sorted_values[min(rank, len(sorted_values)) - 1]
 
 
-def _batch_totals(metrics_text: str) -> tuple[float, float]:
-    total = count = 0.0
+_TOTALS = {
+    "puzzles_warp_batch_size_sum": "batch_sum",
+    "puzzles_warp_batch_size_count": "batches",
+    'puzzles_warp_gc_pause_seconds_sum{generation="0"}': "gc0_s",
+    'puzzles_warp_gc_pause_seconds_sum{generation="1"}': "gc1_s",
+    'puzzles_warp_gc_pause_seconds_sum{generation="2"}': "gc2_s",
+    'puzzles_warp_gc_pause_seconds_count{generation="2"}': "gc2",
+}
+
+
+def _server_totals(metrics_text: str) -> dict[str, float]:
+    """The server's running totals that a level reports the growth of: clips and batches, and the
+    garbage collector's pauses (summed over the serving processes)."""
+    out = dict.fromkeys(_TOTALS.values(), 0.0)
     for line in metrics_text.splitlines():
-        if line.startswith("puzzles_warp_batch_size_sum "):
-            total = float(line.split()[1])
-        elif line.startswith("puzzles_warp_batch_size_count "):
-            count = float(line.split()[1])
-    return total, count
+        name, _, value = line.rpartition(" ")
+        if name in _TOTALS:
+            out[_TOTALS[name]] = float(value)
+    return out
 
 
 class _Httpx:
@@ -220,7 +232,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
                     max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
                     timeout: float = 30.0, kind: str = "raw") -> dict:
     """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`)."""
-    before = _batch_totals((await client.get("/metrics")).text)
+    before = _server_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
     cpu_before = host_cpu()
     if procs <= 1:
@@ -262,7 +274,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
                 if ch.is_alive():
                     ch.terminate()
     cpu_after = host_cpu()
-    after = _batch_totals((await client.get("/metrics")).text)
+    after = _server_totals((await client.get("/metrics")).text)
     latencies = sorted(x for r in raws for x in r["latencies"])
     errors: Counter = Counter()
     for r in raws:
@@ -271,7 +283,8 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
     nbytes = sum(r["bytes"] for r in raws)
     sent = sum(r["sent"] for r in raws)
     ms = lambda v: None if v is None else round(v * 1e3, 2)
-    batches = after[1] - before[1]
+    grew = {k: after[k] - before[k] for k in after}
+    batches = grew["batches"]
     timing: Counter = Counter()
     for r in raws:
         timing.update(r["timing"])
@@ -288,7 +301,12 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "p50_ms": ms(percentile(latencies, 50)),
         "p95_ms": ms(percentile(latencies, 95)),
         "p99_ms": ms(percentile(latencies, 99)),
-        "mean_batch": round((after[0] - before[0]) / batches, 2) if batches else None,
+        "mean_batch": round(grew["batch_sum"] / batches, 2) if batches else None,
+        # The collector's pauses in every serving process: ms of pause a second of the level, and the
+        # full collections (each stops its whole process: every request it holds waits).
+        "gc_ms_per_s": round((grew["gc0_s"] + grew["gc1_s"] + grew["gc2_s"]) * 1e3 / elapsed, 2) if elapsed > 0 else None,
+        "gc_full": int(grew["gc2"]),
+        "gc_full_mean_ms": round(grew["gc2_s"] * 1e3 / grew["gc2"], 1) if grew["gc2"] else None,
         "processes": len(pids) or None,
         # Means over the level's answers of the server's own stages (its Server-Timing header).
         **{f"server_{k}_ms": round(timing[k] / ok, 2) if ok and k in timing else None for k in ("queue", "compute", "encode")},
@@ -343,7 +361,7 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
 
 def _header() -> str:
     return (f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'procs':>5} "
-            f"{'queue':>6} {'comp':>6} {'enc':>6} {'host':>5} {'cli':>5} {'ok':>7}  errors")
+            f"{'queue':>6} {'comp':>6} {'enc':>6} {'host':>5} {'cli':>5} {'gc/s':>5} {'gc2':>8} {'ok':>7}  errors")
 
 
 def _row(r: dict) -> str:
@@ -352,7 +370,13 @@ def _row(r: dict) -> str:
     return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
             f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {f(r['server_queue_ms']):>6} "
             f"{f(r['server_compute_ms']):>6} {f(r['server_encode_ms']):>6} {f(r.get('host_busy_cores')):>5} "
-            f"{f(r.get('client_cores')):>5} {r['ok']:>7}  {errors}")
+            f"{f(r.get('client_cores')):>5} {f(r.get('gc_ms_per_s')):>5} {_full(r):>8} {r['ok']:>7}  {errors}")
+
+
+def _full(r: dict) -> str:
+    """Full collections of the level, and their mean pause: ``2x31ms``."""
+    n = r.get("gc_full")
+    return "-" if n is None else f"{n}x{r['gc_full_mean_ms']:.0f}ms" if n else "0"
 
 
 def parse_args(argv=None) -> argparse.Namespace:

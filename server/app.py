@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from puzzles_warp import __version__
 from puzzles_warp.types import MAX_SIDE, Frame
 
+from . import heap
 from .encoding import encode_on_worker
 from .errors import ApiError, install_handlers
 from .executor import Executor, ThreadExecutor
@@ -212,13 +213,17 @@ class WorkerPidMiddleware:
         await self.app(scope, receive, send_with_pid)
 
 
-def create_app(settings: Settings | None = None, *, executor: Executor | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, executor: Executor | None = None,
+               freeze_heap: bool = False) -> FastAPI:
     """Build the app.
 
     Args:
         settings: service settings (default: from the environment).
         executor: replaces the one :func:`build_executor` makes from the settings (it must record
             into its own ``metrics`` attribute if it has one).
+        freeze_heap: freeze this process's garbage collector (:func:`heap.freeze`) once the
+            executor is ready. For a process that only serves (``build_server`` passes the
+            ``gc_freeze`` setting): an app embedded in another program leaves its host's heap alone.
     """
     from .routes import clips, health, scenes
 
@@ -237,9 +242,12 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     async def lifespan(app: FastAPI):
         executor.start()
         refresher = asyncio.ensure_future(_refresh_metrics(metrics)) if metrics.multiprocess else None
+        freezer = asyncio.ensure_future(_freeze_when_ready(executor)) if freeze_heap else None
         try:
             yield
         finally:
+            if freezer is not None:
+                freezer.cancel()
             await executor.close(settings.drain_timeout_s)
             if refresher is not None:
                 refresher.cancel()
@@ -263,6 +271,13 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     app.include_router(scenes.router, dependencies=auth)
     app.include_router(clips.router, dependencies=auth)
     return app
+
+
+async def _freeze_when_ready(executor: Executor) -> None:
+    """Freeze the heap once the executor is ready: its warm-up has made what the process keeps."""
+    while not executor.ready:
+        await asyncio.sleep(0.05)
+    log.info("froze %d objects of this process's heap", heap.freeze())
 
 
 async def _refresh_metrics(metrics: Metrics) -> None:

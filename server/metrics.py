@@ -15,14 +15,18 @@ it answers a scrape).
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 from typing import Callable, Sequence
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
+from . import heap
+
 _LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+_GC_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5)
 _APP_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/openapi.json"})
 """FastAPI's own routes, which do not record themselves in the scope as API routes do."""
 
@@ -80,6 +84,12 @@ class Metrics:
         self.body_files = Counter("puzzles_warp_body_files",
                                   "Clip bodies a pipeline worker sent through a file because its arena had no room",
                                   registry=r)
+        self.gc_pause = Histogram("puzzles_warp_gc_pause_seconds",
+                                  "Garbage-collector pauses of the serving processes, by generation",
+                                  ["generation"], buckets=_GC_BUCKETS, registry=r)
+        self.gc_frozen = Gauge("puzzles_warp_gc_frozen_objects",
+                               "Objects moved out of the collector's reach after warm-up (gc.freeze)",
+                               registry=r, multiprocess_mode="livesum")
         self.ready = Gauge("puzzles_warp_ready", "1 once kernels are compiled and the warm-up clip ran", registry=r,
                            multiprocess_mode="livemin")
         if devices is not None:
@@ -89,6 +99,13 @@ class Metrics:
             self.replica_jobs = Counter("puzzles_warp_replica_jobs",
                                         "Clips routed to this worker while only other workers held their scene "
                                         "(it prepares a replica for the first of them)", dev, registry=r)
+        self._gc_pauses = heap.pauses()
+        self._refreshers.append(self._record_gc)
+
+    def _record_gc(self) -> None:
+        for generation, seconds in self._gc_pauses.take():
+            self.gc_pause.labels(str(generation)).observe(seconds)
+        self.gc_frozen.set(gc.get_freeze_count())
 
     @property
     def per_device(self) -> bool:

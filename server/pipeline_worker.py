@@ -28,6 +28,7 @@ from puzzles_warp import ClipParams, codec
 from puzzles_warp.errors import InputError
 from puzzles_warp.types import MAX_SIDE
 
+from . import heap
 from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, from_input_error
@@ -175,6 +176,8 @@ class PipelineWorker:
             ex = self.executor
             if not told and (ex.ready or ex.failure):
                 told = True
+                if ex.ready and self.settings.gc_freeze:
+                    log.info("pipeline worker %d: froze %d objects of its heap", self.index, heap.freeze())
                 self.handles.status[self.index] = READY if ex.ready else FAILED
                 try:
                     self.conn.send(("ready", None) if ex.ready else ("failed", ex.failure))

@@ -159,7 +159,7 @@ def build_server(settings: Settings, executor=None) -> DrainingServer | None:
 
         kernels.set_cpu_threads(settings.resolved_cpu_threads())
     try:
-        app = create_app(settings, executor=executor)
+        app = create_app(settings, executor=executor, freeze_heap=settings.gc_freeze)
     except ValueError as e:
         print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
         return None

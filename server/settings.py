@@ -149,6 +149,12 @@ class Settings(BaseSettings):
     interval lets the loop take and answer requests while a batch is being planned (+30 % clips/s
     with 8 HTTP processes on an H100 host; benchmarks/RESULTS.md)."""
 
+    gc_freeze: bool = True
+    """Freeze the garbage collector's view of each serving process once it is ready (gc.freeze):
+    the ~170,000 objects of its imports and warm-up are then never walked again. Without it, a
+    full collection walks them all, ~90 ms on a 2-core host, and every request the process holds
+    waits for it. Pauses are on /metrics (puzzles_warp_gc_pause_seconds)."""
+
     cpu_threads: int | None = Field(None, ge=1, le=1024)
     """CPU devices only: threads each serving process splits a CPU kernel launch over (by view; the
     clips are the same for any value). Unset: the usable cores divided by --pipeline-workers, or

@@ -5,6 +5,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import io
 import json
+import re
+import time
 
 import cv2
 import httpx
@@ -242,6 +244,20 @@ def test_bearer_token_on_every_v1_route(server, scene1, frames1, h):
             h.assert_error(anon.get(f"/v1/scenes/{scene1}", headers={"Authorization": bad}), 401)
     with httpx.Client(base_url=server.url, headers=h.AUTH, timeout=30) as c:
         assert c.get(f"/v1/scenes/{scene1}").status_code == 200, "the scene survived the unauthenticated DELETE"
+
+
+def test_the_ready_server_has_frozen_its_heap_and_reports_its_collector_pauses(http, scene1, h):
+    text = http.get("/metrics").text
+    for _ in range(100):  # (the heap is frozen within ~50 ms of the warm-up's end)
+        if h.metric(text, "puzzles_warp_gc_frozen_objects") > 0:
+            break
+        time.sleep(0.05)
+        text = http.get("/metrics").text
+    # Its imports and warm-up alone are ~170,000 objects (150,000 leaves room for other versions).
+    assert h.metric(text, "puzzles_warp_gc_frozen_objects") > 150_000
+    assert h.clip_request(http, scene1, 7).status_code == 200
+    young = re.search(r'^puzzles_warp_gc_pause_seconds_count\{generation="0"\} (\S+)$', http.get("/metrics").text, re.M)
+    assert young is not None and float(young.group(1)) > 0
 
 
 def test_metrics_cover_requests_queue_batches_and_scenes(http, scene1, h):

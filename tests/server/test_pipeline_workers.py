@@ -84,6 +84,14 @@ def test_readyz_lists_the_ready_pipeline_workers(server, fresh):
     assert str(_exchange(server)).startswith("/dev/shm/") == os.access("/dev/shm", os.W_OK)
 
 
+def test_every_serving_process_freezes_its_heap_once_ready(server, fresh, h):
+    # 2 HTTP and 2 pipeline processes of ~170,000 startup objects each, summed over the live ones.
+    deadline = time.monotonic() + 10
+    while (frozen := h.metric(fresh.get("/metrics").text, "puzzles_warp_gc_frozen_objects")) < 600_000:
+        assert time.monotonic() < deadline, frozen
+        time.sleep(0.1)
+
+
 def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(server, fresh, h, frames1):
     r = h.upload(fresh, frames1)
     assert r.status_code in (200, 201)

@@ -1,0 +1,72 @@
+"""The garbage collector in a serving process: the startup heap frozen, and the pauses measured.
+
+A serving process holds ~170,000 objects once it has imported FastAPI, pydantic, NumPy and Warp
+and made its warm-up clip. A full (generation 2) collection walks all of them, ~90 ms on the
+2-core dev box, and it stops every thread of the process: every request the process holds then
+waits that long. None of those objects is garbage, so :func:`freeze` moves them out of the
+collector's reach once (``gc.freeze``) and later full collections walk only what came after.
+
+:class:`Pauses` measures every collection from a ``gc.callbacks`` hook. The hook only appends to a
+deque (no locks: a collection may start while its own thread holds a metric's lock), and the
+metrics refresh moves the pauses into the ``puzzles_warp_gc_pause_seconds`` histogram.
+"""
+
+from __future__ import annotations
+
+import collections
+import gc
+import time
+
+_MAX_PENDING = 65_536
+"""Pauses kept between two refreshes (~0.5 s apart); at most a few hundred happen in that time."""
+
+
+def freeze() -> int:
+    """Collect once, then move every surviving object into the permanent generation.
+
+    Returns:
+        How many objects are frozen now (``gc.get_freeze_count``).
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+class Pauses:
+    """Durations of this process's collections, by generation, until :meth:`take` hands them over.
+
+    One instance per process is installed by :func:`pauses`; several apps in one process (tests)
+    share it, and whichever refreshes first records the pauses.
+    """
+
+    def __init__(self) -> None:
+        self._pending: collections.deque[tuple[int, float]] = collections.deque(maxlen=_MAX_PENDING)
+        self._start = 0.0
+
+    def _hook(self, phase: str, info: dict) -> None:
+        # Collections do not nest and run under the GIL, so one start time suffices.
+        if phase == "start":
+            self._start = time.perf_counter()
+        else:
+            self._pending.append((int(info.get("generation", 0)), time.perf_counter() - self._start))
+
+    def take(self) -> list[tuple[int, float]]:
+        """The ``(generation, seconds)`` pauses since the last call, oldest first."""
+        out = []
+        while True:
+            try:
+                out.append(self._pending.popleft())
+            except IndexError:
+                return out
+
+
+_PAUSES: Pauses | None = None
+
+
+def pauses() -> Pauses:
+    """This process's pause recorder, installed into ``gc.callbacks`` on first use."""
+    global _PAUSES
+    if _PAUSES is None:
+        _PAUSES = Pauses()
+        gc.callbacks.append(_PAUSES._hook)
+    return _PAUSES
