@@ -179,3 +179,27 @@ def test_timeout_and_refused_connection(rawhttp):
     _run(go())
     with pytest.raises(ValueError, match="plain http"):
         rawhttp.RawConnection("https://127.0.0.1:1")
+
+
+def test_bodies_survive_a_paused_socket(rawhttp, monkeypatch):
+    # A small read-ahead limit: the socket is paused and resumed many times within each answer.
+    monkeypatch.setattr(rawhttp, "READ_LIMIT", 4096)
+    chunks = [bytes([i]) * 3000 for i in range(40)]
+    chunked = b"".join(b"%x\r\n%s\r\n" % (len(c), c) for c in chunks) + b"0\r\n\r\n"
+    tail = bytes(range(256)) * 800
+    answers = [
+        b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n" + chunked,
+        b"HTTP/1.1 200 OK\r\ncontent-length: 3\r\n\r\nabc",
+        b"HTTP/1.1 200 OK\r\n\r\n" + tail + b"CLOSE",  # read to close
+    ]
+
+    async def go():
+        server, url, _, _ = await _serve(answers)
+        async with server:
+            c = rawhttp.RawConnection(url, timeout=10)
+            out = [await c.request("POST", "/a") for _ in range(3)]
+            await c.close()
+        return out
+
+    out = _run(go())
+    assert [(s, bytes(b)) for s, _, b in out] == [(200, b"".join(chunks)), (200, b"abc"), (200, tail)]
