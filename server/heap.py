@@ -21,15 +21,28 @@ _MAX_PENDING = 65_536
 """Pauses kept between two refreshes (~0.5 s apart); at most a few hundred happen in that time."""
 
 
+_frozen = 0
+
+
 def freeze() -> int:
     """Collect once, then move every surviving object into the permanent generation.
 
     Returns:
-        How many objects are frozen now (``gc.get_freeze_count``).
+        How many objects are frozen now (also :func:`frozen`).
     """
+    global _frozen
     gc.collect()
     gc.freeze()
-    return gc.get_freeze_count()
+    _frozen = gc.get_freeze_count()
+    return _frozen
+
+
+def frozen() -> int:
+    """How many objects the last :func:`freeze` left frozen (0 before any). Not
+    ``gc.get_freeze_count``, which walks every frozen object: ~170,000 of them scattered over the
+    heap took 14-17 ms with cold caches (dev box), the GIL held throughout; py-spy found it at 3-5 %
+    of a serving process's samples when the metrics refresh called it twice a second."""
+    return _frozen
 
 
 class Pauses:

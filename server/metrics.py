@@ -15,7 +15,6 @@ it answers a scrape).
 
 from __future__ import annotations
 
-import gc
 import os
 import time
 from typing import Callable, Sequence
@@ -105,7 +104,7 @@ class Metrics:
     def _record_gc(self) -> None:
         for generation, seconds in self._gc_pauses.take():
             self.gc_pause.labels(str(generation)).observe(seconds)
-        self.gc_frozen.set(gc.get_freeze_count())
+        self.gc_frozen.set(heap.frozen())
 
     @property
     def per_device(self) -> bool:
