@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import warp as wp
 
-from common import device_name, gpu_info, save, table, timeit
+from common import add_results_option, append_results, device_name, gpu_info, save, table, timeit
 
 from puzzles_warp import kernels
 from puzzles_warp.camera import make_pose, rodrigues
@@ -147,6 +147,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=20)
     ap.add_argument("--json", default=None, help="write the results as JSON here")
     ap.add_argument("--no-32", action="store_true", help="skip the 32-frame overlap matrix")
+    add_results_option(ap)
     args = ap.parse_args(argv)
     wp.init()
     devices = args.devices.split(",") if args.devices else ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
@@ -179,6 +180,10 @@ def main(argv=None) -> int:
     print()
     print("devices:", ", ".join(f"{d} = {device_name(d)}" for d in devices), gpu_info())
     print(table(rows, cols))
+    append_results(args.results, "Kernels (`bench_kernels.py`)", [table(rows, cols)],
+                   f"Medians over {args.repeat} launches on a GPU ({max(3, args.repeat // 4)} on the CPU; one for the "
+                   "32-frame matrix), after 3 warm-up launches that compile the kernels.",
+                   label=args.results_label)
     save(args.json, {"devices": {d: device_name(d) for d in devices}, "gpu": gpu_info(), "rows": rows})
     return 0
 

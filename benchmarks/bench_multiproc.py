@@ -19,7 +19,8 @@ import sys
 import time
 
 from children import collect
-from common import add_surface_option, apply_surface_option, device_name, gpu_info, save, table
+from common import (add_results_option, add_surface_option, append_results, apply_surface_option, device_name, gpu_info,
+                    save, table)
 
 
 def _child(device: str, out: str, frames: int, batch: int, duration: float, index: int, ready, start, result,
@@ -98,6 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=1, help="frames of the scene: 1 = Image-to-Clips, more = Clips-to-Clips")
     add_surface_option(ap)
     ap.add_argument("--json", default=None)
+    add_results_option(ap)
     args = ap.parse_args(argv)
     rows = []
     for out in args.out.split(","):
@@ -109,7 +111,11 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     print()
     print("device:", device_name(args.device), gpu_info())
-    print(table(rows, ["mode", "out", "surface", "procs", "batch", "clips/s", "cpu ms/clip", "clips", "s"]))
+    cols = ["mode", "out", "surface", "procs", "batch", "clips/s", "cpu ms/clip", "clips", "s"]
+    print(table(rows, cols))
+    append_results(args.results, "Several processes on one device (`bench_multiproc.py`)", [table(rows, cols)],
+                   f"Each row one run of {args.duration:g} s after a common start (clips/s summed over the processes).",
+                   label=args.results_label)
     save(args.json, {"device": device_name(args.device), "gpu": gpu_info(), "rows": rows})
     return 0
 

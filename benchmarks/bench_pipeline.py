@@ -18,7 +18,8 @@ import time
 
 import warp as wp
 
-from common import add_surface_option, apply_surface_option, device_name, gpu_info, save, table, timeit
+from common import (add_results_option, add_surface_option, append_results, apply_surface_option, device_name, gpu_info,
+                    save, table, timeit)
 
 from puzzles_warp import Augmentor, ClipBatch, ClipParams, kernels
 from puzzles_warp import pipeline as pl
@@ -36,6 +37,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu-threads", type=int, default=None,
                     help="threads CPU launches are split over (default: the usable cores); 1 for one-core figures")
     add_surface_option(ap)
+    add_results_option(ap)
     args = ap.parse_args(argv)
     wp.init()
     apply_surface_option(args.single_pass_surface)
@@ -92,14 +94,17 @@ def main(argv=None) -> int:
             s1 = aug.scene(frames[0])
             for B in (int(b) for b in args.profile.split(",")):
                 prof += profile(aug, s1, p8, B, seeds)
+    tables = [table([r for r in rows if "clips/s" in r], ["device", "pipeline", "batch", "clips/s", "ms/clip", "plan ms/clip"]),
+              table([r for r in rows if "plan" in r], ["device", "pipeline", "batch", "plan", "launches", "to host", "clips", "total"])]
+    if prof:
+        tables.append(table(prof, ["batch", "activity", "calls", "device ms/clip", "share"]))
     print()
     print("devices:", ", ".join(f"{d} = {device_name(d)}" for d in devices), gpu_info())
-    print(table([r for r in rows if "clips/s" in r], ["device", "pipeline", "batch", "clips/s", "ms/clip", "plan ms/clip"]))
-    print()
-    print(table([r for r in rows if "plan" in r], ["device", "pipeline", "batch", "plan", "launches", "to host", "clips", "total"]))
-    if prof:
-        print()
-        print(table(prof, ["batch", "activity", "calls", "device ms/clip", "share"]))
+    print("\n\n".join(tables))
+    append_results(args.results, "Pipelines (`bench_pipeline.py`)", tables,
+                   f"Medians over {args.repeat} calls a batch size on a GPU ({max(2, args.repeat // 2)} on the CPU, "
+                   f"{kernels.cpu_threads()} launch threads), after a warm-up; frames resident on the device.",
+                   label=args.results_label)
     save(args.json, {"devices": {d: device_name(d) for d in devices}, "gpu": gpu_info(), "rows": rows, "profile": prof})
     return 0
 

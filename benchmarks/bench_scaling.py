@@ -14,7 +14,7 @@ import sys
 
 import warp as wp
 
-from common import device_name, gpu_info, save, table, timeit
+from common import add_results_option, append_results, device_name, gpu_info, save, table, timeit
 
 from puzzles_warp import Augmentor, ClipParams
 from puzzles_warp import pipeline as pl
@@ -26,6 +26,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default=None)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", default=None)
+    add_results_option(ap)
     args = ap.parse_args(argv)
     wp.init()
     dev = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
@@ -68,6 +69,10 @@ def main(argv=None) -> int:
     print()
     print("device:", dev, "=", device_name(dev), gpu_info())
     print(table(rows, ["factor", "value", "clips/s", "views/s", "plan share"]))
+    append_results(args.results, "Scaling (`bench_scaling.py`)", [table(rows, ["factor", "value", "clips/s", "views/s", "plan share"])],
+                   f"Image-to-Clips on {dev}; one factor varied at a time from 8 views of 224x224, 640x480 input, batch "
+                   f"{ref_batch}; medians over {args.repeat} calls after a warm-up.",
+                   label=args.results_label)
     save(args.json, {"device": device_name(dev), "gpu": gpu_info(), "rows": rows})
     return 0
 

@@ -2,29 +2,38 @@
 
 from __future__ import annotations
 
+import datetime
 import json
+import os
 import platform
+import shlex
 import statistics
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Callable
 
-import warp as wp
+# (Warp is imported where it is used: the load generator uses these helpers without it.)
+
+
+def cpu_model() -> str:
+    """The host CPU's model name."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
 
 
 def device_name(device: str) -> str:
     """Human name of a Warp device: the GPU model, or the CPU model."""
+    import warp as wp
+
     d = wp.get_device(device)
-    if d.is_cuda:
-        return d.name
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip() + " (1 thread)"
-    except OSError:
-        pass
-    return platform.processor() or "cpu"
+    return d.name if d.is_cuda else cpu_model() + " (1 thread)"
 
 
 def gpu_info() -> str:
@@ -41,6 +50,8 @@ def gpu_info() -> str:
 
 def timeit(fn: Callable[[], object], device: str, *, repeat: int = 20, warmup: int = 3, min_time: float = 0.0) -> dict:
     """Median, min and spread of ``fn`` in milliseconds, synchronising the device around each call."""
+    import warp as wp
+
     for _ in range(warmup):
         fn()
     wp.synchronize_device(device)
@@ -73,6 +84,53 @@ def table(rows: list[dict], columns: list[str]) -> str:
     sep = "|" + "|".join("---" for _ in columns) + "|"
     body = ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
     return "\n".join([head, sep, *body])
+
+
+RESULTS = Path(__file__).resolve().with_name("RESULTS.md")
+
+
+def add_results_option(ap) -> None:
+    """``--results [FILE]``: append this run's tables to FILE (default ``benchmarks/RESULTS.md``)."""
+    ap.add_argument("--results", nargs="?", const=str(RESULTS), default=None, metavar="FILE",
+                    help="append this run's tables, with the card and the command, to FILE "
+                         "(without FILE: benchmarks/RESULTS.md)")
+    ap.add_argument("--results-label", default="", metavar="TEXT",
+                    help="a word on this run's setting, added to the title of its --results section")
+
+
+def host_line() -> str:
+    """The card (nvidia-smi's line) and the host's CPU model and core count."""
+    cpu = cpu_model()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    gpu = gpu_info()
+    return (f"{gpu}; " if gpu else "no GPU; ") + f"host {cpu}, {cores} cores"
+
+
+def command_line() -> str:
+    """How this script was run, as a command to paste (the script relative to the repository)."""
+    script = Path(sys.argv[0]).resolve()
+    try:
+        script = script.relative_to(RESULTS.parents[1])
+    except ValueError:
+        pass
+    return shlex.join(["python", str(script), *sys.argv[1:]])
+
+
+def append_results(path: str | None, title: str, tables: list[str], note: str = "", label: str = "") -> None:
+    """Append a section to the results file ``path`` (nothing when None): ``title`` (and ``label``),
+    the date, the card and host, the command, ``note`` and the tables. Earlier sections are left
+    as they are."""
+    if not path:
+        return
+    when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    parts = [f"### {title}{f' ({label})' if label else ''} — {when}", "", f"Card: {host_line()}. Command: `{command_line()}`."]
+    if note:
+        parts += ["", note]
+    for t in tables:
+        parts += ["", t]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write("\n" + "\n".join(parts) + "\n")
 
 
 def save(path: str | None, payload: dict) -> None:

@@ -12,27 +12,29 @@ ln -sfn "$PWD/server" puzzles_warp/server
 export PUZZLES_WARP_DATA=${PUZZLES_WARP_DATA:-$PWD/out/uno_gpu/data}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 steps=${1:-tests,kernels,pipeline}
+# Every benchmark appends its tables, with the card and the command, here (merged into RESULTS.md).
+label=${TAG:-}; RES=(--results "$OUT/RESULTS.append.md" --results-label "${label#_}")
 case ",$steps," in *,tests,*)
   python3 -m pytest -p no:cacheprovider -q tests/kernels tests/puzzles_warp/test_batch.py tests/puzzles_warp/test_staging.py \
     tests/puzzles_warp/test_pipeline.py \
     -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
 esac
 case ",$steps," in *,kernels,*)
-  python3 benchmarks/bench_kernels.py --json "$OUT/kernels.json" 2>&1 | grep -v "^Warp\|CUDA Toolkit\|Devices:\|Kernel cache\|\"c" | tee "$OUT/kernels.txt";;
+  python3 benchmarks/bench_kernels.py "${RES[@]}" --json "$OUT/kernels.json" 2>&1 | grep -v "^Warp\|CUDA Toolkit\|Devices:\|Kernel cache\|\"c" | tee "$OUT/kernels.txt";;
 esac
 case ",$steps," in *,pipeline,*)
-  python3 benchmarks/bench_pipeline.py --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
+  python3 benchmarks/bench_pipeline.py "${RES[@]}" --cpu-batches 1 --json "$OUT/pipeline.json" 2>&1 | tail -40 | tee "$OUT/pipeline.txt";;
 esac
 case ",$steps," in *,cpu,*)
   # The CPU fallback on the GPU host's cores: all of them, then one (the paper's reference is one core).
   for t in ${CPU_THREADS:-0 1}; do
     thr=(); [ "$t" != 0 ] && thr=(--cpu-threads "$t")
-    python3 benchmarks/bench_pipeline.py --devices cpu --cpu-batches ${CPU_BATCHES:-1,8,32} --repeat 3 "${thr[@]}" \
+    python3 benchmarks/bench_pipeline.py "${RES[@]}" --devices cpu --cpu-batches ${CPU_BATCHES:-1,8,32} --repeat 3 "${thr[@]}" \
       --json "$OUT/cpu_t$t${TAG:-}.json" 2>&1 | tail -12 | tee "$OUT/cpu_t$t${TAG:-}.txt"
   done;;
 esac
 case ",$steps," in *,profile,*)
-  python3 benchmarks/bench_pipeline.py --devices cuda:0 --batches ${BATCHES:-64} --repeat 3 --profile ${PROFILE:-16,64,256} \
+  python3 benchmarks/bench_pipeline.py "${RES[@]}" --devices cuda:0 --batches ${BATCHES:-64} --repeat 3 --profile ${PROFILE:-16,64,256} \
     ${BENCH_ARGS:-} --json "$OUT/profile${TAG:-}.json" 2>&1 | tail -45 | tee "$OUT/profile${TAG:-}.txt";;
 esac
 case ",$steps," in *,build-options,*)
@@ -44,7 +46,7 @@ surface _resolve_kernel
 surface _resolve_kernel --block-dim 128}" | tee "$OUT/build_options.txt";;
 esac
 case ",$steps," in *,loadtest,*)
-  python3 benchmarks/loadtest.py --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
+  python3 benchmarks/loadtest.py "${RES[@]}" --spawn --device cuda:0 --levels 1,4,16,32,64 --duration 8 \
     --frame-size 480 640 --views 8 --resolution 224 224 \
     --json "$OUT/loadtest.json" 2>&1 | tail -20 | tee "$OUT/loadtest.txt";;
 esac
@@ -62,11 +64,11 @@ case ",$steps," in *,host,*)
     2>&1 | grep -v "^Module\|^Warp" | tee "$OUT/profile_host${TAG:-}.txt";;
 esac
 case ",$steps," in *,scaling,*)
-  python3 benchmarks/bench_scaling.py --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
+  python3 benchmarks/bench_scaling.py "${RES[@]}" --device cuda:0 --json "$OUT/scaling.json" 2>&1 | tail -25 | tee "$OUT/scaling.txt";;
 esac
 case ",$steps," in *,multiproc,*)
   for fr in ${MP_FRAMES:-1}; do for b in ${BATCH:-32}; do
-    python3 benchmarks/bench_multiproc.py --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch $b --duration ${MP_SECONDS:-5} \
+    python3 benchmarks/bench_multiproc.py "${RES[@]}" --device cuda:0 --procs ${PROCS:-1,2,4,8,12} --batch $b --duration ${MP_SECONDS:-5} \
       --frames $fr --out ${MP_OUT:-device,host} ${BENCH_ARGS:-} --json "$OUT/multiproc_f${fr}_b$b${TAG:-}.json" 2>&1 | tail -14 \
       | tee "$OUT/multiproc_f${fr}_b$b${TAG:-}.txt"
   done; done;;
@@ -94,7 +96,7 @@ case ",$steps," in *,loadtest-mp,*)
   extra=(); for a in ${SERVER_ARGS:-}; do extra+=("--server-arg=$a"); done
   # PIPELINE_WORKERS: "0" (each HTTP process its own pipeline) or counts of shared pipeline processes.
   for n in ${HTTP_WORKERS:-4 8 12}; do for p in ${PIPELINE_WORKERS:-0}; do
-    python3 benchmarks/loadtest.py --spawn --device cuda:0 --http-workers $n --pipeline-workers $p \
+    python3 benchmarks/loadtest.py "${RES[@]}" --spawn --device cuda:0 --http-workers $n --pipeline-workers $p \
       --client-procs ${CLIENT_PROCS:-4} "${extra[@]}" --client ${CLIENT:-raw} \
       --levels ${LEVELS:-16,32,64,128} --duration ${LT_SECONDS:-6} --depth-dtype ${DEPTH_DTYPE:-float32} \
       --frame-size 480 640 --views 8 --resolution 224 224 --json "$OUT/loadtest_w${n}_p$p${TAG:-}.json" 2>&1 | tail -8 \

@@ -41,6 +41,7 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import rawhttp  # noqa: E402  (beside this script)
+from common import add_results_option, append_results, table  # noqa: E402
 
 
 def is_loopback_url(url: str) -> bool:
@@ -373,6 +374,19 @@ def _row(r: dict) -> str:
             f"{f(r.get('client_cores')):>5} {f(r.get('gc_ms_per_s')):>5} {_full(r):>8} {r['ok']:>7}  {errors}")
 
 
+_MD_COLUMNS = {"concurrency": "conc", "clips_per_s": "clips/s", "mb_per_s": "MB/s", "p50_ms": "p50 ms",
+               "p95_ms": "p95 ms", "p99_ms": "p99 ms", "mean_batch": "batch", "server_queue_ms": "queue ms",
+               "server_compute_ms": "compute ms", "server_encode_ms": "encode ms", "host_busy_cores": "busy cores",
+               "client_cores": "client cores", "gc_ms_per_s": "gc ms/s", "gc_full": "full gcs", "errors": "errors"}
+
+
+def markdown(result: dict) -> str:
+    """The sweep as a markdown table (``--results``)."""
+    rows = [{_MD_COLUMNS[k]: (", ".join(f"{e}: {n}" for e, n in sorted(v.items())) or "0") if k == "errors" else
+             ("-" if v is None else v) for k, v in r.items() if k in _MD_COLUMNS} for r in result["levels"]]
+    return table(rows, list(_MD_COLUMNS.values()))
+
+
 def _full(r: dict) -> str:
     """Full collections of the level, and their mean pause: ``2x31ms``."""
     n = r.get("gc_full")
@@ -409,6 +423,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--depth-dtype", choices=("float32", "float16"), default="float32")
     p.add_argument("--json", help="write the results as JSON to this file ('-': stdout)")
     p.add_argument("--quiet", action="store_true", help="no table")
+    add_results_option(p)
     args = p.parse_args(argv)
     if not args.levels or min(args.levels) < 1 or max(args.levels) > 1024:
         p.error("levels must be between 1 and 1024")
@@ -448,6 +463,14 @@ def main(argv=None) -> int:
     finally:
         if server is not None:
             server.close()
+    append_results(args.results, "Service load test (`loadtest.py`)", [markdown(result)],
+                   f"Server: {result['device']}, {args.http_workers or 1} HTTP process(es), "
+                   f"{args.pipeline_workers or 0} pipeline worker(s); clips of {args.views} views of "
+                   f"{args.resolution[0]}x{args.resolution[1]} from a cached {args.frame_size[1]}x{args.frame_size[0]} "
+                   f"scene, {args.depth_dtype} depth, {result['body_bytes']:,} bytes a body; {args.duration:g} s a "
+                   f"level, {args.client_procs} load process(es), `{args.client}` client; latencies are nearest-rank "
+                   "percentiles of every answer of the level.",
+                   label=args.results_label)
     if args.json:
         text = json.dumps(result, indent=2)
         if args.json == "-":

@@ -32,7 +32,14 @@ def test_multiproc_sums_processes(tmp_path):
 
 def test_pipeline_stages_add_up(tmp_path):
     out = tmp_path / "pipe.json"
-    _run("bench_pipeline.py", "--devices", "cpu", "--cpu-batches", "1", "--repeat", "2", "--json", str(out), timeout=600)
+    results = tmp_path / "RESULTS.md"
+    _run("bench_pipeline.py", "--devices", "cpu", "--cpu-batches", "1", "--repeat", "2", "--json", str(out),
+         "--results", str(results), timeout=600)
+    # The appended section: its title, the host and the command, then the throughput and stage tables.
+    text = results.read_text()
+    assert text.lstrip().startswith("### Pipelines (`bench_pipeline.py`) — ") and "Card: " in text
+    assert "bench_pipeline.py --devices cpu --cpu-batches 1" in text
+    assert "| device | pipeline | batch | clips/s |" in text and "| device | pipeline | batch | plan |" in text
     rows = json.loads(out.read_text())["rows"]
     stages = [r for r in rows if "plan" in r]
     assert stages, rows

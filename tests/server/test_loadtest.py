@@ -28,7 +28,10 @@ def _sweep(tmp_path, *args: str) -> tuple[str, dict]:
 
 
 def test_spawned_sweep_reports_every_level(tmp_path):
-    stdout, result = _sweep(tmp_path, "--levels", "1,3", "--depth-dtype", "float16")
+    results = tmp_path / "RESULTS.md"
+    results.write_text("# Earlier results\n")
+    stdout, result = _sweep(tmp_path, "--levels", "1,3", "--depth-dtype", "float16", "--results", str(results),
+                            "--results-label", "test run")
     assert "clips/s" in stdout and "p99 ms" in stdout
     assert [lvl["concurrency"] for lvl in result["levels"]] == [1, 3]
     assert result["depth_dtype"] == "float16" and result["params"] == {"num_views": 2, "resolution": [32, 32]}
@@ -41,7 +44,15 @@ def test_spawned_sweep_reports_every_level(tmp_path):
             assert 0 < lvl[f"server_{stage}_ms"] < lvl["p99_ms"]
         # The host's busy cores include the load generator's own.
         assert 0 < lvl["client_cores"] <= lvl["host_busy_cores"] + 0.25 <= os.cpu_count() + 0.25
+        # The collector's pauses of the serving processes, per level.
+        assert lvl["gc_ms_per_s"] >= 0 and lvl["gc_full"] >= 0
     assert result["client"] == "raw"
+    # --results appended a section: title and label, the host, the command, one table row per level.
+    text = results.read_text()
+    assert text.startswith("# Earlier results\n") and "### Service load test (`loadtest.py`) (test run) — " in text
+    assert "Card: " in text and "--levels 1,3" in text and "Server: cpu, 1 HTTP process(es)" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| conc")]
+    assert [row.split(" | ")[0] for row in rows] == ["| 1", "| 3"]
 
 
 @pytest.mark.parametrize("client", ["raw", "httpx"])
