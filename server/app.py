@@ -6,6 +6,7 @@ import asyncio
 import hmac
 import logging
 import os
+import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Callable
@@ -242,7 +243,13 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     async def lifespan(app: FastAPI):
         executor.start()
         refresher = asyncio.ensure_future(_refresh_metrics(metrics)) if metrics.multiprocess else None
-        freezer = asyncio.ensure_future(_freeze_when_ready(executor)) if freeze_heap else None
+        freezer = None
+        if freeze_heap:
+            # Before the first request: the full collection over the imports' objects happens here;
+            # the freeze once the warm-up is over (the process serves by then) collects nothing.
+            t0 = time.perf_counter()
+            log.info("froze %d objects of this process's heap in %.0f ms", heap.freeze(), (time.perf_counter() - t0) * 1e3)
+            freezer = asyncio.ensure_future(_freeze_when_ready(executor))
         try:
             yield
         finally:
@@ -274,10 +281,13 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
 
 
 async def _freeze_when_ready(executor: Executor) -> None:
-    """Freeze the heap once the executor is ready: its warm-up has made what the process keeps."""
+    """Freeze the heap again once the executor is ready: its warm-up made objects the process keeps
+    (Warp's modules and kernels). The process may serve by then, so without a collection first."""
     while not executor.ready:
         await asyncio.sleep(0.05)
-    log.info("froze %d objects of this process's heap", heap.freeze())
+    t0 = time.perf_counter()
+    log.info("froze %d objects of this process's heap after its warm-up, in %.1f ms", heap.freeze(collect=False),
+             (time.perf_counter() - t0) * 1e3)
 
 
 async def _refresh_metrics(metrics: Metrics) -> None:

@@ -24,16 +24,24 @@ _MAX_PENDING = 65_536
 _frozen = 0
 
 
-def freeze() -> int:
-    """Collect once, then move every surviving object into the permanent generation.
+def freeze(collect: bool = True) -> int:
+    """Move every object the collector tracks into the permanent generation.
+
+    Args:
+        collect: collect first, so that no garbage is frozen (a full collection: call it before the
+            process serves). Without it the freeze itself is a constant-time splice, fit for a
+            process that already serves; whatever cyclic garbage exists then is kept, once.
 
     Returns:
         How many objects are frozen now (also :func:`frozen`).
     """
     global _frozen
-    gc.collect()
+    if collect:
+        gc.collect()
+    # What is tracked outside the permanent generation (only what came since the last freeze),
+    # counted here: gc.get_freeze_count walks every frozen object (see frozen()).
+    _frozen += len(gc.get_objects())
     gc.freeze()
-    _frozen = gc.get_freeze_count()
     return _frozen
 
 

@@ -77,7 +77,11 @@ def test_port_zero_children_and_the_pid_header(server, fresh):
     assert server.proc.pid not in children and all(_ppid(pid) == server.proc.pid for pid in children)
     got = _from_both(lambda: fresh.get("/readyz"), children)
     assert all(r.status_code == 200 and r.json()["status"] == "ready" for r in got.values())
-    assert "all 2 HTTP workers are ready" in log
+    # The supervisor logs it once both children have told it (they do so within ~50 ms of being ready).
+    deadline = time.monotonic() + 10
+    while "all 2 HTTP workers are ready" not in server.log():
+        assert time.monotonic() < deadline, server.log()[-2000:]
+        time.sleep(0.05)
 
 
 def test_a_burst_of_new_connections_reaches_both_children(server):
