@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     print("devices:", ", ".join(f"{d} = {device_name(d)}" for d in devices), gpu_info())
     print("\n\n".join(tables))
     counts = [f"{args.repeat} calls a batch size on {d}" if d != "cpu" else
-              f"{max(2, args.repeat // 2)} on the CPU ({kernels.cpu_threads()} launch threads)" for d in devices]
+              f"{max(2, args.repeat // 2)} calls a batch size on the CPU ({kernels.cpu_threads()} launch threads)" for d in devices]
     append_results(args.results, "Pipelines (`bench_pipeline.py`)", tables,
                    f"Medians over {', '.join(counts)}, after a warm-up; frames resident on the device.",
                    label=args.results_label)
