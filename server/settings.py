@@ -74,6 +74,13 @@ class Settings(BaseSettings):
     where SO_REUSEPORT is missing): one socket shared by all children, as uvicorn's own --workers
     does, where a burst of new connections tends to land on a single child."""
 
+    cuda_mps: bool = False
+    """With several processes (--pipeline-workers, or --http-workers > 1): the supervisor starts a
+    CUDA MPS control daemon of its own (pipe and log directories private to this server) before
+    its children, which then share each GPU at once instead of by time slice; it is quit at exit.
+    Needs nvidia-cuda-mps-control on PATH. Leave it off where the host already runs an MPS daemon
+    for the container."""
+
     # --- device and scenes --------------------------------------------------------------------
     device: str = Field("auto", pattern=r"^(auto|cpu|cuda(:[0-9]+)?)$")
     """Warp device of the worker: auto (first CUDA device, else CPU), cpu, cuda or cuda:N. The
@@ -193,6 +200,12 @@ class Settings(BaseSettings):
     def _pool_without_fault_injection(self):
         if self.pipeline_workers and self.fail_worker:
             raise ValueError("fail_worker is for --devices workers inside one process, not for --pipeline-workers")
+        return self
+
+    @model_validator(mode="after")
+    def _mps_for_several_processes(self):
+        if self.cuda_mps and not self.supervised:
+            raise ValueError("cuda_mps shares a GPU between processes: it needs --pipeline-workers or --http-workers > 1")
         return self
 
     @property

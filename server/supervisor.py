@@ -68,6 +68,7 @@ from pathlib import Path
 
 import uvicorn
 
+from .mps import MpsDaemon, MpsError
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
@@ -514,7 +515,17 @@ def serve(settings: Settings) -> int:
     # Before any child exists: each imports prometheus_client fresh and picks the mode from it.
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir)
     log.info("the %d HTTP workers record their metrics in PROMETHEUS_MULTIPROC_DIR=%s (removed at exit)", n, metrics_dir)
+    mps = None
     try:
+        if settings.cuda_mps:
+            mps_root = Path(tempfile.mkdtemp(prefix="puzzles-warp-mps-"))
+            cleanup.append(mps_root)
+            mps = MpsDaemon(mps_root)
+            try:
+                mps.start()  # before any child: each child's CUDA context connects to it
+            except MpsError as e:
+                log.error("%s", e)
+                return 2
         if settings.store is None:
             store = Path(tempfile.mkdtemp(prefix="puzzles-warp-store-"))
             cleanup.append(store)
@@ -558,6 +569,8 @@ def serve(settings: Settings) -> int:
                 signal.signal(sig, handler)
             listeners.close()
     finally:
+        if mps is not None:
+            mps.stop()  # after the last child has exited (Supervisor.run waits for them)
         os.environ.pop("PROMETHEUS_MULTIPROC_DIR", None)
         for d in cleanup:
             shutil.rmtree(d, ignore_errors=True)
