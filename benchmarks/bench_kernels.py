@@ -181,8 +181,9 @@ def main(argv=None) -> int:
     print("devices:", ", ".join(f"{d} = {device_name(d)}" for d in devices), gpu_info())
     print(table(rows, cols))
     append_results(args.results, "Kernels (`bench_kernels.py`)", [table(rows, cols)],
-                   f"Medians over {args.repeat} launches on a GPU ({max(3, args.repeat // 4)} on the CPU; one for the "
-                   "32-frame matrix), after 3 warm-up launches that compile the kernels.",
+                   f"Medians over {args.repeat} launches on a GPU, {max(3, args.repeat // 4)} on the CPU"
+                   + ("" if args.no_32 else " (the CPU's 32-frame matrix: one launch, no warm-up)")
+                   + ", after 3 warm-up launches that compile the kernels.",
                    label=args.results_label)
     save(args.json, {"devices": {d: device_name(d) for d in devices}, "gpu": gpu_info(), "rows": rows})
     return 0

@@ -304,7 +304,8 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "p99_ms": ms(percentile(latencies, 99)),
         "mean_batch": round(grew["batch_sum"] / batches, 2) if batches else None,
         # The collector's pauses in every serving process: ms of pause a second of the level, and the
-        # full collections (each stops its whole process: every request it holds waits).
+        # full collections (each stops its whole process: every request it holds waits). Several
+        # processes record theirs every 0.5 s, so a pause near a level's end may count in the next.
         "gc_ms_per_s": round((grew["gc0_s"] + grew["gc1_s"] + grew["gc2_s"]) * 1e3 / elapsed, 2) if elapsed > 0 else None,
         "gc_full": int(grew["gc2"]),
         "gc_full_mean_ms": round(grew["gc2_s"] * 1e3 / grew["gc2"], 1) if grew["gc2"] else None,
@@ -463,20 +464,21 @@ def main(argv=None) -> int:
     finally:
         if server is not None:
             server.close()
-    append_results(args.results, "Service load test (`loadtest.py`)", [markdown(result)],
-                   f"Server: {result['device']}, {args.http_workers or 1} HTTP process(es), "
-                   f"{args.pipeline_workers or 0} pipeline worker(s); clips of {args.views} views of "
-                   f"{args.resolution[0]}x{args.resolution[1]} from a cached {args.frame_size[1]}x{args.frame_size[0]} "
-                   f"scene, {args.depth_dtype} depth, {result['body_bytes']:,} bytes a body; {args.duration:g} s a "
-                   f"level, {args.client_procs} load process(es), `{args.client}` client; latencies are nearest-rank "
-                   "percentiles of every answer of the level.",
-                   label=args.results_label)
     if args.json:
         text = json.dumps(result, indent=2)
         if args.json == "-":
             print(text)
         else:
             Path(args.json).write_text(text + "\n")
+    append_results(args.results, "Service load test (`loadtest.py`)", [markdown(result)],
+                   (f"Server: {result['device']}, {args.http_workers or 1} HTTP process(es), "
+                    f"{args.pipeline_workers or 0} pipeline worker(s)" if args.spawn else f"Server: {result['device']} at {url}")
+                   + f"; clips of {args.views} views of "
+                   f"{args.resolution[0]}x{args.resolution[1]} from a cached {args.frame_size[1]}x{args.frame_size[0]} "
+                   f"scene, {args.depth_dtype} depth, {result['body_bytes']:,} bytes a body; {args.duration:g} s a "
+                   f"level, {args.client_procs} load process(es), `{args.client}` client; latencies are nearest-rank "
+                   "percentiles of every answer of the level.",
+                   label=args.results_label)
     return 0
 
 

@@ -44,6 +44,8 @@ class _Reader(asyncio.BufferedProtocol):
         self._exc: BaseException | None = None
         self._waiter: asyncio.Future | None = None
         self._paused = False
+        self.pauses = 0
+        """Times the socket was paused for read-ahead beyond :data:`READ_LIMIT`."""
         self.closed = asyncio.get_running_loop().create_future()
 
     # --- protocol -------------------------------------------------------------------------------
@@ -62,6 +64,7 @@ class _Reader(asyncio.BufferedProtocol):
         self._buf += memoryview(self._chunk)[:nbytes]
         if len(self._buf) > READ_LIMIT and not self._paused:
             self._paused = True
+            self.pauses += 1
             self.transport.pause_reading()
         self._wake()
 
@@ -144,6 +147,8 @@ class _Reader(asyncio.BufferedProtocol):
         """Everything up to the end of the stream."""
         while not self._eof:
             await self._more()
+        if self._exc is not None:  # a reset is not the end of a read-to-close body
+            raise self._exc
         return self._take(len(self._buf))
 
 

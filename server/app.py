@@ -284,6 +284,8 @@ async def _freeze_when_ready(executor: Executor) -> None:
     """Freeze the heap again once the executor is ready: its warm-up made objects the process keeps
     (Warp's modules and kernels). The process may serve by then, so without a collection first."""
     while not executor.ready:
+        if getattr(executor, "failure", None):  # a failed warm-up: it will never be ready
+            return
         await asyncio.sleep(0.05)
     t0 = time.perf_counter()
     log.info("froze %d objects of this process's heap after its warm-up, in %.1f ms", heap.freeze(collect=False),

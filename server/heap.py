@@ -1,9 +1,9 @@
 """The garbage collector in a serving process: the startup heap frozen, and the pauses measured.
 
 A serving process holds ~170,000 objects once it has imported FastAPI, pydantic, NumPy and Warp
-and made its warm-up clip. A full (generation 2) collection walks all of them, ~90 ms on the
-2-core dev box, and it stops every thread of the process: every request the process holds then
-waits that long. None of those objects is garbage, so :func:`freeze` moves them out of the
+and made its warm-up clip. A full (generation 2) collection walks all of them, 90-99 ms on the
+2-core dev box (84 ms for one seen under load), and it stops every thread of the process: every
+request the process holds then waits that long. None of those objects is garbage, so :func:`freeze` moves them out of the
 collector's reach once (``gc.freeze``) and later full collections walk only what came after.
 
 :class:`Pauses` measures every collection from a ``gc.callbacks`` hook. The hook only appends to a
@@ -18,7 +18,8 @@ import gc
 import time
 
 _MAX_PENDING = 65_536
-"""Pauses kept between two refreshes (~0.5 s apart); at most a few hundred happen in that time."""
+"""Pauses kept between two metric refreshes (0.5 s apart with several processes; at each scrape of
+one process alone, when the oldest beyond this many are dropped)."""
 
 
 _frozen = 0
@@ -29,8 +30,9 @@ def freeze(collect: bool = True) -> int:
 
     Args:
         collect: collect first, so that no garbage is frozen (a full collection: call it before the
-            process serves). Without it the freeze itself is a constant-time splice, fit for a
-            process that already serves; whatever cyclic garbage exists then is kept, once.
+            process serves). Without it only the objects made since the last freeze are counted and
+            spliced into the permanent generation (0.1-0.4 ms after a startup freeze, dev box), fit
+            for a process that already serves; whatever cyclic garbage exists then is kept, once.
 
     Returns:
         How many objects are frozen now (also :func:`frozen`).

@@ -159,7 +159,7 @@ class Settings(BaseSettings):
     gc_freeze: bool = True
     """Freeze the garbage collector's view of each serving process once it is ready (gc.freeze):
     the ~170,000 objects of its imports and warm-up are then never walked again. Without it, a
-    full collection walks them all, ~90 ms on a 2-core host, and every request the process holds
+    full collection walks them all, 84-99 ms on a 2-core host, and every request the process holds
     waits for it. Pauses are on /metrics (puzzles_warp_gc_pause_seconds)."""
 
     cpu_threads: int | None = Field(None, ge=1, le=1024)

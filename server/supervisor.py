@@ -517,15 +517,6 @@ def serve(settings: Settings) -> int:
     log.info("the %d HTTP workers record their metrics in PROMETHEUS_MULTIPROC_DIR=%s (removed at exit)", n, metrics_dir)
     mps = None
     try:
-        if settings.cuda_mps:
-            mps_root = Path(tempfile.mkdtemp(prefix="puzzles-warp-mps-"))
-            cleanup.append(mps_root)
-            mps = MpsDaemon(mps_root)
-            try:
-                mps.start()  # before any child: each child's CUDA context connects to it
-            except MpsError as e:
-                log.error("%s", e)
-                return 2
         if settings.store is None:
             store = Path(tempfile.mkdtemp(prefix="puzzles-warp-store-"))
             cleanup.append(store)
@@ -563,6 +554,17 @@ def serve(settings: Settings) -> int:
         supervisor = Supervisor(settings, listeners, pool)
         previous = {sig: signal.signal(sig, supervisor.handle_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if settings.cuda_mps:
+                # After the signal handlers (a SIGTERM now still reaches the quit below), before any
+                # child (each child's CUDA context connects to it). A SIGKILL leaves it running.
+                mps_root = Path(tempfile.mkdtemp(prefix="puzzles-warp-mps-"))
+                cleanup.append(mps_root)
+                mps = MpsDaemon(mps_root)
+                try:
+                    mps.start()
+                except MpsError as e:
+                    log.error("%s", e)
+                    return 2
             status = supervisor.run()
         finally:
             for sig, handler in previous.items():

@@ -5,6 +5,8 @@ a close, and clear errors for what it does not understand."""
 from __future__ import annotations
 
 import asyncio
+import socket
+import struct
 
 import pytest
 
@@ -42,11 +44,16 @@ async def _serve(answers: list[bytes]):
     return server, f"http://127.0.0.1:{port}", seen, connections
 
 
-def _run(coro):
-    return asyncio.run(coro)
+@pytest.fixture(params=["asyncio", "uvloop"])
+def run(request, rawhttp):
+    """Runs a coroutine on asyncio's own loop, or on uvloop as the load generator does."""
+    if request.param == "asyncio":
+        return asyncio.run
+    pytest.importorskip("uvloop")
+    return rawhttp.run
 
 
-def test_content_length_chunked_and_keep_alive(rawhttp):
+def test_content_length_chunked_and_keep_alive(rawhttp, run):
     big = bytes(range(256)) * 12_000  # 3 MB: several socket reads
     answers = [
         b"HTTP/1.1 200 OK\r\ncontent-length: %d\r\nx-worker-pid: 7\r\n\r\n" % len(big) + big,
@@ -64,7 +71,7 @@ def test_content_length_chunked_and_keep_alive(rawhttp):
             await c.close()
         return r1, r2, r3, seen, conns[0]
 
-    (s1, h1, b1), (s2, h2, b2), (s3, _, b3), seen, conns = _run(go())
+    (s1, h1, b1), (s2, h2, b2), (s3, _, b3), seen, conns = run(go())
     assert (s1, b1, h1["x-worker-pid"]) == (200, big, "7")
     assert (s2, b2) == (422, b"hello world")
     assert (s3, b3) == (204, b"")
@@ -74,7 +81,7 @@ def test_content_length_chunked_and_keep_alive(rawhttp):
     assert b"content-length: 10\r\n" in head and body == b'{"seed":1}'
 
 
-def test_reconnects_after_a_close(rawhttp):
+def test_reconnects_after_a_close(rawhttp, run):
     answers = [
         b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\nconnection: close\r\n\r\nokCLOSE",
         b"HTTP/1.1 503 Service Unavailable\r\n\r\ndrainingCLOSE",  # no length: read to close
@@ -89,12 +96,12 @@ def test_reconnects_after_a_close(rawhttp):
             await c.close()
         return out, conns[0]
 
-    out, conns = _run(go())
+    out, conns = run(go())
     assert [(s, b) for s, _, b in out] == [(200, b"ok"), (503, b"draining"), (200, b"z")]
     assert conns == 3
 
 
-def test_framing_rules(rawhttp):
+def test_framing_rules(rawhttp, run):
     answers = [
         # HEAD: a Content-Length but no body.
         b"HTTP/1.1 200 OK\r\ncontent-length: 5\r\n\r\n",
@@ -115,7 +122,7 @@ def test_framing_rules(rawhttp):
             await c.close()
         return out, conns[0]
 
-    out, conns = _run(go())
+    out, conns = run(go())
     assert [(s, b) for s, _, b in out] == [(200, b""), (201, b"ok"), (200, b"abc"), (200, b"z"), (200, b"y")]
     assert conns == 2  # reopened after the close only
 
@@ -127,7 +134,7 @@ def test_framing_rules(rawhttp):
     (b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n" + b"f" * 70_000 + b"\r\n", "over"),
     (b"HTTP/1.1 200 OK\r\n" + b"x-big: " + b"a" * 70_000 + b"\r\n\r\n", "over"),
 ])
-def test_malformed_answers_are_protocol_errors(rawhttp, answer, match):
+def test_malformed_answers_are_protocol_errors(rawhttp, answer, match, run):
     async def go():
         server, url, _, _ = await _serve([answer + b"CLOSE"])
         async with server:
@@ -135,10 +142,10 @@ def test_malformed_answers_are_protocol_errors(rawhttp, answer, match):
             with pytest.raises(rawhttp.HTTPProtocolError, match=match):
                 await c.request("POST", "/a")
 
-    _run(go())
+    run(go())
 
 
-def test_errors_are_raised_and_the_connection_recovers(rawhttp):
+def test_errors_are_raised_and_the_connection_recovers(rawhttp, run):
     answers = [
         b"SPDY/3 200 OK\r\n\r\n",
         b"HTTP/1.1 200 OK\r\ncontent-length: 4\r\n\r\nab" + b"CLOSE",  # cut short
@@ -157,10 +164,10 @@ def test_errors_are_raised_and_the_connection_recovers(rawhttp):
             await c.close()
         return ok
 
-    assert _run(go())[0::2] == (200, b"hi")
+    assert run(go())[0::2] == (200, b"hi")
 
 
-def test_timeout_and_refused_connection(rawhttp):
+def test_timeout_and_refused_connection(rawhttp, run):
     async def go():
         async def silent(reader, writer):
             await reader.read()  # never answers
@@ -176,12 +183,12 @@ def test_timeout_and_refused_connection(rawhttp):
         with pytest.raises(OSError):
             await dead.request("POST", "/a")
 
-    _run(go())
+    run(go())
     with pytest.raises(ValueError, match="plain http"):
         rawhttp.RawConnection("https://127.0.0.1:1")
 
 
-def test_bodies_survive_a_paused_socket(rawhttp, monkeypatch):
+def test_bodies_survive_a_paused_socket(rawhttp, monkeypatch, run):
     # A small read-ahead limit: the socket is paused and resumed many times within each answer.
     monkeypatch.setattr(rawhttp, "READ_LIMIT", 4096)
     chunks = [bytes([i]) * 3000 for i in range(40)]
@@ -197,9 +204,34 @@ def test_bodies_survive_a_paused_socket(rawhttp, monkeypatch):
         server, url, _, _ = await _serve(answers)
         async with server:
             c = rawhttp.RawConnection(url, timeout=10)
-            out = [await c.request("POST", "/a") for _ in range(3)]
+            out, pauses = [], 0
+            for _ in range(3):
+                out.append(await c.request("POST", "/a"))
+                pauses += c._reader.pauses if c._reader is not None else 0
             await c.close()
-        return out
+        return out, pauses
 
-    out = _run(go())
+    out, pauses = run(go())
     assert [(s, bytes(b)) for s, _, b in out] == [(200, b"".join(chunks)), (200, b"abc"), (200, tail)]
+    assert pauses > 0
+
+
+@pytest.mark.parametrize("framing", [b"content-length: 100000\r\n", b""])
+def test_a_reset_mid_body_is_an_error_whatever_the_framing(rawhttp, run, framing):
+    async def go():
+        async def reset(reader, writer):
+            await reader.readuntil(b"\r\n\r\n")
+            writer.write(b"HTTP/1.1 200 OK\r\n" + framing + b"\r\n" + b"x" * 1000)
+            await writer.drain()
+            await asyncio.sleep(0.1)
+            # SO_LINGER 0: the close sends a reset, not the end of the stream.
+            writer.get_extra_info("socket").setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            writer.transport.abort()
+
+        server = await asyncio.start_server(reset, "127.0.0.1", 0)
+        async with server:
+            c = rawhttp.RawConnection(f"http://127.0.0.1:{server.sockets[0].getsockname()[1]}", timeout=5)
+            with pytest.raises(ConnectionResetError):
+                await c.request("POST", "/a")
+
+    run(go())

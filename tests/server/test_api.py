@@ -246,17 +246,18 @@ def test_bearer_token_on_every_v1_route(server, scene1, frames1, h):
         assert c.get(f"/v1/scenes/{scene1}").status_code == 200, "the scene survived the unauthenticated DELETE"
 
 
-def test_the_ready_server_has_frozen_its_heap_and_reports_its_collector_pauses(http, scene1, h):
-    text = http.get("/metrics").text
-    for _ in range(100):  # (the heap is frozen within ~50 ms of the warm-up's end)
-        if h.metric(text, "puzzles_warp_gc_frozen_objects") > 0:
-            break
+def test_the_ready_server_has_frozen_its_heap_and_reports_its_collector_pauses(server, http, scene1, h):
+    # Frozen twice: with a full collection before it serves, then (without one) after its warm-up.
+    deadline = time.monotonic() + 10
+    while not re.search(r"froze \d+ objects of this process's heap after its warm-up", server.log()):
+        assert time.monotonic() < deadline, server.log()[-2000:]
         time.sleep(0.05)
-        text = http.get("/metrics").text
-    # Its imports and warm-up alone are ~170,000 objects (150,000 leaves room for other versions).
-    assert h.metric(text, "puzzles_warp_gc_frozen_objects") > 150_000
+    before, after = (int(n) for n in re.findall(r"froze (\d+) objects of this process's heap", server.log())[:2])
+    assert 150_000 < before <= after  # its imports alone are ~170,000 objects (150,000: room for other versions)
     assert h.clip_request(http, scene1, 7).status_code == 200
-    young = re.search(r'^puzzles_warp_gc_pause_seconds_count\{generation="0"\} (\S+)$', http.get("/metrics").text, re.M)
+    text = http.get("/metrics").text
+    assert h.metric(text, "puzzles_warp_gc_frozen_objects") == after
+    young = re.search(r'^puzzles_warp_gc_pause_seconds_count\{generation="0"\} (\S+)$', text, re.M)
     assert young is not None and float(young.group(1)) > 0
 
 

@@ -45,7 +45,7 @@ def test_spawned_sweep_reports_every_level(tmp_path):
         # The host's busy cores include the load generator's own.
         assert 0 < lvl["client_cores"] <= lvl["host_busy_cores"] + 0.25 <= os.cpu_count() + 0.25
         # The collector's pauses of the serving processes, per level.
-        assert lvl["gc_ms_per_s"] >= 0 and lvl["gc_full"] >= 0
+        assert lvl["gc_ms_per_s"] > 0 and lvl["gc_full"] >= 0  # (young collections happen in any level)
     assert result["client"] == "raw"
     # --results appended a section: title and label, the host, the command, one table row per level.
     text = results.read_text()

@@ -85,10 +85,17 @@ def test_readyz_lists_the_ready_pipeline_workers(server, fresh):
 
 
 def test_every_serving_process_freezes_its_heap_once_ready(server, fresh, h):
-    # 2 HTTP and 2 pipeline processes of ~170,000 startup objects each, summed over the live ones.
+    # Each HTTP process before it serves and after its executor is ready; each pipeline worker
+    # before it reports ready. The gauge sums the live processes' counts.
     deadline = time.monotonic() + 10
-    while (frozen := h.metric(fresh.get("/metrics").text, "puzzles_warp_gc_frozen_objects")) < 600_000:
-        assert time.monotonic() < deadline, frozen
+    while len(re.findall(r"heap after its warm-up", server.log())) < 2:
+        assert time.monotonic() < deadline, server.log()[-3000:]
+        time.sleep(0.1)
+    workers = [int(n) for n in re.findall(r"pipeline worker \d+: froze (\d+) objects", server.log())]
+    http_final = [int(n) for n in re.findall(r"froze (\d+) objects of this process's heap after its warm-up", server.log())]
+    assert len(workers) == 2 and len(http_final) == 2 and min(workers + http_final) > 150_000
+    while (frozen := h.metric(fresh.get("/metrics").text, "puzzles_warp_gc_frozen_objects")) != sum(workers + http_final):
+        assert time.monotonic() < deadline, (frozen, workers, http_final)  # (refreshed every 0.5 s)
         time.sleep(0.1)
 
 
