@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import json
 import subprocess
@@ -39,3 +40,14 @@ def test_pauses_are_recorded_by_generation_until_taken():
     assert 0 in gens and 2 in gens, got
     assert all(s >= 0.0 for _, s in got)
     assert gc.callbacks.count(p._hook) == 1
+
+
+def test_no_freeze_and_no_polling_after_a_failed_warm_up():
+    from types import SimpleNamespace
+
+    from puzzles_warp.server.app import _freeze_when_ready
+
+    before = heap.frozen()
+    failed = SimpleNamespace(ready=False, failure="warm-up failed: RuntimeError()")
+    asyncio.run(asyncio.wait_for(_freeze_when_ready(failed), 2.0))  # returns instead of polling on
+    assert heap.frozen() == before
