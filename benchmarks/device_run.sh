@@ -73,6 +73,18 @@ case ",$steps," in *,multiproc,*)
       | tee "$OUT/multiproc_f${fr}_b$b${TAG:-}.txt"
   done; done;;
 esac
+case ",$steps," in *,multiproc-mps,*)
+  # The multiproc step under a CUDA MPS daemon of this step's own: the processes' kernels share the
+  # GPU at once instead of by time slice (the service's own daemon: --cuda-mps in SERVER_ARGS).
+  mps=$(mktemp -d); export CUDA_MPS_PIPE_DIRECTORY=$mps/pipe CUDA_MPS_LOG_DIRECTORY=$mps/log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  if nvidia-cuda-mps-control -d; then
+    TAG=${TAG:-}_mps bash "$0" multiproc
+    echo quit | nvidia-cuda-mps-control
+  else echo "multiproc-mps: nvidia-cuda-mps-control -d failed" >&2; fi
+  cp -r "$CUDA_MPS_LOG_DIRECTORY" "$OUT/mps_log${TAG:-}" 2>/dev/null
+  unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY;;
+esac
 case ",$steps," in *,profile-service,*)
   # py-spy (carried in .whl) on two HTTP processes under load: GIL holders and running threads.
   PATH=/tmp/site/bin:$PATH python3 benchmarks/profile_service.py --device cuda:0 --http-workers ${HTTP_WORKERS:-8} \
