@@ -19,7 +19,7 @@ from pathlib import Path
 log = logging.getLogger("puzzles_warp.server")
 
 CONTROL = "nvidia-cuda-mps-control"
-"""The daemon's control program (installed with the NVIDIA driver's utilities)."""
+"""The daemon's control program (it ships with the NVIDIA driver)."""
 ENV = ("CUDA_MPS_PIPE_DIRECTORY", "CUDA_MPS_LOG_DIRECTORY")
 """Where the daemon and its clients meet, and where it logs."""
 
@@ -49,8 +49,8 @@ class MpsDaemon:
         """
         control = shutil.which(CONTROL)
         if control is None:
-            raise MpsError(f"--cuda-mps needs {CONTROL} on PATH (it comes with the NVIDIA driver's utilities; "
-                           "in a container, with NVIDIA_DRIVER_CAPABILITIES including 'utility')")
+            raise MpsError(f"--cuda-mps needs {CONTROL} on PATH (it ships with the NVIDIA driver, not with the "
+                           "CUDA runtime image)")
         for d in self.env.values():
             Path(d).mkdir(parents=True, exist_ok=True)
         # -d: the program forks the daemon and returns; the MPS server starts with the first client.
