@@ -6,7 +6,8 @@ and reports clips/s, body throughput, p50/p95/p99 latency, errors and the server
 per level, the means of the server's own stages (queue wait, compute, encode: its ``Server-Timing``
 header), and how many server processes answered (``X-Worker-Pid``; with ``--http-workers`` each
 connection stays with the child that accepted it), and the garbage collector's pauses in the serving
-processes (``gc/s``: ms of pause a second; ``gc2``: full collections and their mean pause). Connections are the minimal keep-alive client of
+processes (``gc ms/s``: ms of pause a second; ``full gcs``: full collections and their mean pause), as one
+markdown table (also what ``--results`` appends). Connections are the minimal keep-alive client of
 ``rawhttp.py`` (``--client raw``, the default), so that reading the bodies costs the generator
 little, or httpx (``--client httpx``), the library of the trainers' ``Client``.
 
@@ -41,7 +42,7 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import rawhttp  # noqa: E402  (beside this script)
-from common import add_results_option, append_results, table  # noqa: E402
+from common import add_results_option, append_results  # noqa: E402
 
 
 def is_loopback_url(url: str) -> bool:
@@ -361,37 +362,48 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
                 "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
 
 
-def _header() -> str:
-    return (f"{'conc':>5} {'clips/s':>9} {'MB/s':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'batch':>6} {'procs':>5} "
-            f"{'queue':>6} {'comp':>6} {'enc':>6} {'host':>5} {'cli':>5} {'gc/s':>5} {'gc2':>8} {'ok':>7}  errors")
-
-
-def _row(r: dict) -> str:
-    f = lambda v: "-" if v is None else f"{v:.2f}"
-    errors = ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"
-    return (f"{r['concurrency']:>5} {r['clips_per_s']:>9.1f} {r['mb_per_s']:>8.2f} {f(r['p50_ms']):>8} {f(r['p95_ms']):>8} "
-            f"{f(r['p99_ms']):>8} {f(r['mean_batch']):>6} {r['processes'] or '-':>5} {f(r['server_queue_ms']):>6} "
-            f"{f(r['server_compute_ms']):>6} {f(r['server_encode_ms']):>6} {f(r.get('host_busy_cores')):>5} "
-            f"{f(r.get('client_cores')):>5} {f(r.get('gc_ms_per_s')):>5} {_full(r):>8} {r['ok']:>7}  {errors}")
-
-
-_MD_COLUMNS = {"concurrency": "conc", "clips_per_s": "clips/s", "mb_per_s": "MB/s", "p50_ms": "p50 ms",
-               "p95_ms": "p95 ms", "p99_ms": "p99 ms", "mean_batch": "batch", "server_queue_ms": "queue ms",
-               "server_compute_ms": "compute ms", "server_encode_ms": "encode ms", "host_busy_cores": "busy cores",
-               "client_cores": "client cores", "gc_ms_per_s": "gc ms/s", "gc_full": "full gcs", "errors": "errors"}
-
-
-def markdown(result: dict) -> str:
-    """The sweep as a markdown table (``--results``)."""
-    rows = [{_MD_COLUMNS[k]: (", ".join(f"{e}: {n}" for e, n in sorted(v.items())) or "0") if k == "errors" else
-             ("-" if v is None else v) for k, v in r.items() if k in _MD_COLUMNS} for r in result["levels"]]
-    return table(rows, list(_MD_COLUMNS.values()))
+def _f2(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
 
 
 def _full(r: dict) -> str:
     """Full collections of the level, and their mean pause: ``2x31ms``."""
     n = r.get("gc_full")
     return "-" if n is None else f"{n}x{r['gc_full_mean_ms']:.0f}ms" if n else "0"
+
+
+_COLUMNS = (  # (title, the cell of one level's result): the printed table and --results alike
+    ("conc", lambda r: str(r["concurrency"])),
+    ("clips/s", lambda r: f"{r['clips_per_s']:.1f}"),
+    ("MB/s", lambda r: f"{r['mb_per_s']:.2f}"),
+    ("p50 ms", lambda r: _f2(r["p50_ms"])),
+    ("p95 ms", lambda r: _f2(r["p95_ms"])),
+    ("p99 ms", lambda r: _f2(r["p99_ms"])),
+    ("batch", lambda r: _f2(r["mean_batch"])),
+    ("procs", lambda r: str(r["processes"] or "-")),
+    ("queue ms", lambda r: _f2(r["server_queue_ms"])),
+    ("compute ms", lambda r: _f2(r["server_compute_ms"])),
+    ("encode ms", lambda r: _f2(r["server_encode_ms"])),
+    ("busy cores", lambda r: _f2(r.get("host_busy_cores"))),
+    ("client cores", lambda r: _f2(r.get("client_cores"))),
+    ("gc ms/s", lambda r: _f2(r.get("gc_ms_per_s"))),
+    ("full gcs", _full),
+    ("ok", lambda r: str(r["ok"])),
+    ("errors", lambda r: ", ".join(f"{k}: {v}" for k, v in sorted(r["errors"].items())) or "0"),
+)
+
+
+def _header() -> str:
+    return "| " + " | ".join(t for t, _ in _COLUMNS) + " |\n|" + "---|" * len(_COLUMNS)
+
+
+def _row(r: dict) -> str:
+    return "| " + " | ".join(cell(r) for _, cell in _COLUMNS) + " |"
+
+
+def markdown(result: dict) -> str:
+    """The sweep as the markdown table it prints (``--results``)."""
+    return "\n".join([_header(), *(_row(r) for r in result["levels"])])
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -89,9 +89,7 @@ class _Reader(asyncio.BufferedProtocol):
         """Wait for bytes, the end of the stream, or a filled body buffer."""
         if self._eof:
             return
-        if self._paused:  # (more is needed than the read-ahead holds)
-            self._paused = False
-            self.transport.resume_reading()
+        self._resume()  # (more is needed than the read-ahead holds)
         self._waiter = asyncio.get_running_loop().create_future()
         try:
             await self._waiter
@@ -105,7 +103,11 @@ class _Reader(asyncio.BufferedProtocol):
 
     def _drop(self, n: int) -> None:
         del self._buf[:n]
-        if self._paused and len(self._buf) <= READ_LIMIT // 2:
+        if len(self._buf) <= READ_LIMIT // 2:
+            self._resume()
+
+    def _resume(self) -> None:
+        if self._paused:
             self._paused = False
             self.transport.resume_reading()
 

@@ -247,8 +247,7 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
         if freeze_heap:
             # Before the first request: the full collection over the imports' objects happens here;
             # the freeze once the warm-up is over (the process serves by then) collects nothing.
-            t0 = time.perf_counter()
-            log.info("froze %d objects of this process's heap in %.0f ms", heap.freeze(), (time.perf_counter() - t0) * 1e3)
+            _freeze_logged(collect=True, when="")
             freezer = asyncio.ensure_future(_freeze_when_ready(executor))
         try:
             yield
@@ -287,9 +286,13 @@ async def _freeze_when_ready(executor: Executor) -> None:
         if getattr(executor, "failure", None):  # a failed warm-up: it will never be ready
             return
         await asyncio.sleep(0.05)
+    _freeze_logged(collect=False, when=" after its warm-up,")
+
+
+def _freeze_logged(collect: bool, when: str) -> None:
     t0 = time.perf_counter()
-    log.info("froze %d objects of this process's heap after its warm-up, in %.1f ms", heap.freeze(collect=False),
-             (time.perf_counter() - t0) * 1e3)
+    frozen = heap.freeze(collect)
+    log.info("froze %d objects of this process's heap%s in %.1f ms", frozen, when, (time.perf_counter() - t0) * 1e3)
 
 
 async def _refresh_metrics(metrics: Metrics) -> None:
