@@ -294,7 +294,10 @@ class PoolExecutor(Executor):
         self.retry_after_s = int(retry_after_s)
         self.links = [_Link(i, handles.socket_path(i)) for i in range(handles.count)]
         self._next_id = 0
-        self._turn = 0
+        # Where this process starts among tied workers: HTTP processes that all started at the same
+        # worker would send their first jobs of every idle spell to it together (they cannot see
+        # each other's jobs in transit), and it would batch them while the others stay idle.
+        self._turn = os.getpid()
         self._draining = False
         self._closing = False
         self._prefix = f"{os.getpid()}-"

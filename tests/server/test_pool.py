@@ -314,6 +314,28 @@ def test_jobs_go_to_the_worker_holding_fewest_jobs_of_all_http_processes(tmp_pat
     assert {executor._choose().index for _ in range(6)} == {1, 2}  # equals take turns
 
 
+def test_http_processes_start_their_turns_among_idle_workers_at_different_workers(tmp_path, monkeypatch):
+    # Each process breaks ties from its own place (its pid), so that idle workers are not herded.
+    from puzzles_warp.server.store import SceneStore
+
+    class Open:
+        def is_closing(self):
+            return False
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 4, str(tmp_path))
+    for i in range(4):
+        handles.status[i] = pool.READY
+    firsts = set()
+    for pid in (1000, 1001, 1002, 1003):
+        with monkeypatch.context() as m:  # (only while it is made: multiprocessing checks pids too)
+            m.setattr(pool.os, "getpid", lambda pid=pid: pid)
+            executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+        for link in executor.links:
+            link.writer = Open()
+        firsts.add(executor._choose().index)
+    assert firsts == {0, 1, 2, 3}
+
+
 @pytest.mark.parametrize("inline", [True, False], ids=["inline copy", "copy in a thread"])
 def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_path, monkeypatch, inline):
     # Bodies above INLINE_COPY_BYTES are copied out in a thread (the loop keeps serving); either way
