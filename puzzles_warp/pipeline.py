@@ -472,7 +472,8 @@ class _Plan:
         from pageable memory first waits for the work already queued on the stream, so an upload
         between launches stalls the host until the device catches up (and, with several processes
         on one GPU, until the device turns to this one). The splat's ranges and radii are uploaded
-        by the splat call itself, before its launch; the one intended wait is the hole count.
+        by the splat call itself, before its launch. The one intended wait is the hole count, read
+        after the pass's last launch.
         """
         scene = self.scene
         Hout, Wout = self.res
@@ -512,9 +513,9 @@ class _Plan:
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
                 scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, s_K, s_P, device=device,
             )
-            # Holes: pixels that no point covered and no neighbour's surface filled.
-            covered = _np(kernels.count_per_view(source, device=device))
-            self.hole_fraction[ss] = 1.0 - covered / float(Hout * Wout)
+            # Holes: pixels that no point covered and no neighbour's surface filled (counted now,
+            # read after the exact views' launches, so that the wait overlaps their host work).
+            covered = kernels.count_per_view(source, device=device)  # (a device array)
             agree, _, pre = kernels.agreement(
                 depth, s_K, s_P, source, scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=s_nb, device=device,
@@ -532,6 +533,8 @@ class _Plan:
             )
             self._place(out, h_slots, rgb, depth, valid)
             out["pending"].append((hs, stats, "exact"))
+        if len(ss):
+            self.hole_fraction[ss] = 1.0 - _np(covered) / float(Hout * Wout)
 
     @staticmethod
     def _settle(out: dict) -> None:

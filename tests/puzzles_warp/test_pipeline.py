@@ -239,8 +239,9 @@ def test_splat_row_culling_culls(aug, monkeypatch):
 @pytest.mark.parametrize("case", ["image_to_clips", "clips_to_clips"])
 def test_render_passes_upload_before_their_first_launch(device, monkeypatch, case):
     """On CUDA an upload from pageable memory waits for the work queued before it, so a render
-    pass makes every array from host data before its first launch (UPLOAD_FIRST, CUDA's default);
-    the clips are identical with it on and off."""
+    pass makes every array from host data before its first launch (UPLOAD_FIRST, CUDA's default),
+    and reads its one result on the host (the hole counts) after its last launch; the clips are
+    identical with it on and off."""
     import warp as wp
 
     from puzzles_warp import kernels
@@ -261,7 +262,7 @@ def test_render_passes_upload_before_their_first_launch(device, monkeypatch, cas
         want = _all_arrays_and_meta(make(scene, params, list(range(6))))
         monkeypatch.setattr(pl, "UPLOAD_FIRST", True)
         events = []
-        launch, init, render = wp.launch, wp.array.__init__, pl._Plan.render_all
+        launch, init, read, render = wp.launch, wp.array.__init__, pl._np, pl._Plan.render_all
 
         def counted_launch(*a, **k):
             events.append("launch")
@@ -273,14 +274,20 @@ def test_render_passes_upload_before_their_first_launch(device, monkeypatch, cas
                 events.append("upload")
             return init(self, *a, **k)
 
+        def counted_read(a):  # (the pipeline's reads of device results; the CPU's scatter reads views)
+            events.append("read")
+            return read(a)
+
         def traced_render(self, dev):
             monkeypatch.setattr(wp, "launch", counted_launch)
             monkeypatch.setattr(wp.array, "__init__", counted_init)
+            monkeypatch.setattr(pl, "_np", counted_read)
             try:
                 return render(self, dev)
             finally:
                 monkeypatch.setattr(wp, "launch", launch)
                 monkeypatch.setattr(wp.array, "__init__", init)
+                monkeypatch.setattr(pl, "_np", read)
 
         monkeypatch.setattr(pl._Plan, "render_all", traced_render)
         got = _all_arrays_and_meta(make(scene, params, list(range(6))))
@@ -288,6 +295,7 @@ def test_render_passes_upload_before_their_first_launch(device, monkeypatch, cas
         kernels.set_cpu_threads(before)
     assert "launch" in events and "upload" in events
     assert "upload" not in events[events.index("launch"):], events
+    assert events.count("read") == 1 and "launch" not in events[events.index("read"):], events
     assert len(got) == len(want) == 36
     for g, w in zip(got, want):
         for a, b in zip(g[:5], w[:5]):
