@@ -174,6 +174,20 @@ class Executor(abc.ABC):
         """Per-worker state of an executor with several workers; ``None`` for a single worker."""
         return None
 
+    @property
+    def busy_s(self) -> float:
+        """How long the oldest batch now running in this process has run (0 when none runs). A
+        device worker stuck in one batch (a hung device or driver call) shows here; the health
+        routes compare it with ``worker_stall_s``."""
+        return 0.0
+
+    def watch_batches(self, listener: Callable[[float], None]) -> None:
+        """Call ``listener(started)`` from the worker thread when a batch starts (its
+        ``time.monotonic()``) and ``listener(0.0)`` when it ends; with several workers, ``started``
+        is the oldest batch still running. The supervisor reads it from another process, so it
+        sees a worker stuck in a batch even when the stuck process can run nothing else. Executors
+        whose batches run in other processes (the pipeline workers' pool) have none to report."""
+
     async def residency(self, scene_id: str) -> tuple[bool, int | None] | None:
         """For an executor whose scenes are resident in other processes (the pipeline workers):
         whether one of them holds the scene, and its device bytes. None: :meth:`scene_info` says it."""
@@ -344,6 +358,8 @@ class ThreadExecutor(Executor):
         self._broken = False
         self._thread: threading.Thread | None = None
         self.aug: Augmentor | None = None
+        self._batch_started = 0.0
+        self._batch_listener: Callable[[float], None] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -395,6 +411,19 @@ class ThreadExecutor(Executor):
     def healthy(self) -> bool:
         """The worker runs and its device works (warm-up did not fail, no device fault)."""
         return self._failure is None and not self._gone and self._thread is not None and self._thread.is_alive()
+
+    @property
+    def busy_s(self) -> float:
+        started = self._batch_started
+        return time.monotonic() - started if started else 0.0
+
+    def watch_batches(self, listener: Callable[[float], None]) -> None:
+        self._batch_listener = listener
+
+    def _mark_batch(self, started: float) -> None:
+        self._batch_started = started
+        if self._batch_listener is not None:
+            self._batch_listener(started)
 
     @property
     def warmed(self) -> bool:
@@ -617,6 +646,7 @@ class ThreadExecutor(Executor):
                     if not batch:
                         continue
                     batches += 1
+                    self._mark_batch(time.monotonic())
                     try:
                         if self._delay_s > 0:
                             time.sleep(self._delay_s)
@@ -633,6 +663,7 @@ class ThreadExecutor(Executor):
                             if not it.answered:
                                 self._fail(it, ApiError(500, f"worker failure: {type(e).__name__}", code="internal"))
                     finally:
+                        self._mark_batch(0.0)
                         with self._cond:
                             self._in_flight = 0
                             for it in batch:

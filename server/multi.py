@@ -146,6 +146,25 @@ class MultiExecutor(Executor):
     def device(self) -> str:
         return ",".join(w.device for w in self._workers)
 
+    @property
+    def busy_s(self) -> float:
+        return max(w.busy_s for w in self._workers)
+
+    def watch_batches(self, listener: Callable[[float], None]) -> None:
+        starts: dict[int, float] = {}
+        lock = threading.Lock()
+
+        def relay(index: int, started: float) -> None:
+            with lock:  # (from the workers' threads)
+                if started:
+                    starts[index] = started
+                else:
+                    starts.pop(index, None)
+                listener(min(starts.values(), default=0.0))
+
+        for w in self._workers:
+            w.watch_batches(lambda started, i=w.index: relay(i, started))
+
     def workers(self) -> list[WorkerStatus]:
         return [WorkerStatus(worker=w.index, device=w.device, healthy=w.healthy, ready=w.ready, load=w.load(),
                              resident_scenes=w.resident()[0], failure=w.failure) for w in self._workers]

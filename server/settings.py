@@ -137,6 +137,13 @@ class Settings(BaseSettings):
     """Deadline of a job from its arrival; a job still queued past it is answered 504 without being
     computed. A request may ask for less with the header X-Request-Timeout-Ms."""
 
+    worker_stall_s: float = Field(300.0, ge=0.0)
+    """A device worker in one batch for longer than this is taken as stuck (a hung device or driver
+    call): /healthz and /readyz answer 503 ``stalled``, so that a liveness probe restarts the
+    container, and a supervisor (--http-workers > 1 or --pipeline-workers) kills and replaces the
+    child at once; a pool's HTTP processes then answer that worker's jobs 503. 0: never. A batch
+    of 64 jobs of many large views can take minutes on a CPU device: raise it there."""
+
     retry_after_s: int = Field(1, ge=0, le=3600)
     """Retry-After (seconds) sent with 429 and 503."""
 

@@ -40,6 +40,10 @@ thread's host-side planning all share it, while the Warp work per clip is micros
   before its server started (invalid settings, an unusable device) stops everything: the supervisor
   exits with that child's status (2 for invalid settings). A child also drains and exits by itself
   when the supervisor disappears (it watches a pipe whose other end the supervisor holds).
+* **Stalls.** Each child's device workers write when their current batch started into an array the
+  supervisor shares with them (:class:`BatchClock`). A child in one batch for longer than
+  ``worker_stall_s`` is killed (SIGKILL: a hung device call ends no other way) and restarted as a
+  child that died.
 * **Metrics.** ``PROMETHEUS_MULTIPROC_DIR`` is set to a fresh temporary directory before the first
   child starts, so every child records into prometheus-client's multiprocess files, and ``/metrics``
   in any child merges them (:mod:`~puzzles_warp.server.metrics`). A child that exits is marked dead
@@ -87,13 +91,15 @@ multiprocessing.allow_connection_pickling()
 
 
 # --- the child ----------------------------------------------------------------------------------
-def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=None) -> None:
+def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=None, busy=None) -> None:
     """One HTTP worker: the whole service on the inherited listening socket (runs in a spawned
     interpreter; the socket is bound, and the child's server listens on it). With ``pool`` (the
     shared state of ``--pipeline-workers``), its jobs run in the pipeline workers instead.
 
     It tells the supervisor through ``conn`` when its server has started and when it is ready, and
-    drains itself if the supervisor's end of ``conn`` closes (the supervisor died).
+    drains itself if the supervisor's end of ``conn`` closes (the supervisor died). Its device
+    workers write the start of the oldest batch they run into ``busy`` (a :class:`BatchClock`), for
+    the supervisor's stall watch.
     """
     from .run import build_server, configure_logging
 
@@ -111,6 +117,8 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=N
     if server is None:
         sys.exit(2)
     executor = server.config.app.state.service.executor
+    if busy is not None:
+        executor.watch_batches(busy.set)
     threading.Thread(target=_report, args=(conn, server, executor), name="puzzles-warp-report", daemon=True).start()
     threading.Thread(target=_watch_supervisor, args=(conn,), name="puzzles-warp-watch", daemon=True).start()
     server.run(sockets=[sock])
@@ -148,6 +156,24 @@ def _watch_supervisor(conn: Connection) -> None:
 
 
 # --- the supervisor -----------------------------------------------------------------------------
+class BatchClock:
+    """One child's slot in an array shared with the supervisor: the ``time.monotonic()`` at which the
+    oldest batch running in the child started, 0 while none runs. (The monotonic clock is the
+    machine's, the same in every process.) Written by the child's device threads as batches start
+    and end, so a child stuck in a batch needs to run nothing more for the supervisor to see it.
+    """
+
+    def __init__(self, array, index: int):
+        self.array, self.index = array, index
+
+    def set(self, started: float) -> None:
+        self.array[self.index] = started
+
+    def running_for(self, now: float) -> float:
+        started = self.array[self.index]
+        return now - started if started else 0.0
+
+
 class Listeners:
     """The listening sockets: one per child bound with ``SO_REUSEPORT``, or one shared by all.
 
@@ -241,6 +267,10 @@ class _Slot:
     restart_at: float | None = None
     """When the slot's next child is due (after a backoff); None when it has one or none is due."""
     replaced_pid: int | None = None
+    clock: BatchClock | None = None
+    """Where the slot's children report their batches (for the stall watch)."""
+    stalled_s: float | None = None
+    """Set when the current child was killed for a batch that ran this long."""
 
     @property
     def label(self) -> str:
@@ -262,6 +292,9 @@ class Supervisor:
         self.pool = pool
         self.slots = [_Slot(i) for i in range(settings.http_workers)]
         self.slots += [_Slot(i, "pipeline") for i in range(settings.pipeline_workers if pool is not None else 0)]
+        clocks = _SPAWN.RawArray("d", len(self.slots))
+        for i, slot in enumerate(self.slots):
+            slot.clock = BatchClock(clocks, i)
         self._pipelines_told = False
         self.signals: list[int] = []
         self._acted = 0  # signals[:_acted] have been acted on
@@ -337,6 +370,7 @@ class Supervisor:
                 self.listeners = None
             if self._stopping:
                 self._tell_pipelines()
+            self._watch_stalls(now)
             if self._stopping and not self._killed and now > self._stop_deadline:
                 log.error("children still running %.0f s after the signal; killing them",
                           2 * self.settings.drain_timeout_s + 30.0)
@@ -356,14 +390,36 @@ class Supervisor:
                     self._exited(slot)
         return 0 if self._status is None else self._status
 
+    def _watch_stalls(self, now: float) -> None:
+        """Kill a child whose device worker has been in one batch beyond ``worker_stall_s``: nothing
+        inside it can end a hung device call, and its replacement serves again (the jobs a pipeline
+        worker held are answered 503 by the HTTP processes as its links break)."""
+        limit = self.settings.worker_stall_s
+        if limit <= 0:
+            return
+        for slot in self.slots:
+            if slot.proc is None or slot.stalled_s is not None or slot.proc.exitcode is not None:
+                continue
+            running = slot.clock.running_for(now)
+            if running > limit:
+                slot.stalled_s = running
+                log.error("%s (pid %d) has been in one batch for %.0f s (worker_stall_s=%g): killing it",
+                          slot.label, slot.proc.pid, running, limit)
+                try:
+                    os.kill(slot.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+
     def _start(self, slot: _Slot) -> None:
+        slot.clock.set(0.0)  # (a killed predecessor may have left its batch's start)
+        slot.stalled_s = None
         parent_end, child_end = _SPAWN.Pipe()
         if slot.kind == "pipeline":
             from .pipeline_worker import pipeline_main
             from .pool import STARTING
 
             self.pool.status[slot.index] = STARTING
-            proc = _SPAWN.Process(target=pipeline_main, args=(self.settings, slot.index, self.pool, child_end),
+            proc = _SPAWN.Process(target=pipeline_main, args=(self.settings, slot.index, self.pool, child_end, slot.clock),
                                   name=f"puzzles-warp-pipeline-{slot.index}")
         else:
             try:
@@ -374,7 +430,7 @@ class Supervisor:
                 child_end.close()
                 self._restart_later(slot, slot.replaced_pid, f"its socket: {e}")
                 return
-            proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, self.pool),
+            proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, self.pool, slot.clock),
                                   name=f"puzzles-warp-http-{slot.index}")
         proc.start()
         child_end.close()  # the child's copy is the only one left: it sees EOF when this process dies
@@ -416,7 +472,7 @@ class Supervisor:
             slot.conn.close()
         slot.proc, slot.conn = None, None
         _mark_dead(pid)
-        how = _describe(code)
+        how = _describe(code) if slot.stalled_s is None else f"killed after {slot.stalled_s:.0f} s in one batch"
         if slot.kind == "pipeline":
             from .pool import EXITED
 

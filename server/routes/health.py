@@ -16,18 +16,35 @@ from ..errors import error_response
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", summary="Liveness: the process answers")
-async def healthz() -> dict:
-    return {"status": "alive", "version": __version__}
+def _stalled(service: Service) -> JSONResponse | None:
+    """503 ``stalled`` while a device worker of this process has been in one batch for longer than
+    ``worker_stall_s`` (a hung device or driver call: nothing in the process can end it)."""
+    limit = service.settings.worker_stall_s
+    busy = service.executor.busy_s
+    if limit <= 0 or busy <= limit:
+        return None
+    return error_response(503, "stalled", f"a device worker has been in one batch for {busy:.0f} s "
+                          f"(worker_stall_s={limit:g}); the process needs a restart", None,
+                          {"Retry-After": str(service.settings.retry_after_s)})
+
+
+@router.get("/healthz", summary="Liveness: the process answers and no device worker is stuck",
+            responses={503: {"description": "a device worker has been in one batch beyond worker_stall_s"}})
+async def healthz(service: Service = Depends(get_service)) -> JSONResponse:
+    return _stalled(service) or JSONResponse({"status": "alive", "version": __version__})
 
 
 @router.get("/readyz", summary="Readiness: kernels compiled, warm-up clip made, not draining",
-            responses={503: {"description": "warming up, failed, no healthy device worker, or draining (Retry-After)"}})
+            responses={503: {"description": "warming up, failed, no healthy device worker, stalled, or draining "
+                                            "(Retry-After)"}})
 async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
     """With several devices: ready while at least one worker is healthy; the answer lists every
     worker (``workers``) and the indices of those that are not healthy (``unhealthy``)."""
     ex = service.executor
     workers = ex.workers()
+    stalled = _stalled(service)
+    if stalled is not None:
+        return stalled
     if ex.ready:
         body = {"status": "ready", "version": __version__, "device": str(getattr(ex, "device", ""))}
         if workers is not None:

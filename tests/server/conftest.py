@@ -187,6 +187,19 @@ def clips_in_threads(url: str, scene_id: str, seeds, params) -> tuple[list, list
     return threads, results
 
 
+def stuck_server(store_dir, frames, layout: list[str]) -> tuple[ServerProcess, str]:
+    """A started server (``layout``: its process arguments) whose every batch sleeps 4 s, four times
+    its stall limit, with ``frames`` stored before it starts, so that a clip's batch is its first:
+    (the server, the scene id)."""
+    from puzzles_warp.server.store import SceneStore
+
+    sid = codec.scene_id(frames)
+    SceneStore(store_dir).save(sid, frames)
+    proc = ServerProcess(["--device", "cpu", *layout, "--store", str(store_dir), "--worker-delay-ms", "4000",
+                          "--worker-stall-s", "1"], env={"PUZZLES_WARP_TOKEN": TOKEN}, port=0)
+    return proc.start(), sid
+
+
 def run_executor(ex, coro_fn):
     """Start an executor, await ``coro_fn()`` on a fresh event loop, then close it (drain 30 s)."""
     import asyncio
@@ -210,4 +223,4 @@ def h():
                                  clip_request=clip_request, assert_error=assert_error, request_counts=request_counts, server_errors=server_errors, faults=faults,
                                  metric=metric, views_consistent=views_consistent,
                                  same_clip=same_clip, read_response=read_response, run_executor=run_executor,
-                                 clips_in_threads=clips_in_threads)
+                                 clips_in_threads=clips_in_threads, stuck_server=stuck_server)

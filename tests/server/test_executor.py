@@ -265,3 +265,28 @@ def test_clips_are_encoded_on_the_worker_thread_when_asked(scenes, h):
     # Contact sheets stay with the route (slow PNG compression off the worker thread).
     assert sheet.body is None and sheet.clip is not None
     assert broken.status == 500 and broken.code == "internal"
+
+
+def test_the_batch_clock_reports_each_batch_from_its_start_to_its_end(scenes, h):
+    # The delay holds each batch long enough to look at it from the event loop meanwhile.
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.4, batch_window_s=0.0)
+    a = "a" * 32
+    marks: list[float] = []
+    ex.watch_batches(marks.append)
+
+    async def go():
+        idle = ex.busy_s
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        before = time.monotonic()
+        job = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 1, _far())))
+        await asyncio.sleep(0.25)
+        during = ex.busy_s
+        await job  # (answered from inside its batch: the batch ends just after)
+        return idle, before, during
+
+    idle, before, during = h.run_executor(ex, go)
+    assert idle == 0.0 and ex.busy_s == 0.0
+    assert 0.2 < during < 0.4
+    # Two batches (the upload, the clip): each a start time, then 0 once it ended.
+    assert len(marks) == 4 and marks[1] == marks[3] == 0.0, marks
+    assert 0 < marks[0] < before <= marks[2] < before + 0.1

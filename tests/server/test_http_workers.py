@@ -247,6 +247,27 @@ def test_a_killed_child_is_replaced(server, fresh, h, frames1):
     assert server.proc.poll() is None
 
 
+def test_an_http_worker_stuck_in_a_batch_is_killed_and_replaced(h, frames1, tmp_path):
+    proc, sid = h.stuck_server(tmp_path / "store", frames1, ["--http-workers", "2"])
+    try:
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            victim = _pid(c.get("/readyz"))
+            t0 = time.monotonic()
+            with pytest.raises(httpx.TransportError):  # its connection goes with it
+                h.clip_request(c, sid, 1, PARAMS)
+            assert time.monotonic() - t0 < 3.5  # killed, not left to end its batch
+        deadline = time.monotonic() + 60
+        while f"replacing pid {victim}" not in proc.log() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        log = proc.log()
+        assert re.search(rf"HTTP worker \d \(pid {victim}\) has been in one batch for 1 s \(worker_stall_s=1\): killing it", log)
+        assert f"(pid {victim}) died unexpectedly (killed after 1 s in one batch)" in log
+        assert f"replacing pid {victim}" in log
+        assert proc.proc.poll() is None
+    finally:
+        proc.close()
+
+
 def test_sigterm_drains_in_flight_requests_and_the_supervisor_exits_by_it(h, frames1):
     # The worker sleeps before each batch, so a request is in flight for a while. This server's
     # children share one listening socket (the other layout of the module's server).

@@ -380,3 +380,26 @@ def test_sigterm_drains_every_worker(frames1, frames3, h):
         assert "Application shutdown complete" in log and "Traceback" not in log
     finally:
         proc.close()
+
+
+def test_the_batch_clock_of_several_workers_reports_the_oldest_batch_running(scenes, h):
+    ex = MultiExecutor(["cpu", "cpu"], delay_s=0.6, batch_window_s=0.0, replicate_load=0)
+    marks: list[tuple[float, float]] = []
+    ex.watch_batches(lambda started: marks.append((time.monotonic(), started)))
+
+    async def go():
+        # One upload to each idle worker, the second sent while the first worker's batch runs.
+        first = asyncio.ensure_future(ex.submit(PrepareJob(A, scenes[A], _far())))
+        await asyncio.sleep(0.2)
+        second = asyncio.ensure_future(ex.submit(PrepareJob(B, scenes[B], _far())))
+        await asyncio.sleep(0.2)
+        during = ex.busy_s
+        await asyncio.gather(first, second)
+        return during
+
+    during = h.run_executor(ex, go)
+    assert 0.3 < during < 0.6  # the older of the two batches
+    starts = [started for _, started in marks]
+    assert starts[-1] == 0.0 and starts.count(0.0) == 1, starts  # 0 only once both had ended
+    # While both ran, the clock kept the first one's start.
+    assert starts[0] > 0 and starts[1] == starts[0], starts

@@ -346,3 +346,28 @@ def test_pipeline_worker_settings():
     assert Settings(pipeline_workers=4, http_workers=1, cpu_threads=None).resolved_cpu_threads() >= 1
     with pytest.raises(ValueError, match="fail_worker"):
         Settings(pipeline_workers=2, devices="cpu,cpu", fail_worker="1")
+
+
+def test_a_pipeline_worker_stuck_in_a_batch_is_killed_and_its_jobs_answered_503_at_once(h, frames1, tmp_path):
+    proc, sid = h.stuck_server(tmp_path / "store", frames1, ["--pipeline-workers", "1"])
+    try:
+        victim = _pipeline_pids(proc)[0]
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            t0 = time.monotonic()
+            r = h.clip_request(c, sid, 1, PARAMS)
+            waited = time.monotonic() - t0
+            h.assert_error(r, 503, None, "unavailable")
+            assert r.headers["retry-after"] == "1"
+            assert waited < 3.5, waited  # answered once the worker was killed, not when its batch would have ended
+            # The replacement serves (the HTTP process links to it and is ready again).
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not (
+                    _pipeline_pids(proc)[0] != victim and c.get("/readyz").status_code == 200):
+                time.sleep(0.1)
+            assert c.get("/readyz").status_code == 200, proc.log()[-2000:]
+            log = proc.log()
+            assert f"pipeline worker 0 (pid {victim}) has been in one batch for 1 s (worker_stall_s=1): killing it" in log
+            assert f"pipeline worker 0 (pid {victim}) died unexpectedly (killed after 1 s in one batch)" in log
+            assert proc.proc.poll() is None
+    finally:
+        proc.close()
