@@ -176,17 +176,19 @@ class Executor(abc.ABC):
 
     @property
     def busy_s(self) -> float:
-        """How long the oldest batch now running in this process has run (0 when none runs). A
-        device worker stuck in one batch (a hung device or driver call) shows here; the health
-        routes compare it with ``worker_stall_s``."""
+        """How long a device worker of this process has been in its current step (0 when none is
+        busy): a batch's steps are its scene preparations and its pipeline calls, one per group of
+        clips. A worker stuck in one (a hung device or driver call) shows here; the health routes
+        compare it with ``worker_stall_s``."""
         return 0.0
 
     def watch_batches(self, listener: Callable[[float], None]) -> None:
-        """Call ``listener(started)`` from the worker thread when a batch starts (its
-        ``time.monotonic()``) and ``listener(0.0)`` when it ends; with several workers, ``started``
-        is the oldest batch still running. The supervisor reads it from another process, so it
-        sees a worker stuck in a batch even when the stuck process can run nothing else. Executors
-        whose batches run in other processes (the pipeline workers' pool) have none to report."""
+        """Call ``listener(started)`` from the worker thread when a batch and each of its steps
+        start (the ``time.monotonic()`` of the start) and ``listener(0.0)`` when the batch ends;
+        with several workers, ``started`` is the oldest step still running. The supervisor reads it
+        from another process, so it sees a stuck worker even when the stuck process can run nothing
+        else. Executors whose batches run in other processes (the pipeline workers' pool) have none
+        to report."""
 
     async def residency(self, scene_id: str) -> tuple[bool, int | None] | None:
         """For an executor whose scenes are resident in other processes (the pipeline workers):
@@ -420,7 +422,7 @@ class ThreadExecutor(Executor):
     def watch_batches(self, listener: Callable[[float], None]) -> None:
         self._batch_listener = listener
 
-    def _mark_batch(self, started: float) -> None:
+    def _mark_step(self, started: float) -> None:
         self._batch_started = started
         if self._batch_listener is not None:
             self._batch_listener(started)
@@ -646,7 +648,7 @@ class ThreadExecutor(Executor):
                     if not batch:
                         continue
                     batches += 1
-                    self._mark_batch(time.monotonic())
+                    self._mark_step(time.monotonic())
                     try:
                         if self._delay_s > 0:
                             time.sleep(self._delay_s)
@@ -663,7 +665,7 @@ class ThreadExecutor(Executor):
                             if not it.answered:
                                 self._fail(it, ApiError(500, f"worker failure: {type(e).__name__}", code="internal"))
                     finally:
-                        self._mark_batch(0.0)
+                        self._mark_step(0.0)
                         with self._cond:
                             self._in_flight = 0
                             for it in batch:
@@ -729,9 +731,12 @@ class ThreadExecutor(Executor):
                 prepares.append(it)
             else:
                 groups.setdefault(it.job.key, []).append(it)
+        # Each step restarts the stall clock: a long batch of many steps is progress, not a stall.
         for it in prepares:
+            self._mark_step(time.monotonic())
             self._prepare(it)
         for items in groups.values():
+            self._mark_step(time.monotonic())
             self._clips(items, now)
 
     def _prepare(self, it: _Pending) -> None:

@@ -47,9 +47,9 @@ _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
 
-def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Connection, busy=None) -> None:
-    """Entry point of the spawned process (``index``: its place in the pool; ``busy``: the
-    supervisor's :class:`~puzzles_warp.server.supervisor.BatchClock` of its slot)."""
+def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Connection, clock=None) -> None:
+    """Entry point of the spawned process (``index``: its place in the pool; ``clock``: the
+    supervisor's :class:`~puzzles_warp.server.stall.BatchClock` of its slot)."""
     from puzzles_warp import kernels
 
     from .run import configure_logging
@@ -60,8 +60,10 @@ def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Co
     kernels.set_cpu_threads(settings.resolved_cpu_threads())
     try:  # (the supervisor marked the slot STARTING before it spawned this process)
         worker = PipelineWorker(settings, index, handles, conn)
-        if busy is not None:
-            worker.executor.watch_batches(busy.set)
+        if clock is not None:
+            from .stall import watch_stalls
+
+            watch_stalls(worker.executor, settings, clock)
         code = _run(worker.serve())
     finally:
         handles.status[index] = EXITED

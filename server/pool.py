@@ -283,10 +283,12 @@ class PoolExecutor(Executor):
         retry_after_s: Retry-After of 429 and 503 answers.
         metrics: the app's metrics (request metrics are recorded here; the workers record the
             queue, batch, compute and encode metrics).
+        first_turn: where this process starts taking turns among equally loaded workers (its
+            index among the HTTP processes; default its pid), so that the processes spread.
     """
 
     def __init__(self, handles: PoolHandles, store: SceneStore, *, queue_size: int = 1024, retry_after_s: int = 1,
-                 metrics=None):
+                 metrics=None, first_turn: int | None = None):
         self.handles = handles
         self.metrics = metrics
         self.store = store
@@ -297,7 +299,7 @@ class PoolExecutor(Executor):
         # Where this process starts among tied workers: HTTP processes that all started at the same
         # worker would send their first jobs of every idle spell to it together (they cannot see
         # each other's jobs in transit), and it would batch them while the others stay idle.
-        self._turn = os.getpid()
+        self._turn = os.getpid() if first_turn is None else int(first_turn)
         self._draining = False
         self._closing = False
         self._prefix = f"{os.getpid()}-"

@@ -137,12 +137,13 @@ class Settings(BaseSettings):
     """Deadline of a job from its arrival; a job still queued past it is answered 504 without being
     computed. A request may ask for less with the header X-Request-Timeout-Ms."""
 
-    worker_stall_s: float = Field(300.0, ge=0.0)
-    """A device worker in one batch for longer than this is taken as stuck (a hung device or driver
-    call): /healthz and /readyz answer 503 ``stalled``, so that a liveness probe restarts the
-    container, and a supervisor (--http-workers > 1 or --pipeline-workers) kills and replaces the
-    child at once; a pool's HTTP processes then answer that worker's jobs 503. 0: never. A batch
-    of 64 jobs of many large views can take minutes on a CPU device: raise it there."""
+    worker_stall_s: float | None = Field(None, ge=0.0)
+    """A device worker that makes no progress for longer than this is taken as stuck (a hung device
+    or driver call): no scene preparation and no pipeline call of its batch ended in that time.
+    /healthz and /readyz then answer 503 ``stalled``, so that a liveness probe restarts the
+    container, and a supervisor (--http-workers > 1 or --pipeline-workers) kills the child, which
+    is replaced once it has exited. 0: never. Unset: 300 s on CUDA devices, never on CPU devices
+    (one pipeline call of 64 clips of many large views can take minutes on a CPU)."""
 
     retry_after_s: int = Field(1, ge=0, le=3600)
     """Retry-After (seconds) sent with 429 and 503."""
@@ -209,6 +210,15 @@ class Settings(BaseSettings):
             raise ValueError("fail_worker is for --devices workers inside one process, not for --pipeline-workers")
         return self
 
+    @field_validator("worker_stall_s")
+    @classmethod
+    def _stall_limit_of_a_second_or_more(cls, v):
+        # (Below a second, a child could be killed before it told the supervisor it started: that
+        # reads as a startup failure.)
+        if v is not None and 0 < v < 1:
+            raise ValueError("worker_stall_s is 0 (no watch) or at least 1 second")
+        return v
+
     @model_validator(mode="after")
     def _mps_for_several_processes(self):
         if self.cuda_mps and not self.supervised:
@@ -237,6 +247,14 @@ class Settings(BaseSettings):
 
         return max(1, usable_cores() // (self.pipeline_workers or self.http_workers))
 
+    def stall_limit_s(self, device: str) -> float:
+        """``worker_stall_s`` for a worker on ``device`` (a Warp device name, or several joined by
+        commas): the setting when it is set, else :data:`CUDA_STALL_S` for CUDA devices and 0 (no
+        watch) for CPU devices."""
+        if self.worker_stall_s is not None:
+            return self.worker_stall_s
+        return CUDA_STALL_S if "cuda" in device else 0.0
+
     def resolved_device(self) -> str | None:
         """The device argument for :class:`puzzles_warp.Augmentor` (``None`` for auto)."""
         return None if self.device == "auto" else self.device
@@ -252,6 +270,10 @@ class Settings(BaseSettings):
             cuda = [str(d) for d in wp.get_cuda_devices()]
             return cuda or ["cpu"]
         return _normalise_list(self.devices)
+
+
+CUDA_STALL_S = 300.0
+"""``worker_stall_s`` of CUDA devices when it is not set."""
 
 
 def _normalise(device: str) -> str:

@@ -40,10 +40,11 @@ thread's host-side planning all share it, while the Warp work per clip is micros
   before its server started (invalid settings, an unusable device) stops everything: the supervisor
   exits with that child's status (2 for invalid settings). A child also drains and exits by itself
   when the supervisor disappears (it watches a pipe whose other end the supervisor holds).
-* **Stalls.** Each child's device workers write when their current batch started into an array the
-  supervisor shares with them (:class:`BatchClock`). A child in one batch for longer than
-  ``worker_stall_s`` is killed (SIGKILL: a hung device call ends no other way) and restarted as a
-  child that died.
+* **Stalls.** Each child's device workers write when their current step started (a scene
+  preparation, or one pipeline call of a batch's clips) into an array the supervisor shares with
+  them (:class:`~puzzles_warp.server.stall.BatchClock`). A child in one step for longer than its devices' ``worker_stall_s``
+  is killed (SIGKILL: a hung device call ends no other way) and replaced once it has exited, as a
+  child that died. One that has not exited :data:`STALL_EXIT_S` later stops the supervisor (exit 1).
 * **Metrics.** ``PROMETHEUS_MULTIPROC_DIR`` is set to a fresh temporary directory before the first
   child starts, so every child records into prometheus-client's multiprocess files, and ``/metrics``
   in any child merges them (:mod:`~puzzles_warp.server.metrics`). A child that exits is marked dead
@@ -74,6 +75,7 @@ import uvicorn
 
 from .mps import MpsDaemon, MpsError
 from .settings import Settings
+from .stall import BatchClock, watch_stalls
 
 log = logging.getLogger("puzzles_warp.server")
 
@@ -84,6 +86,8 @@ BACKOFF_BASE_S = 0.5
 """Delay before the first restart of a child; it doubles with each restart in the window."""
 BACKOFF_MAX_S = 10.0
 _POLL_S = 0.2
+STALL_EXIT_S = 30.0
+"""How long a child killed for a stall may take to exit before the supervisor gives up on it."""
 
 _SPAWN = multiprocessing.get_context("spawn")
 # Sockets and pipe ends travel to the spawned children as file descriptors.
@@ -91,15 +95,16 @@ multiprocessing.allow_connection_pickling()
 
 
 # --- the child ----------------------------------------------------------------------------------
-def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=None, busy=None) -> None:
+def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=None, clock=None, index: int = 0) -> None:
     """One HTTP worker: the whole service on the inherited listening socket (runs in a spawned
     interpreter; the socket is bound, and the child's server listens on it). With ``pool`` (the
     shared state of ``--pipeline-workers``), its jobs run in the pipeline workers instead.
 
     It tells the supervisor through ``conn`` when its server has started and when it is ready, and
     drains itself if the supervisor's end of ``conn`` closes (the supervisor died). Its device
-    workers write the start of the oldest batch they run into ``busy`` (a :class:`BatchClock`), for
-    the supervisor's stall watch.
+    workers write when their oldest step still running started into ``clock`` (a
+    :class:`~puzzles_warp.server.stall.BatchClock`), for the supervisor's stall watch. ``index``: its place among the HTTP
+    workers.
     """
     from .run import build_server, configure_logging
 
@@ -111,14 +116,14 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=N
         from .store import SceneStore
 
         executor = PoolExecutor(pool, SceneStore(settings.store, clean=False), queue_size=settings.queue_size,
-                                retry_after_s=settings.retry_after_s,
+                                retry_after_s=settings.retry_after_s, first_turn=index,
                                 metrics=http_metrics(settings, multiprocess_metrics(settings)))
     server = build_server(settings, executor=executor)
     if server is None:
         sys.exit(2)
     executor = server.config.app.state.service.executor
-    if busy is not None:
-        executor.watch_batches(busy.set)
+    if clock is not None:
+        watch_stalls(executor, settings, clock)
     threading.Thread(target=_report, args=(conn, server, executor), name="puzzles-warp-report", daemon=True).start()
     threading.Thread(target=_watch_supervisor, args=(conn,), name="puzzles-warp-watch", daemon=True).start()
     server.run(sockets=[sock])
@@ -156,24 +161,6 @@ def _watch_supervisor(conn: Connection) -> None:
 
 
 # --- the supervisor -----------------------------------------------------------------------------
-class BatchClock:
-    """One child's slot in an array shared with the supervisor: the ``time.monotonic()`` at which the
-    oldest batch running in the child started, 0 while none runs. (The monotonic clock is the
-    machine's, the same in every process.) Written by the child's device threads as batches start
-    and end, so a child stuck in a batch needs to run nothing more for the supervisor to see it.
-    """
-
-    def __init__(self, array, index: int):
-        self.array, self.index = array, index
-
-    def set(self, started: float) -> None:
-        self.array[self.index] = started
-
-    def running_for(self, now: float) -> float:
-        started = self.array[self.index]
-        return now - started if started else 0.0
-
-
 class Listeners:
     """The listening sockets: one per child bound with ``SO_REUSEPORT``, or one shared by all.
 
@@ -268,9 +255,11 @@ class _Slot:
     """When the slot's next child is due (after a backoff); None when it has one or none is due."""
     replaced_pid: int | None = None
     clock: BatchClock | None = None
-    """Where the slot's children report their batches (for the stall watch)."""
+    """Where the slot's children report their steps (for the stall watch)."""
     stalled_s: float | None = None
-    """Set when the current child was killed for a batch that ran this long."""
+    """Set when the current child was killed for a step that ran this long."""
+    killed_at: float | None = None
+    """When the current child was killed for a stall."""
 
     @property
     def label(self) -> str:
@@ -292,9 +281,9 @@ class Supervisor:
         self.pool = pool
         self.slots = [_Slot(i) for i in range(settings.http_workers)]
         self.slots += [_Slot(i, "pipeline") for i in range(settings.pipeline_workers if pool is not None else 0)]
-        clocks = _SPAWN.RawArray("d", len(self.slots))
+        starts, limits = _SPAWN.RawArray("d", len(self.slots)), _SPAWN.RawArray("d", len(self.slots))
         for i, slot in enumerate(self.slots):
-            slot.clock = BatchClock(clocks, i)
+            slot.clock = BatchClock(starts, limits, i)
         self._pipelines_told = False
         self.signals: list[int] = []
         self._acted = 0  # signals[:_acted] have been acted on
@@ -391,28 +380,35 @@ class Supervisor:
         return 0 if self._status is None else self._status
 
     def _watch_stalls(self, now: float) -> None:
-        """Kill a child whose device worker has been in one batch beyond ``worker_stall_s``: nothing
-        inside it can end a hung device call, and its replacement serves again (the jobs a pipeline
-        worker held are answered 503 by the HTTP processes as its links break)."""
-        limit = self.settings.worker_stall_s
-        if limit <= 0:
-            return
+        """Kill a child whose device worker has been in one step beyond its stall limit: nothing
+        inside it can end a hung device call. It is replaced once it has exited (the jobs a pipeline
+        worker held are answered 503 by the HTTP processes as its links break). A child that has not
+        exited :data:`STALL_EXIT_S` after the kill is stuck where SIGKILL cannot reach it (inside the
+        driver): the supervisor then stops everything and exits 1, for its orchestrator to start a
+        fresh container."""
         for slot in self.slots:
-            if slot.proc is None or slot.stalled_s is not None or slot.proc.exitcode is not None:
+            if slot.proc is None or slot.proc.exitcode is not None:
                 continue
-            running = slot.clock.running_for(now)
-            if running > limit:
-                slot.stalled_s = running
-                log.error("%s (pid %d) has been in one batch for %.0f s (worker_stall_s=%g): killing it",
-                          slot.label, slot.proc.pid, running, limit)
+            if slot.killed_at is not None:
+                if now - slot.killed_at > STALL_EXIT_S and self._status is None:
+                    log.error("%s (pid %d) has not exited %.0f s after SIGKILL (stuck in the driver?); stopping",
+                              slot.label, slot.proc.pid, STALL_EXIT_S)
+                    self._status = 1
+                    self.stop(signal.SIGTERM)
+                continue
+            running = slot.clock.overdue(now)
+            if running is not None:
+                slot.stalled_s, slot.killed_at = running, now
+                log.error("%s (pid %d) has been in one step for %.0f s (limit %g s, worker_stall_s): killing it",
+                          slot.label, slot.proc.pid, running, slot.clock.limits[slot.clock.index])
                 try:
                     os.kill(slot.proc.pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
 
     def _start(self, slot: _Slot) -> None:
-        slot.clock.set(0.0)  # (a killed predecessor may have left its batch's start)
-        slot.stalled_s = None
+        slot.clock.set(0.0, 0.0)  # (a killed predecessor may have left its step's start)
+        slot.stalled_s = slot.killed_at = None
         parent_end, child_end = _SPAWN.Pipe()
         if slot.kind == "pipeline":
             from .pipeline_worker import pipeline_main
@@ -430,7 +426,7 @@ class Supervisor:
                 child_end.close()
                 self._restart_later(slot, slot.replaced_pid, f"its socket: {e}")
                 return
-            proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, self.pool, slot.clock),
+            proc = _SPAWN.Process(target=child_main, args=(self.settings, sock, child_end, self.pool, slot.clock, slot.index),
                                   name=f"puzzles-warp-http-{slot.index}")
         proc.start()
         child_end.close()  # the child's copy is the only one left: it sees EOF when this process dies
@@ -472,7 +468,7 @@ class Supervisor:
             slot.conn.close()
         slot.proc, slot.conn = None, None
         _mark_dead(pid)
-        how = _describe(code) if slot.stalled_s is None else f"killed after {slot.stalled_s:.0f} s in one batch"
+        how = _describe(code) if slot.stalled_s is None else f"killed after {slot.stalled_s:.0f} s in one step"
         if slot.kind == "pipeline":
             from .pool import EXITED
 
@@ -486,7 +482,7 @@ class Supervisor:
             return
         if self.listeners is not None and slot.kind == "http":
             self.listeners.release(slot.index)
-        if not slot.started and slot.generation == 1:
+        if not slot.started and slot.generation == 1 and slot.stalled_s is None:
             log.error("%s (pid %d) failed to start (%s); stopping", slot.label, pid, how)
             self._status = code if code and code > 0 else 1
             self.stop(signal.SIGTERM)

@@ -17,19 +17,21 @@ router = APIRouter(tags=["health"])
 
 
 def _stalled(service: Service) -> JSONResponse | None:
-    """503 ``stalled`` while a device worker of this process has been in one batch for longer than
-    ``worker_stall_s`` (a hung device or driver call: nothing in the process can end it)."""
-    limit = service.settings.worker_stall_s
-    busy = service.executor.busy_s
+    """503 ``stalled`` while a device worker of this process has been in one step of a batch for
+    longer than its devices' ``worker_stall_s`` (a hung device or driver call: nothing in the
+    process can end it)."""
+    ex = service.executor
+    busy = ex.busy_s
+    limit = service.settings.stall_limit_s(str(getattr(ex, "device", ""))) if busy else 0.0
     if limit <= 0 or busy <= limit:
         return None
-    return error_response(503, "stalled", f"a device worker has been in one batch for {busy:.0f} s "
+    return error_response(503, "stalled", f"a device worker has been in one step of a batch for {busy:.0f} s "
                           f"(worker_stall_s={limit:g}); the process needs a restart", None,
                           {"Retry-After": str(service.settings.retry_after_s)})
 
 
 @router.get("/healthz", summary="Liveness: the process answers and no device worker is stuck",
-            responses={503: {"description": "a device worker has been in one batch beyond worker_stall_s"}})
+            responses={503: {"description": "a device worker has been in one step of a batch beyond worker_stall_s"}})
 async def healthz(service: Service = Depends(get_service)) -> JSONResponse:
     return _stalled(service) or JSONResponse({"status": "alive", "version": __version__})
 

@@ -267,8 +267,8 @@ def test_clips_are_encoded_on_the_worker_thread_when_asked(scenes, h):
     assert broken.status == 500 and broken.code == "internal"
 
 
-def test_the_batch_clock_reports_each_batch_from_its_start_to_its_end(scenes, h):
-    # The delay holds each batch long enough to look at it from the event loop meanwhile.
+def test_the_batch_clock_restarts_at_each_step_and_stops_at_the_end_of_the_batch(scenes, h):
+    # The delay holds each batch before its first step, long enough to look at it meanwhile.
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.4, batch_window_s=0.0)
     a = "a" * 32
     marks: list[float] = []
@@ -287,6 +287,7 @@ def test_the_batch_clock_reports_each_batch_from_its_start_to_its_end(scenes, h)
     idle, before, during = h.run_executor(ex, go)
     assert idle == 0.0 and ex.busy_s == 0.0
     assert 0.2 < during < 0.4
-    # Two batches (the upload, the clip): each a start time, then 0 once it ended.
-    assert len(marks) == 4 and marks[1] == marks[3] == 0.0, marks
-    assert 0 < marks[0] < before <= marks[2] < before + 0.1
+    # Two batches (the upload, the clip), each: its start, its one step's start, then 0 at its end.
+    assert len(marks) == 6 and marks[2] == marks[5] == 0.0, marks
+    assert 0 < marks[0] < before <= marks[3] < before + 0.1
+    assert marks[4] - marks[3] >= 0.4 and marks[1] - marks[0] >= 0.4  # (each step after the delay)

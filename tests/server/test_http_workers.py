@@ -260,8 +260,9 @@ def test_an_http_worker_stuck_in_a_batch_is_killed_and_replaced(h, frames1, tmp_
         while f"replacing pid {victim}" not in proc.log() and time.monotonic() < deadline:
             time.sleep(0.1)
         log = proc.log()
-        assert re.search(rf"HTTP worker \d \(pid {victim}\) has been in one batch for 1 s \(worker_stall_s=1\): killing it", log)
-        assert f"(pid {victim}) died unexpectedly (killed after 1 s in one batch)" in log
+        assert re.search(rf"HTTP worker \d \(pid {victim}\) has been in one step for \d+ s \(limit 1 s, worker_stall_s\): "
+                         "killing it", log)
+        assert re.search(rf"\(pid {victim}\) died unexpectedly \(killed after \d+ s in one step\)", log)
         assert f"replacing pid {victim}" in log
         assert proc.proc.poll() is None
     finally:
@@ -364,6 +365,41 @@ def test_restarts_back_off_and_are_bounded(monkeypatch, tmp_path):
     sup.slots[1].proc, sup.slots[1].generation = Exited(3000, 3), 1
     sup._exited(sup.slots[1])
     assert sup._stopping and sup.slots[1].restart_at is None and sup._status == 3
+
+
+def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_stops_the_supervisor(monkeypatch):
+    from puzzles_warp.server import supervisor as sv
+
+    class Running:
+        exitcode = None
+
+        def __init__(self, pid: int):
+            self.pid = pid
+
+        def close(self) -> None:
+            pass
+
+    kills = []
+    monkeypatch.setattr(sv.os, "kill", lambda pid, sig: kills.append((pid, sig)))
+    sup = sv.Supervisor(Settings(http_workers=2), listeners=None)
+    a, b = sup.slots
+    a.proc, b.proc = Running(4000), Running(4001)
+    now = time.monotonic()
+    a.clock.set(now - 10.0, 5.0)  # in one step for 10 s, limit 5 s
+    b.clock.set(now - 10.0, 0.0)  # no watch (a CPU device, unset)
+    sup._watch_stalls(now)
+    sup._watch_stalls(now + 1)
+    assert kills == [(4000, signal.SIGKILL)] and a.stalled_s == pytest.approx(10.0) and not sup._stopping
+    # Still running STALL_EXIT_S after the kill: stuck where SIGKILL cannot reach it.
+    sup._watch_stalls(now + sv.STALL_EXIT_S + 1)
+    assert sup._stopping and sup._status == 1
+    # A first child killed for a stall before it said it started is restarted, not a startup failure.
+    sup = sv.Supervisor(Settings(http_workers=2), listeners=None)
+    slot = sup.slots[0]
+    slot.proc, slot.generation, slot.started, slot.stalled_s = Running(5000), 1, False, 12.0
+    slot.proc.exitcode = -signal.SIGKILL
+    sup._exited(slot)
+    assert not sup._stopping and slot.restart_at is not None
 
 
 def test_one_process_is_unchanged_and_children_name_themselves():

@@ -388,6 +388,8 @@ def test_the_batch_clock_of_several_workers_reports_the_oldest_batch_running(sce
     ex.watch_batches(lambda started: marks.append((time.monotonic(), started)))
 
     async def go():
+        while not ex.ready:  # (both warm up first)
+            await asyncio.sleep(0.01)
         # One upload to each idle worker, the second sent while the first worker's batch runs.
         first = asyncio.ensure_future(ex.submit(PrepareJob(A, scenes[A], _far())))
         await asyncio.sleep(0.2)

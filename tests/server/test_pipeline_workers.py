@@ -366,8 +366,9 @@ def test_a_pipeline_worker_stuck_in_a_batch_is_killed_and_its_jobs_answered_503_
                 time.sleep(0.1)
             assert c.get("/readyz").status_code == 200, proc.log()[-2000:]
             log = proc.log()
-            assert f"pipeline worker 0 (pid {victim}) has been in one batch for 1 s (worker_stall_s=1): killing it" in log
-            assert f"pipeline worker 0 (pid {victim}) died unexpectedly (killed after 1 s in one batch)" in log
+            assert re.search(rf"pipeline worker 0 \(pid {victim}\) has been in one step for \d+ s \(limit 1 s, "
+                             r"worker_stall_s\): killing it", log)
+            assert re.search(rf"pipeline worker 0 \(pid {victim}\) died unexpectedly \(killed after \d+ s in one step\)", log)
             assert proc.proc.poll() is None
     finally:
         proc.close()

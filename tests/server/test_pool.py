@@ -315,7 +315,8 @@ def test_jobs_go_to_the_worker_holding_fewest_jobs_of_all_http_processes(tmp_pat
 
 
 def test_http_processes_start_their_turns_among_idle_workers_at_different_workers(tmp_path, monkeypatch):
-    # Each process breaks ties from its own place (its pid), so that idle workers are not herded.
+    # Each process breaks ties from its own place (its index among the HTTP processes, else its
+    # pid), so that idle workers are not herded.
     from puzzles_warp.server.store import SceneStore
 
     class Open:
@@ -325,14 +326,19 @@ def test_http_processes_start_their_turns_among_idle_workers_at_different_worker
     handles = pool.make_handles(multiprocessing.get_context("spawn"), 4, str(tmp_path))
     for i in range(4):
         handles.status[i] = pool.READY
+
+    def first_choice(**kw) -> int:
+        executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"), **kw)
+        for link in executor.links:
+            link.writer = Open()
+        return executor._choose().index
+
+    assert {first_choice(first_turn=i) for i in range(4)} == {0, 1, 2, 3}
     firsts = set()
     for pid in (1000, 1001, 1002, 1003):
         with monkeypatch.context() as m:  # (only while it is made: multiprocessing checks pids too)
             m.setattr(pool.os, "getpid", lambda pid=pid: pid)
-            executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
-        for link in executor.links:
-            link.writer = Open()
-        firsts.add(executor._choose().index)
+            firsts.add(first_choice())
     assert firsts == {0, 1, 2, 3}
 
 

@@ -191,9 +191,10 @@ def test_sigterm_drains_in_flight_and_queued_requests(frames1, h):
         proc.close()
 
 
-def test_a_worker_in_one_batch_beyond_the_stall_limit_fails_the_liveness_probe_until_it_ends(h, frames1):
-    # Each batch sleeps 2.5 s, five times the stall limit: a stand-in for a hung device call.
-    proc = ServerProcess(["--device", "cpu", "--worker-delay-ms", "2500", "--worker-stall-s", "0.5"],
+def test_a_worker_in_one_step_beyond_the_stall_limit_fails_the_liveness_probe_until_it_ends(h, frames1):
+    # Each batch sleeps 3 s before its first step, three times the stall limit: a stand-in for a
+    # hung device call. (The watch is off on CPU devices unless set.)
+    proc = ServerProcess(["--device", "cpu", "--worker-delay-ms", "3000", "--worker-stall-s", "1"],
                          env={"PUZZLES_WARP_TOKEN": h.TOKEN}).start()
     try:
         with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
@@ -204,9 +205,12 @@ def test_a_worker_in_one_batch_beyond_the_stall_limit_fails_the_liveness_probe_u
                 while (r := c.get("/healthz")).status_code == 200 and time.monotonic() < deadline:
                     time.sleep(0.05)
                 h.assert_error(r, 503, None, "stalled")
-                assert r.headers["retry-after"] == "1" and "worker_stall_s=0.5" in r.json()["error"]["message"]
+                assert r.headers["retry-after"] == "1" and "worker_stall_s=1" in r.json()["error"]["message"]
                 h.assert_error(c.get("/readyz"), 503, None, "stalled")
                 assert upload.result(30).status_code == 201  # the batch ended after all
+            deadline = time.monotonic() + 10  # (the batch ends just after its answer)
+            while c.get("/healthz").status_code != 200 and time.monotonic() < deadline:
+                time.sleep(0.05)
             assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
     finally:
         proc.close()

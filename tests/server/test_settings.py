@@ -76,7 +76,7 @@ def test_switch_interval_is_the_serving_process_setting():
 
 
 @pytest.mark.parametrize("argv", [["--device", "gpu"], ["--port", "70000"], ["--queue-size", "0"], ["--port", "x"],
-                                  ["--log-level", "loud"]])
+                                  ["--log-level", "loud"], ["--worker-stall-s", "0.5"]])
 def test_invalid_settings_exit_2(argv, capsys):
     assert run.main(argv) == 2
     assert "invalid settings" in capsys.readouterr().err
@@ -112,3 +112,13 @@ def test_cpu_threads_default_to_the_cores_shared_by_the_http_workers(monkeypatch
             "run.main(['--device', 'cpu', '--no-warmup', '--cpu-threads', '3'])")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr[-2000:]
+
+
+def test_the_stall_watch_is_on_for_cuda_devices_and_off_for_cpu_devices_unless_set():
+    unset = Settings()
+    assert unset.worker_stall_s is None
+    assert unset.stall_limit_s("cuda:0") == 300.0 and unset.stall_limit_s("cpu,cuda:1") == 300.0
+    assert unset.stall_limit_s("cpu") == 0.0
+    assert Settings(worker_stall_s=20).stall_limit_s("cpu") == 20.0
+    assert Settings(worker_stall_s=0).stall_limit_s("cuda:0") == 0.0
+    assert run.load_settings(["--worker-stall-s", "45"])[0].worker_stall_s == 45.0
