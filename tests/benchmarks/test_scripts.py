@@ -105,3 +105,20 @@ def test_count_warp_calls_tabulates_a_batch():
     rows = re.findall(r"^\| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|$", out, re.M)
     assert [r[0] for r in rows] == ["1", "2"], out
     assert all(int(r[1]) > 0 for r in rows) and "kernels of the last batch:" in out
+
+
+def test_device_budget_runs_in_order_and_skips_what_the_budget_cannot_hold(tmp_path):
+    # A stand-in for device_run.sh that records its call and takes 5 s. With a 47 s budget the
+    # first run starts with 47 s left, the second with ~42, and the third finds ~37, under 40.
+    stub = tmp_path / "stub.sh"
+    stub.write_text('echo "$1 TAG=${TAG:-} MPS=${SERVER_ARGS:-}" >> "$OUT/calls.txt"; sleep 5\n')
+    env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEVICE_RUN": str(stub), "BUDGET": "47"}
+    proc = subprocess.run(["bash", str(BENCH / "device_budget.sh"), "head", "head_mps", "tests", "nonsense"],
+                          capture_output=True, text=True, timeout=60, cwd=BENCH.parent, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "calls.txt").read_text().splitlines() == ["loadtest-mp TAG=_head MPS=",
+                                                                "loadtest-mp TAG=_head_mps MPS=--cuda-mps"]
+    times = (tmp_path / "times.txt").read_text()
+    assert re.search(r"^head \S+ \+\d+s rc=0$", times, re.M) and re.search(r"^head_mps \S+ \+\d+s rc=0$", times, re.M)
+    assert re.search(r"^tests \S+ \+\d+s skipped \(\d+ s left\)$", times, re.M)
+    assert re.search(r"^nonsense \S+ \+\d+s unknown run$", times, re.M)

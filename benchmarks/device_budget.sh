@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# One GPU call of at most BUDGET seconds (default 585, under the device tool's 600 s a call): the
+# device_run.sh runs below, most important first, each cut at its own limit or at what is left of
+# the budget, and skipped when under 40 s are left. A run cut short still leaves its earlier files
+# in $OUT; $OUT/times.txt says when each ended and its status (124: cut at its limit).
+#   BUDGET=400 bash benchmarks/device_budget.sh [run names...]
+# Runs: head, head_mps, base, multiproc, tests, mps8, floors (default: the first five). "base" needs
+# a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried.
+set -uo pipefail
+T0=$(date +%s); END=$((T0 + ${BUDGET:-585}))
+RUN=${DEVICE_RUN:-benchmarks/device_run.sh}
+mark() { echo "$1 $(date +%T) +$(( $(date +%s) - T0 ))s${2:+ $2}" >> "$OUT/times.txt"; }
+step() {  # step LIMIT_S NAME command...
+  local max=$1 name=$2 left=$((END - $(date +%s))); shift 2
+  if [ "$left" -lt 40 ]; then mark "$name" "skipped ($left s left)"; return; fi
+  [ "$max" -gt "$left" ] && max=$left
+  # SIGINT first, so that a load test's finally stops the server it spawned.
+  timeout -s INT -k 10 "$max" "$@"; mark "$name" "rc=$?"
+}
+mark start
+lscpu | grep -E "^(Thread|Core|Socket|Model name|CPU\(s\)|NUMA node\(s\))" > "$OUT/lscpu.txt" 2>/dev/null
+LT=(HTTP_WORKERS=6 CLIENT_PROCS=3 LEVELS=${LEVELS:-24,32,48} LT_SECONDS=${LT_SECONDS:-4})
+for run in "${@:-head head_mps base multiproc tests}"; do for r in $run; do case $r in
+  head) step 130 head env "${LT[@]}" PIPELINE_WORKERS=5 TAG=_head bash "$RUN" loadtest-mp;;
+  head_mps) step 130 head_mps env "${LT[@]}" PIPELINE_WORKERS=5 SERVER_ARGS=--cuda-mps TAG=_head_mps bash "$RUN" loadtest-mp;;
+  base)
+    if [ -f out/base/server/pool.py ]; then
+      cp benchmarks/rawhttp.py out/base/benchmarks/rawhttp.py; ln -sfn "$PWD/.whl" out/base/.whl
+      step 120 base bash -c "cd out/base && env ${LT[*]} PIPELINE_WORKERS=5 TAG=_base bash benchmarks/device_run.sh loadtest-mp"
+    else mark base "skipped (no out/base)"; fi;;
+  multiproc) step 150 multiproc env PROCS=16 MP_OUT=device BATCH=64 MP_SECONDS=3 bash "$RUN" multiproc,multiproc-mps;;
+  tests) step 120 tests bash "$RUN" tests;;
+  mps8) step 130 mps8 env "${LT[@]}" PIPELINE_WORKERS=8 SERVER_ARGS=--cuda-mps TAG=_head_mps8 bash "$RUN" loadtest-mp;;
+  floors) step 150 floors env CONNECTIONS=1,2,4,8 BATCHES=1,5,16 bash "$RUN" floors,count,host;;
+  *) mark "$r" "unknown run";;
+esac; done; done
