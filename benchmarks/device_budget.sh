@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One GPU call of at most BUDGET seconds (default 585, under the device tool's 600 s a call): the
+# One GPU call of at most BUDGET seconds (default 570, under the device tool's 600 s a call): the
 # device_run.sh runs below, most important first, each cut at its own limit or at what is left of
 # the budget, and skipped when under 40 s are left. A run cut short still leaves its earlier files
 # in $OUT; $OUT/times.txt says when each ended and its status (124: cut at its limit).
@@ -7,7 +7,7 @@
 # Runs: head, head_mps, base, multiproc, tests, mps8, floors (default: the first five). "base" needs
 # a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried.
 set -uo pipefail
-T0=$(date +%s); END=$((T0 + ${BUDGET:-585}))
+T0=$(date +%s); END=$((T0 + ${BUDGET:-570}))
 RUN=${DEVICE_RUN:-benchmarks/device_run.sh}
 mark() { echo "$1 $(date +%T) +$(( $(date +%s) - T0 ))s${2:+ $2}" >> "$OUT/times.txt"; }
 step() {  # step LIMIT_S NAME command...
@@ -16,6 +16,8 @@ step() {  # step LIMIT_S NAME command...
   [ "$max" -gt "$left" ] && max=$left
   # SIGINT first, so that a load test's finally stops the server it spawned.
   timeout -s INT -k 10 "$max" "$@"; mark "$name" "rc=$?"
+  # A run cut inside an MPS step may leave its daemon: later runs are timed without one.
+  pkill -f nvidia-cuda-mps 2>/dev/null
 }
 mark start
 lscpu | grep -E "^(Thread|Core|Socket|Model name|CPU\(s\)|NUMA node\(s\))" > "$OUT/lscpu.txt" 2>/dev/null

@@ -174,21 +174,21 @@ class Executor(abc.ABC):
         """Per-worker state of an executor with several workers; ``None`` for a single worker."""
         return None
 
-    @property
-    def busy_s(self) -> float:
-        """How long a device worker of this process has been in its current step (0 when none is
-        busy): a batch's steps are its scene preparations and its pipeline calls, one per group of
-        clips. A worker stuck in one (a hung device or driver call) shows here; the health routes
-        compare it with ``worker_stall_s``."""
-        return 0.0
+    def busy(self) -> tuple[float, bool]:
+        """(how long a device worker of this process has been in its current step, whether that
+        step is its warm-up); (0, False) when none is busy. A batch's steps are its scene
+        preparations and its pipeline calls, one per group of clips (each with its scene's load and
+        its clips' encoding). A worker stuck in one (a hung device or driver call) shows here; the
+        health routes compare it with ``worker_stall_s`` (:func:`~puzzles_warp.server.stall.step_limit`)."""
+        return 0.0, False
 
-    def watch_batches(self, listener: Callable[[float], None]) -> None:
-        """Call ``listener(started)`` from the worker thread when a batch and each of its steps
-        start (the ``time.monotonic()`` of the start) and ``listener(0.0)`` when the batch ends;
-        with several workers, ``started`` is the oldest step still running. The supervisor reads it
-        from another process, so it sees a stuck worker even when the stuck process can run nothing
-        else. Executors whose batches run in other processes (the pipeline workers' pool) have none
-        to report."""
+    def watch_batches(self, listener: Callable[[float, bool], None]) -> None:
+        """Call ``listener(started, warming)`` from the worker thread when its warm-up, a batch or
+        one of a batch's steps starts (``started``: its ``time.monotonic()``; ``warming``: it is the
+        warm-up) and ``listener(0.0, False)`` when the warm-up or the batch ends; with several
+        workers, the oldest step still running. The supervisor reads it from another process, so
+        it sees a stuck worker even when the stuck process can run nothing else. Executors whose
+        batches run in other processes (the pipeline workers' pool) have none to report."""
 
     async def residency(self, scene_id: str) -> tuple[bool, int | None] | None:
         """For an executor whose scenes are resident in other processes (the pipeline workers):
@@ -360,8 +360,9 @@ class ThreadExecutor(Executor):
         self._broken = False
         self._thread: threading.Thread | None = None
         self.aug: Augmentor | None = None
-        self._batch_started = 0.0
-        self._batch_listener: Callable[[float], None] | None = None
+        self._step_started = 0.0
+        self._step_warming = False
+        self._step_listener: Callable[[float, bool], None] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -414,18 +415,18 @@ class ThreadExecutor(Executor):
         """The worker runs and its device works (warm-up did not fail, no device fault)."""
         return self._failure is None and not self._gone and self._thread is not None and self._thread.is_alive()
 
-    @property
-    def busy_s(self) -> float:
-        started = self._batch_started
-        return time.monotonic() - started if started else 0.0
+    def busy(self) -> tuple[float, bool]:
+        started, warming = self._step_started, self._step_warming
+        return (time.monotonic() - started, warming) if started else (0.0, False)
 
-    def watch_batches(self, listener: Callable[[float], None]) -> None:
-        self._batch_listener = listener
+    def watch_batches(self, listener: Callable[[float, bool], None]) -> None:
+        self._step_listener = listener
 
-    def _mark_step(self, started: float) -> None:
-        self._batch_started = started
-        if self._batch_listener is not None:
-            self._batch_listener(started)
+    def _mark_step(self, started: float, warming: bool = False) -> None:
+        self._step_warming = warming
+        self._step_started = started
+        if self._step_listener is not None:
+            self._step_listener(started, warming)
 
     @property
     def warmed(self) -> bool:
@@ -626,6 +627,7 @@ class ThreadExecutor(Executor):
             # launch of the pipeline names its device, so workers on other devices are unaffected.
             with wp.ScopedDevice(self.aug.device):
                 if self._warm:
+                    self._mark_step(time.monotonic(), warming=True)
                     try:
                         t0 = time.perf_counter()
                         warmup(self.aug)
@@ -633,6 +635,8 @@ class ThreadExecutor(Executor):
                     except Exception as e:  # the device is unusable: stay unready, say why on /readyz
                         log.exception("warm-up failed")
                         self._failure = f"warm-up failed: {e!r}"
+                    finally:
+                        self._mark_step(0.0)
                 if self._failure is None:
                     self._ready = True
                 batches = 0
@@ -731,15 +735,14 @@ class ThreadExecutor(Executor):
                 prepares.append(it)
             else:
                 groups.setdefault(it.job.key, []).append(it)
-        # Each step restarts the stall clock: a long batch of many steps is progress, not a stall.
         for it in prepares:
-            self._mark_step(time.monotonic())
             self._prepare(it)
         for items in groups.values():
-            self._mark_step(time.monotonic())
             self._clips(items, now)
 
     def _prepare(self, it: _Pending) -> None:
+        # Each step restarts the stall clock: a long batch of many steps is progress, not a stall.
+        self._mark_step(time.monotonic())
         job = it.job
         try:
             scene = self._scene(job.scene_id, job.frames, cache=False)
@@ -765,6 +768,7 @@ class ThreadExecutor(Executor):
         self._resolve(it, _info(job.scene_id, scene))
 
     def _clips(self, items: list[_Pending], picked: float) -> None:
+        self._mark_step(time.monotonic())  # (a step: also each job of a failed group run again alone)
         job0: ClipJob = items[0].job
         frames = next((it.job.frames for it in items if it.job.frames is not None), None)
         try:

@@ -146,24 +146,23 @@ class MultiExecutor(Executor):
     def device(self) -> str:
         return ",".join(w.device for w in self._workers)
 
-    @property
-    def busy_s(self) -> float:
-        return max(w.busy_s for w in self._workers)
+    def busy(self) -> tuple[float, bool]:
+        return max((w.busy() for w in self._workers), key=lambda b: b[0])
 
-    def watch_batches(self, listener: Callable[[float], None]) -> None:
-        starts: dict[int, float] = {}
+    def watch_batches(self, listener: Callable[[float, bool], None]) -> None:
+        steps: dict[int, tuple[float, bool]] = {}
         lock = threading.Lock()
 
-        def relay(index: int, started: float) -> None:
+        def relay(index: int, started: float, warming: bool) -> None:
             with lock:  # (from the workers' threads)
                 if started:
-                    starts[index] = started
+                    steps[index] = (started, warming)
                 else:
-                    starts.pop(index, None)
-                listener(min(starts.values(), default=0.0))
+                    steps.pop(index, None)
+                listener(*min(steps.values(), default=(0.0, False)))
 
         for w in self._workers:
-            w.watch_batches(lambda started, i=w.index: relay(i, started))
+            w.watch_batches(lambda started, warming, i=w.index: relay(i, started, warming))
 
     def workers(self) -> list[WorkerStatus]:
         return [WorkerStatus(worker=w.index, device=w.device, healthy=w.healthy, ready=w.ready, load=w.load(),

@@ -138,12 +138,13 @@ class Settings(BaseSettings):
     computed. A request may ask for less with the header X-Request-Timeout-Ms."""
 
     worker_stall_s: float | None = Field(None, ge=0.0)
-    """A device worker that makes no progress for longer than this is taken as stuck (a hung device
-    or driver call): no scene preparation and no pipeline call of its batch ended in that time.
-    /healthz and /readyz then answer 503 ``stalled``, so that a liveness probe restarts the
-    container, and a supervisor (--http-workers > 1 or --pipeline-workers) kills the child, which
-    is replaced once it has exited. 0: never. Unset: 300 s on CUDA devices, never on CPU devices
-    (one pipeline call of 64 clips of many large views can take minutes on a CPU)."""
+    """A device worker in one step for longer than this is taken as stuck (a hung device or driver
+    call). A step is a scene preparation, one pipeline call of a batch's clips (with their scene's
+    load and encoding), or the warm-up (whose limit is at least 900 s). /healthz and /readyz then
+    answer 503 ``stalled``, so that a liveness probe restarts the container, and a supervisor
+    (--http-workers > 1 or --pipeline-workers) kills the child, which is replaced once it has
+    exited. 0: never. Unset: 300 s for a process with a CUDA device, never on CPU devices alone (one
+    pipeline call of 64 clips of many large views can take minutes on a CPU)."""
 
     retry_after_s: int = Field(1, ge=0, le=3600)
     """Retry-After (seconds) sent with 429 and 503."""

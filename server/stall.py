@@ -11,8 +11,8 @@ from .settings import Settings
 
 class BatchClock:
     """One child's slot in two arrays shared with the supervisor: when its device workers' oldest
-    step still running started (``time.monotonic()``, 0 while none runs) and the stall limit of its
-    devices (``worker_stall_s``, 0: no watch). (The monotonic clock is the machine's, the same in
+    step still running started (``time.monotonic()``, 0 while none runs) and that step's stall
+    limit (:func:`step_limit`, 0: no watch). (The monotonic clock is the machine's, the same in
     every process.) Written by the child's device threads as steps start and batches end, so a child
     stuck in a step needs to run nothing more for the supervisor to see it.
     """
@@ -32,7 +32,21 @@ class BatchClock:
         return None
 
 
+WARMUP_STALL_S = 900.0
+"""The least stall limit of a warm-up, which compiles every kernel on a cold kernel cache (minutes on
+a CPU device)."""
+
+
+def step_limit(settings: Settings, device: str, warming: bool) -> float:
+    """How long a step of a worker on ``device`` may run before it counts as stuck (0: no watch):
+    ``worker_stall_s`` for the device (:meth:`Settings.stall_limit_s`), and for a warm-up at least
+    :data:`WARMUP_STALL_S`."""
+    limit = settings.stall_limit_s(device)
+    return max(limit, WARMUP_STALL_S) if warming and limit > 0 else limit
+
+
 def watch_stalls(executor: Any, settings: Settings, clock: BatchClock) -> None:
-    """Publish ``executor``'s steps on ``clock`` with its devices' stall limit (known once it has
-    started, which is before its first batch)."""
-    executor.watch_batches(lambda started: clock.set(started, settings.stall_limit_s(str(executor.device))))
+    """Publish ``executor``'s steps on ``clock`` with their stall limits (its devices are known once
+    it has started, which is before its warm-up)."""
+    executor.watch_batches(lambda started, warming: clock.set(
+        started, step_limit(settings, str(executor.device), warming)))

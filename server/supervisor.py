@@ -40,11 +40,12 @@ thread's host-side planning all share it, while the Warp work per clip is micros
   before its server started (invalid settings, an unusable device) stops everything: the supervisor
   exits with that child's status (2 for invalid settings). A child also drains and exits by itself
   when the supervisor disappears (it watches a pipe whose other end the supervisor holds).
-* **Stalls.** Each child's device workers write when their current step started (a scene
-  preparation, or one pipeline call of a batch's clips) into an array the supervisor shares with
-  them (:class:`~puzzles_warp.server.stall.BatchClock`). A child in one step for longer than its devices' ``worker_stall_s``
-  is killed (SIGKILL: a hung device call ends no other way) and replaced once it has exited, as a
-  child that died. One that has not exited :data:`STALL_EXIT_S` later stops the supervisor (exit 1).
+* **Stalls.** Each child's device workers write when their current step started (the warm-up, a
+  scene preparation, or one pipeline call of a batch's clips) into an array the supervisor shares
+  with them (:class:`~puzzles_warp.server.stall.BatchClock`). A child in one step for longer than
+  its limit (``worker_stall_s``; for a warm-up at least 900 s) is killed (SIGKILL: a hung device
+  call ends no other way) and replaced once it has exited, as a child that died. One that has not exited :data:`STALL_EXIT_S` later is abandoned: the supervisor
+  stops the others and exits 1 without waiting for it.
 * **Metrics.** ``PROMETHEUS_MULTIPROC_DIR`` is set to a fresh temporary directory before the first
   child starts, so every child records into prometheus-client's multiprocess files, and ``/metrics``
   in any child merges them (:mod:`~puzzles_warp.server.metrics`). A child that exits is marked dead
@@ -260,6 +261,8 @@ class _Slot:
     """Set when the current child was killed for a step that ran this long."""
     killed_at: float | None = None
     """When the current child was killed for a stall."""
+    abandoned: list = field(default_factory=list)
+    """Children that did not exit after their stall kill (no longer waited for)."""
 
     @property
     def label(self) -> str:
@@ -382,17 +385,22 @@ class Supervisor:
     def _watch_stalls(self, now: float) -> None:
         """Kill a child whose device worker has been in one step beyond its stall limit: nothing
         inside it can end a hung device call. It is replaced once it has exited (the jobs a pipeline
-        worker held are answered 503 by the HTTP processes as its links break). A child that has not
-        exited :data:`STALL_EXIT_S` after the kill is stuck where SIGKILL cannot reach it (inside the
-        driver): the supervisor then stops everything and exits 1, for its orchestrator to start a
-        fresh container."""
+        worker held are answered 503 by the HTTP processes as its links break; none is routed to it
+        meanwhile). A child that has not exited :data:`STALL_EXIT_S` after the kill is stuck where
+        SIGKILL cannot reach it (inside the driver): it is abandoned, and the supervisor stops the
+        others and exits 1 without waiting for it, for its orchestrator to start a fresh container."""
         for slot in self.slots:
             if slot.proc is None or slot.proc.exitcode is not None:
                 continue
             if slot.killed_at is not None:
-                if now - slot.killed_at > STALL_EXIT_S and self._status is None:
-                    log.error("%s (pid %d) has not exited %.0f s after SIGKILL (stuck in the driver?); stopping",
-                              slot.label, slot.proc.pid, STALL_EXIT_S)
+                if now - slot.killed_at > STALL_EXIT_S:
+                    log.error("%s (pid %d) has not exited %.0f s after SIGKILL (stuck in the driver?); abandoning it "
+                              "and stopping", slot.label, slot.proc.pid, STALL_EXIT_S)
+                    slot.abandoned.append(slot.proc)
+                    slot.proc = None
+                    if slot.conn is not None:
+                        slot.conn.close()
+                        slot.conn = None
                     self._status = 1
                     self.stop(signal.SIGTERM)
                 continue
@@ -401,10 +409,19 @@ class Supervisor:
                 slot.stalled_s, slot.killed_at = running, now
                 log.error("%s (pid %d) has been in one step for %.0f s (limit %g s, worker_stall_s): killing it",
                           slot.label, slot.proc.pid, running, slot.clock.limits[slot.clock.index])
+                if slot.kind == "pipeline":
+                    from .pool import EXITED
+
+                    self.pool.status[slot.index] = EXITED  # (routed to no more)
                 try:
                     os.kill(slot.proc.pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
+
+    @property
+    def abandoned(self) -> bool:
+        """Some child did not exit after its stall kill: the process must not wait for it at exit."""
+        return any(s.abandoned for s in self.slots)
 
     def _start(self, slot: _Slot) -> None:
         slot.clock.set(0.0, 0.0)  # (a killed predecessor may have left its step's start)
@@ -628,6 +645,11 @@ def serve(settings: Settings) -> int:
         os.environ.pop("PROMETHEUS_MULTIPROC_DIR", None)
         for d in cleanup:
             shutil.rmtree(d, ignore_errors=True)
+    if supervisor.abandoned:
+        # multiprocessing would join the abandoned child at interpreter exit, forever.
+        log.error("exiting without waiting for the abandoned child(ren)")
+        logging.shutdown()
+        os._exit(status or 1)
     log.info("supervisor finished (%d HTTP workers)", n)
     # As uvicorn does for one process: exit by the signal(s) that stopped us, last first.
     for sig in reversed(supervisor.signals):

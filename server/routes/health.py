@@ -12,21 +12,22 @@ from puzzles_warp import __version__
 
 from ..app import Service, get_service
 from ..errors import error_response
+from ..stall import step_limit
 
 router = APIRouter(tags=["health"])
 
 
 def _stalled(service: Service) -> JSONResponse | None:
-    """503 ``stalled`` while a device worker of this process has been in one step of a batch for
-    longer than its devices' ``worker_stall_s`` (a hung device or driver call: nothing in the
-    process can end it)."""
+    """503 ``stalled`` while a device worker of this process has been in one step for longer than
+    its stall limit (a hung device or driver call: nothing in the process can end it)."""
     ex = service.executor
-    busy = ex.busy_s
-    limit = service.settings.stall_limit_s(str(getattr(ex, "device", ""))) if busy else 0.0
+    busy, warming = ex.busy()
+    limit = step_limit(service.settings, str(getattr(ex, "device", "")), warming) if busy else 0.0
     if limit <= 0 or busy <= limit:
         return None
-    return error_response(503, "stalled", f"a device worker has been in one step of a batch for {busy:.0f} s "
-                          f"(worker_stall_s={limit:g}); the process needs a restart", None,
+    what = "its warm-up" if warming else "one step of a batch"
+    return error_response(503, "stalled", f"a device worker has been in {what} for {busy:.0f} s "
+                          f"(limit {limit:g} s, worker_stall_s); the process needs a restart", None,
                           {"Retry-After": str(service.settings.retry_after_s)})
 
 
@@ -40,8 +41,9 @@ async def healthz(service: Service = Depends(get_service)) -> JSONResponse:
             responses={503: {"description": "warming up, failed, no healthy device worker, stalled, or draining "
                                             "(Retry-After)"}})
 async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
-    """With several devices: ready while at least one worker is healthy; the answer lists every
-    worker (``workers``) and the indices of those that are not healthy (``unhealthy``)."""
+    """With several devices: ready while at least one worker is healthy (but one stuck in a step
+    makes the whole process ``stalled``); the answer lists every worker (``workers``) and the
+    indices of those that are not healthy (``unhealthy``)."""
     ex = service.executor
     workers = ex.workers()
     stalled = _stalled(service)

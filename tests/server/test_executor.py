@@ -269,25 +269,42 @@ def test_clips_are_encoded_on_the_worker_thread_when_asked(scenes, h):
 
 def test_the_batch_clock_restarts_at_each_step_and_stops_at_the_end_of_the_batch(scenes, h):
     # The delay holds each batch before its first step, long enough to look at it meanwhile.
-    ex = ThreadExecutor("cpu", warm=False, delay_s=0.4, batch_window_s=0.0)
+    ex = ThreadExecutor("cpu", warm=False, delay_s=1.0, batch_window_s=0.0)
     a = "a" * 32
-    marks: list[float] = []
-    ex.watch_batches(marks.append)
+    marks: list[tuple[float, bool]] = []
+    ex.watch_batches(lambda started, warming: marks.append((started, warming)))
 
     async def go():
-        idle = ex.busy_s
+        idle = ex.busy()
         await ex.submit(PrepareJob(a, scenes[a], _far()))
         before = time.monotonic()
-        job = asyncio.ensure_future(ex.submit(ClipJob(a, P2, 1, _far())))
-        await asyncio.sleep(0.25)
-        during = ex.busy_s
-        await job  # (answered from inside its batch: the batch ends just after)
+        # Two groups (two params): two steps in one batch.
+        jobs = [asyncio.ensure_future(ex.submit(ClipJob(a, p, 1, _far()))) for p in (P2, P4)]
+        await asyncio.sleep(0.3)
+        during = ex.busy()
+        await asyncio.gather(*jobs)  # (answered from inside their batch: the batch ends just after)
         return idle, before, during
 
     idle, before, during = h.run_executor(ex, go)
-    assert idle == 0.0 and ex.busy_s == 0.0
-    assert 0.2 < during < 0.4
-    # Two batches (the upload, the clip), each: its start, its one step's start, then 0 at its end.
-    assert len(marks) == 6 and marks[2] == marks[5] == 0.0, marks
-    assert 0 < marks[0] < before <= marks[3] < before + 0.1
-    assert marks[4] - marks[3] >= 0.4 and marks[1] - marks[0] >= 0.4  # (each step after the delay)
+    assert idle == (0.0, False) and ex.busy() == (0.0, False)
+    assert 0.25 < during[0] < 1.0 and not during[1]
+    assert not any(w for _, w in marks)  # (no warm-up here)
+    t = [m for m, _ in marks]
+    # The upload's batch: its start, its one step, 0 at its end; the clips' batch: its start, one
+    # step per group, 0.
+    assert len(t) == 7 and t[2] == t[6] == 0.0, t
+    assert 0 < t[0] < before <= t[3] < before + 0.5
+    assert t[1] - t[0] >= 1.0 and t[4] - t[3] >= 1.0 and t[5] > t[4]  # (each first step after the delay)
+
+
+def test_the_warm_up_is_a_step_of_its_own(h):
+    ex = ThreadExecutor("cpu", warm=True)
+    marks: list[tuple[float, bool]] = []
+    ex.watch_batches(lambda started, warming: marks.append((started, warming)))
+
+    async def go():
+        while not ex.ready:
+            await asyncio.sleep(0.01)
+
+    h.run_executor(ex, go)
+    assert len(marks) == 2 and marks[0][0] > 0 and marks[0][1] and marks[1] == (0.0, False), marks

@@ -367,11 +367,14 @@ def test_restarts_back_off_and_are_bounded(monkeypatch, tmp_path):
     assert sup._stopping and sup.slots[1].restart_at is None and sup._status == 3
 
 
-def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_stops_the_supervisor(monkeypatch):
+def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_is_abandoned(monkeypatch):
     from puzzles_warp.server import supervisor as sv
+
+    idle_read, idle_write = os.pipe()  # (a sentinel that never becomes ready)
 
     class Running:
         exitcode = None
+        sentinel = idle_read
 
         def __init__(self, pid: int):
             self.pid = pid
@@ -379,20 +382,36 @@ def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_stops_the_sup
         def close(self) -> None:
             pass
 
+    a_proc, b_proc = Running(4000), Running(4001)
     kills = []
-    monkeypatch.setattr(sv.os, "kill", lambda pid, sig: kills.append((pid, sig)))
-    sup = sv.Supervisor(Settings(http_workers=2), listeners=None)
-    a, b = sup.slots
-    a.proc, b.proc = Running(4000), Running(4001)
-    now = time.monotonic()
-    a.clock.set(now - 10.0, 5.0)  # in one step for 10 s, limit 5 s
-    b.clock.set(now - 10.0, 0.0)  # no watch (a CPU device, unset)
-    sup._watch_stalls(now)
-    sup._watch_stalls(now + 1)
-    assert kills == [(4000, signal.SIGKILL)] and a.stalled_s == pytest.approx(10.0) and not sup._stopping
-    # Still running STALL_EXIT_S after the kill: stuck where SIGKILL cannot reach it.
-    sup._watch_stalls(now + sv.STALL_EXIT_S + 1)
-    assert sup._stopping and sup._status == 1
+
+    def fake_kill(pid, sig):
+        kills.append((pid, sig))
+        if pid == b_proc.pid:  # b exits when told; a is stuck where no signal reaches it
+            b_proc.exitcode = -sig
+
+    monkeypatch.setattr(sv.os, "kill", fake_kill)
+    try:
+        sup = sv.Supervisor(Settings(http_workers=2), listeners=None)
+        a, b = sup.slots
+        a.proc, b.proc = a_proc, b_proc
+        a.started = b.started = True
+        now = time.monotonic()
+        a.clock.set(now - 10.0, 5.0)  # in one step for 10 s, limit 5 s
+        b.clock.set(now - 10.0, 0.0)  # no watch (a CPU device, unset)
+        sup._watch_stalls(now)
+        sup._watch_stalls(now + 1)
+        assert kills == [(4000, signal.SIGKILL)] and a.stalled_s == pytest.approx(10.0) and not sup._stopping
+        # Still running STALL_EXIT_S after the kill: abandoned, the others stopped, and the loop
+        # no longer waits for it.
+        sup._watch_stalls(now + sv.STALL_EXIT_S + 1)
+        assert sup._stopping and sup._status == 1 and a.proc is None and a.abandoned == [a_proc] and sup.abandoned
+        assert (4001, signal.SIGTERM) in kills
+        t0 = time.monotonic()
+        assert sup.run() == 1 and time.monotonic() - t0 < 5
+    finally:
+        os.close(idle_read)
+        os.close(idle_write)
     # A first child killed for a stall before it said it started is restarted, not a startup failure.
     sup = sv.Supervisor(Settings(http_workers=2), listeners=None)
     slot = sup.slots[0]
@@ -400,6 +419,25 @@ def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_stops_the_sup
     slot.proc.exitcode = -signal.SIGKILL
     sup._exited(slot)
     assert not sup._stopping and slot.restart_at is not None
+
+
+def test_a_pipeline_worker_killed_for_a_stall_is_routed_to_no_more(monkeypatch, tmp_path):
+    from puzzles_warp.server import pool as pl
+    from puzzles_warp.server import supervisor as sv
+
+    class Running:
+        exitcode = None
+        pid = 6000
+
+    monkeypatch.setattr(sv.os, "kill", lambda pid, sig: None)
+    handles = pl.make_handles(sv._SPAWN, 1, str(tmp_path))
+    handles.status[0] = pl.READY
+    sup = sv.Supervisor(Settings(http_workers=1, pipeline_workers=1), listeners=None, pool=handles)
+    worker = sup.slots[-1]
+    worker.proc = Running()
+    worker.clock.set(time.monotonic() - 10.0, 5.0)
+    sup._watch_stalls(time.monotonic())
+    assert handles.status[0] == pl.EXITED
 
 
 def test_one_process_is_unchanged_and_children_name_themselves():

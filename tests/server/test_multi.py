@@ -384,8 +384,8 @@ def test_sigterm_drains_every_worker(frames1, frames3, h):
 
 def test_the_batch_clock_of_several_workers_reports_the_oldest_batch_running(scenes, h):
     ex = MultiExecutor(["cpu", "cpu"], delay_s=0.6, batch_window_s=0.0, replicate_load=0)
-    marks: list[tuple[float, float]] = []
-    ex.watch_batches(lambda started: marks.append((time.monotonic(), started)))
+    marks: list[tuple[float, float, bool]] = []
+    ex.watch_batches(lambda started, warming: marks.append((time.monotonic(), started, warming)))
 
     async def go():
         while not ex.ready:  # (both warm up first)
@@ -395,13 +395,14 @@ def test_the_batch_clock_of_several_workers_reports_the_oldest_batch_running(sce
         await asyncio.sleep(0.2)
         second = asyncio.ensure_future(ex.submit(PrepareJob(B, scenes[B], _far())))
         await asyncio.sleep(0.2)
-        during = ex.busy_s
+        during = ex.busy()
         await asyncio.gather(first, second)
         return during
 
     during = h.run_executor(ex, go)
-    assert 0.3 < during < 0.6  # the older of the two batches
-    starts = [started for _, started in marks]
+    assert 0.3 < during[0] < 0.6 and not during[1]  # the older of the two batches
+    ready_at = next(i for i, (_, started, warming) in enumerate(marks) if started and not warming)
+    starts = [started for _, started, _ in marks[ready_at:]]
     assert starts[-1] == 0.0 and starts.count(0.0) == 1, starts  # 0 only once both had ended
     # While both ran, the clock kept the first one's start.
     assert starts[0] > 0 and starts[1] == starts[0], starts

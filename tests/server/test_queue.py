@@ -205,7 +205,7 @@ def test_a_worker_in_one_step_beyond_the_stall_limit_fails_the_liveness_probe_un
                 while (r := c.get("/healthz")).status_code == 200 and time.monotonic() < deadline:
                     time.sleep(0.05)
                 h.assert_error(r, 503, None, "stalled")
-                assert r.headers["retry-after"] == "1" and "worker_stall_s=1" in r.json()["error"]["message"]
+                assert r.headers["retry-after"] == "1" and "(limit 1 s, worker_stall_s)" in r.json()["error"]["message"]
                 h.assert_error(c.get("/readyz"), 503, None, "stalled")
                 assert upload.result(30).status_code == 201  # the batch ended after all
             deadline = time.monotonic() + 10  # (the batch ends just after its answer)
