@@ -44,8 +44,9 @@ thread's host-side planning all share it, while the Warp work per clip is micros
   scene preparation, or one pipeline call of a batch's clips) into an array the supervisor shares
   with them (:class:`~puzzles_warp.server.stall.BatchClock`). A child in one step for longer than
   its limit (``worker_stall_s``; for a warm-up at least 900 s) is killed (SIGKILL: a hung device
-  call ends no other way) and replaced once it has exited, as a child that died. One that has not exited :data:`STALL_EXIT_S` later is abandoned: the supervisor
-  stops the others and exits 1 without waiting for it.
+  call ends no other way) and replaced once it has exited, as a child that died. One that has not
+  exited :data:`STALL_EXIT_S` later is abandoned: the supervisor stops the others and exits 1
+  without waiting for it.
 * **Metrics.** ``PROMETHEUS_MULTIPROC_DIR`` is set to a fresh temporary directory before the first
   child starts, so every child records into prometheus-client's multiprocess files, and ``/metrics``
   in any child merges them (:mod:`~puzzles_warp.server.metrics`). A child that exits is marked dead
@@ -104,8 +105,8 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=N
     It tells the supervisor through ``conn`` when its server has started and when it is ready, and
     drains itself if the supervisor's end of ``conn`` closes (the supervisor died). Its device
     workers write when their oldest step still running started into ``clock`` (a
-    :class:`~puzzles_warp.server.stall.BatchClock`), for the supervisor's stall watch. ``index``: its place among the HTTP
-    workers.
+    :class:`~puzzles_warp.server.stall.BatchClock`), for the supervisor's stall watch. ``index``:
+    its place among the HTTP workers.
     """
     from .run import build_server, configure_logging
 
