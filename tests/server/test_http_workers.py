@@ -421,6 +421,31 @@ def test_a_stalled_child_is_killed_once_and_one_that_will_not_exit_is_abandoned(
     assert not sup._stopping and slot.restart_at is not None
 
 
+def test_a_supervisor_with_an_abandoned_child_exits_1_without_waiting_for_it(monkeypatch, tmp_path):
+    from puzzles_warp.server import supervisor as sv
+
+    class Stuck:  # what _watch_stalls leaves in a slot's abandoned list
+        pid = 7000
+
+    def run_abandoning(self):
+        self.slots[0].abandoned.append(Stuck())
+        self._status = 1
+        return 1
+
+    exits = []
+
+    def fake_exit(code):  # (os._exit would end the test process)
+        exits.append(code)
+        raise SystemExit(code)
+
+    monkeypatch.setattr(sv.Supervisor, "run", run_abandoning)
+    monkeypatch.setattr(sv.os, "_exit", fake_exit)
+    monkeypatch.setattr(sv.logging, "shutdown", lambda *a: None)
+    with pytest.raises(SystemExit):
+        sv.serve(Settings(http_workers=2, port=0, store=tmp_path / "store"))
+    assert exits == [1]
+
+
 def test_a_pipeline_worker_killed_for_a_stall_is_routed_to_no_more(monkeypatch, tmp_path):
     from puzzles_warp.server import pool as pl
     from puzzles_warp.server import supervisor as sv
