@@ -5,7 +5,7 @@
 # in $OUT; $OUT/times.txt says when each ended and its status (124: cut at its limit).
 #   BUDGET=400 bash benchmarks/device_budget.sh [run names...]
 # Runs: head, head_mps, base, multiproc, tests, mps8, floors (default: the first five). "base" needs
-# a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried.
+# a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried (else rc=1).
 set -uo pipefail
 T0=$(date +%s); END=$((T0 + ${BUDGET:-570}))
 RUN=${DEVICE_RUN:-benchmarks/device_run.sh}
@@ -25,11 +25,7 @@ LT=(HTTP_WORKERS=6 CLIENT_PROCS=3 LEVELS=${LEVELS:-24,32,48} LT_SECONDS=${LT_SEC
 for run in "${@:-head head_mps base multiproc tests}"; do for r in $run; do case $r in
   head) step 130 head env "${LT[@]}" PIPELINE_WORKERS=5 TAG=_head bash "$RUN" loadtest-mp;;
   head_mps) step 130 head_mps env "${LT[@]}" PIPELINE_WORKERS=5 SERVER_ARGS=--cuda-mps TAG=_head_mps bash "$RUN" loadtest-mp;;
-  base)
-    if [ -f out/base/server/pool.py ]; then
-      cp benchmarks/rawhttp.py out/base/benchmarks/rawhttp.py; ln -sfn "$PWD/.whl" out/base/.whl
-      step 120 base bash -c "cd out/base && env ${LT[*]} PIPELINE_WORKERS=5 TAG=_base bash benchmarks/device_run.sh loadtest-mp"
-    else mark base "skipped (no out/base)"; fi;;
+  base) step 120 base env "${LT[@]}" PIPELINE_WORKERS=5 TAG=_base bash "$RUN" loadtest-base;;
   multiproc) step 150 multiproc env PROCS=16 MP_OUT=device BATCH=64 MP_SECONDS=3 bash "$RUN" multiproc,multiproc-mps;;
   tests) step 120 tests bash "$RUN" tests;;
   mps8) step 130 mps8 env "${LT[@]}" PIPELINE_WORKERS=8 SERVER_ARGS=--cuda-mps TAG=_head_mps8 bash "$RUN" loadtest-mp;;

@@ -91,16 +91,20 @@ case ",$steps," in *,profile-service,*)
     --pipeline-workers ${PIPELINE_WORKERS:-0} \
     --concurrency ${CONC:-32} --seconds 8 --out "$OUT/pyspy" 2>&1 | tail -80 | tee "$OUT/profile_service.txt";;
 esac
-case ",$steps," in *,loadtest-ab,*)
-  # The service at this tree and at BASE (a copy of an earlier commit: git archive C | tar -x -C out/base,
-  # carried), alternately on one machine, both driven by this tree's load generator client.
+case ",$steps," in *,loadtest-base,*)
+  # The service at BASE (a copy of an earlier commit: git archive C | tar -x -C out/base, carried),
+  # driven by this tree's load generator client.
   base=${BASE:-out/base}
-  [ -f "$base/server/pool.py" ] || { echo "loadtest-ab: no base tree at $base (carry it)" >&2; exit 1; }
+  [ -f "$base/server/pool.py" ] || { echo "loadtest-base: no base tree at $base (carry it)" >&2; exit 1; }
   cp benchmarks/rawhttp.py "$base/benchmarks/rawhttp.py"; ln -sfn "$PWD/.whl" "$base/.whl"
-  for round in ${AB_ROUNDS:-1}; do for tree in head base; do
-    d=$PWD; if [ $tree = base ]; then d=$(cd "$base" && pwd) || exit 1; fi
-    ( cd "$d" && TAG=_${tree}_r$round bash benchmarks/device_run.sh loadtest-mp )
-  done; done;;
+  ( cd "$base" && bash benchmarks/device_run.sh loadtest-mp );;
+esac
+case ",$steps," in *,loadtest-ab,*)
+  # The service at this tree and at BASE, alternately on one machine.
+  for round in ${AB_ROUNDS:-1}; do
+    TAG=_head_r$round bash "$0" loadtest-mp
+    TAG=_base_r$round bash "$0" loadtest-base || exit 1
+  done;;
 esac
 case ",$steps," in *,loadtest-mp,*)
   # Several HTTP processes (each with its own worker and CUDA context) in front of the one GPU,
