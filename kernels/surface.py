@@ -12,6 +12,7 @@ on exact synthetic depth and on noisy, quantised sensor depth alike.
 
 from __future__ import annotations
 
+import collections
 from typing import Any, Sequence
 
 import numpy as np
@@ -205,10 +206,14 @@ def _walk(
             cy = wp.clamp(int(wp.floor(py)), 0, Hc - 1)
             lastx = px
             lasty = py
+    mx = int(-1)
+    my = int(-1)
     for step in range(4):
         h = _cell_hit(f, cx, cy, ray, c, oa, ob, Ks, planes)
         if h.t > 0.0:
             return h
+        mx = cx
+        my = cy
         if h.x0 == -1:
             break
         # Far-off plane hits are clamped before the int conversion (which must not overflow).
@@ -222,11 +227,14 @@ def _walk(
         cy = ny
     # The ray meets the surface at a cell corner or edge (a view that shares source pixel rays,
     # or rounding): try the four cells around the nearest corner of where it was last seen.
+    # The last cell the steps tried (mx, my) missed and would miss again: it is skipped.
     vx = int(wp.floor(lastx + 0.5))
     vy = int(wp.floor(lasty + 0.5))
     for k in range(4):
         ox = wp.clamp(vx - 1 + k % 2, 0, Wc - 1)
         oy = wp.clamp(vy - 1 + k // 2, 0, Hc - 1)
+        if ox == mx and oy == my:
+            continue
         h = _cell_hit(f, ox, oy, ray, c, oa, ob, Ks, planes)
         if h.t > 0.0 and (hit.t < 0.0 or h.t < hit.t):
             hit = h
@@ -688,9 +696,17 @@ def resolve_surface(
 
 def resolve_surface_reference(
     index, splat_depth, points, normals, point_frame, point_pixel, planes, src_rgb, src_K, src_pose, K, camera_pose,
-    *, edge_rel=0.05, fill_radius=1, background=(255, 255, 255),
+    *, edge_rel=0.05, fill_radius=1, background=(255, 255, 255), stats=None,
 ):
-    """NumPy twin of :func:`resolve_surface` (float64, per-pixel Python loops: small images only)."""
+    """NumPy twin of :func:`resolve_surface` (float64, per-pixel Python loops: small images only).
+
+    ``stats``, a dict, receives counts of the work the kernel does for these inputs (the kernel
+    walks the same cells): ``pixels``, ``walks`` (surface walks), ``cells`` (cells tested, in all),
+    ``corner_cells`` (of them, tested by walks that fell back to the four cells around a corner),
+    ``fallbacks`` and ``fallback_hits`` (such walks, and those that found a hit there), and
+    ``skipped_cells`` (corner cells not tested again: the walk's last cell, which missed).
+    """
+    count = collections.Counter()
     index = np.asarray(index)
     splat_depth = np.asarray(splat_depth, np.float64)
     V, H, W = index.shape
@@ -706,6 +722,7 @@ def resolve_surface_reference(
     source = np.full((V, H, W), -1, np.int32)
 
     def walk(j, ray, c, zaxis):
+        count["walks"] += 1
         f = int(point_frame[j])
         qy, qx = divmod(int(point_pixel[j]), Wc + 1)
         p = points[j]
@@ -727,6 +744,7 @@ def resolve_surface_reference(
             return Ks[0, 0] * Xs[0] / Xs[2] + Ks[0, 2], Ks[1, 1] * Xs[1] / Xs[2] + Ks[1, 2]
 
         def cell_hit(cx, cy):
+            count["cells"] += 1
             best, step = None, None
             for tri in range(2):
                 pl = planes[f, cy, cx, tri]
@@ -755,10 +773,12 @@ def resolve_surface_reference(
         if pp is not None and abs(pp[0] - qx) < 4 and abs(pp[1] - qy) < 4:
             cx, cy = min(max(int(np.floor(pp[0])), 0), Wc - 1), min(max(int(np.floor(pp[1])), 0), Hc - 1)
             last = pp
+        missed = None
         for _ in range(4):
             hit, step = cell_hit(cx, cy)
             if hit is not None:
                 return hit
+            missed = (cx, cy)
             if step is None:
                 break
             last = (min(max(step[0], cx - 2.0), cx + 3.0), min(max(step[1], cy - 2.0), cy + 3.0))
@@ -772,9 +792,15 @@ def resolve_surface_reference(
         for k in range(4):
             ox = min(max(vx - 1 + k % 2, 0), Wc - 1)
             oy = min(max(vy - 1 + k // 2, 0), Hc - 1)
+            if (ox, oy) == missed:  # (tested last, and missed)
+                count["skipped_cells"] += 1
+                continue
+            count["corner_cells"] += 1
             h, _ = cell_hit(ox, oy)
             if h is not None and (best is None or h[0] < best[0]):
                 best = h
+        count["fallbacks"] += 1
+        count["fallback_hits"] += best is not None
         return best
 
     for v in range(V):
@@ -855,6 +881,9 @@ def resolve_surface_reference(
                     source[v, y, x] = f
                 else:
                     rgb[v, y, x] = np.asarray(background, np.uint8)
+    if stats is not None:
+        count["pixels"] += V * H * W
+        stats.update(count)
     return depth, rgb, valid, source
 
 

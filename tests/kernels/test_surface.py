@@ -76,6 +76,27 @@ def test_matches_twin_on_sample_scene(small_scene, device):
     assert np.mean(s == rs) > 0.99
 
 
+def test_twin_counts_the_work_without_changing_the_result(small_scene):
+    """The twin's ``stats`` count the kernel's work (benchmarks/walk_stats.py reads them) and leave
+    the outputs as they are."""
+    scene, rgb, depth, K, pose = small_scene
+    inp = _scene_inputs(rgb, depth, K, pose)
+    centre = inp["points"].mean(0)
+    Pv = np.stack([_orbit(pose, centre, 25), _orbit(pose, centre, -40, (1, 0, 0))])
+    Kv = np.stack([K * np.array([[1.6, 1, 1.6], [1, 1.6, 1.6], [1, 1, 1]], np.float32), K])
+    args, _ = _render(inp, Kv, Pv, 36, 48, "cpu")
+    stats = {}
+    counted = ref.resolve_surface(*args, stats=stats)
+    for a, b in zip(counted, ref.resolve_surface(*args)):
+        np.testing.assert_array_equal(a, b)
+    assert stats["pixels"] == 2 * 36 * 48
+    assert 0 < stats["fallbacks"] < stats["walks"] <= stats["cells"]
+    assert 0 <= stats["fallback_hits"] <= stats["fallbacks"]
+    # Every walk tests one cell or more before it may fall back to (at most) four around a corner.
+    assert stats["corner_cells"] <= 4 * stats["fallbacks"]
+    assert stats["cells"] >= stats["walks"] + stats["corner_cells"]
+
+
 def test_resolved_pixels_lie_on_the_source_surface(small_scene, device):
     scene, rgb, depth, K, pose = small_scene
     H, W = 72, 96
