@@ -2,7 +2,11 @@
 arrays, and copies. Each costs tens of microseconds of Python whatever the batch size, so together
 they are the fixed host cost of a batch (benchmarks/NOTES.md, the service).
 
-    python benchmarks/count_warp_calls.py [--device cpu] [--batches 1,5,16]
+    python benchmarks/count_warp_calls.py [--device cpu] [--batches 1,5,16] [--pass-batches 30]
+
+It then counts render passes over ``--pass-batches`` batches of 5: a view whose render has too
+many holes is rendered again (its rotation dropped, or the exact crop), and each extra pass
+repeats the pass's launches, uploads and its wait for the device.
 """
 import argparse
 import collections
@@ -10,6 +14,7 @@ import collections
 import warp as wp
 
 from puzzles_warp import Augmentor, ClipParams
+from puzzles_warp import pipeline as pl
 from puzzles_warp.samples import sample_frames
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -17,6 +22,7 @@ ap.add_argument("--device", default="cpu")
 ap.add_argument("--batches", default="1,5,16")
 ap.add_argument("--views", type=int, default=8)
 ap.add_argument("--resolution", type=int, nargs=2, default=(224, 224))
+ap.add_argument("--pass-batches", type=int, default=30)
 args = ap.parse_args()
 
 aug = Augmentor(args.device)
@@ -54,3 +60,25 @@ for b in [int(x) for x in args.batches.split(",")]:
     aug.scene_clips(scene, params, list(range(100, 100 + b)))
     print(f"| {b} | {counts['launches']} | {counts['arrays from host data']} | {counts['other arrays']} | {counts['copies']} |")
 print("kernels of the last batch:", ", ".join(f"{k[7:]} {v}" for k, v in sorted(counts.items()) if k.startswith("kernel ")))
+
+wp.launch, wp.copy, wp.array.__init__ = launch, copy, init
+passes: collections.Counter = collections.Counter()
+render = pl._Plan._render
+
+
+def counted_render(self, idx, out, device):
+    passes["passes"] += 1
+    passes["views"] += len(idx)
+    return render(self, idx, out, device)
+
+
+pl._Plan._render = counted_render
+per_batch = []
+for i in range(args.pass_batches):
+    before = passes["passes"]
+    aug.scene_clips(scene, params, list(range(1000 + 5 * i, 1005 + 5 * i)))
+    per_batch.append(passes["passes"] - before)
+pl._Plan._render = render
+print(f"render passes over {args.pass_batches} batches of 5: {sum(per_batch)} "
+      f"({sum(n > 1 for n in per_batch)} batches with more than one), {passes['views']} views rendered "
+      f"for {args.pass_batches * 5 * args.views}")

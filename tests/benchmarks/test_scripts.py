@@ -101,10 +101,26 @@ def test_floors_measure_copy_loopback_launch_and_small_calls(tmp_path):
 
 
 def test_count_warp_calls_tabulates_a_batch():
-    out = _run("count_warp_calls.py", "--batches", "1,2", "--views", "2", "--resolution", "32", "32").stdout
+    out = _run("count_warp_calls.py", "--batches", "1,2", "--views", "2", "--resolution", "32", "32",
+               "--pass-batches", "3").stdout
     rows = re.findall(r"^\| (\d+) \| (\d+) \| (\d+) \| (\d+) \| (\d+) \|$", out, re.M)
     assert [r[0] for r in rows] == ["1", "2"], out
     assert all(int(r[1]) > 0 for r in rows) and "kernels of the last batch:" in out
+    passes = re.search(r"render passes over 3 batches of 5: (\d+) \((\d+) batches with more than one\), (\d+) views rendered for 30", out)
+    assert passes, out
+    total, repeated, views = map(int, passes.groups())
+    assert 3 <= total <= 9 and repeated <= 3 and views >= 30
+
+
+def test_walk_stats_counts_the_surface_work(tmp_path):
+    results = tmp_path / "RESULTS.md"
+    out = _run("walk_stats.py", "--resolution", "16", "16", "--views", "3", "--batch", "1", "--frame-size", "48", "64",
+               "--results", str(results)).stdout
+    assert "walks / px" in results.read_text() and "Command: `python benchmarks/walk_stats.py" in results.read_text()
+    rows = re.findall(r"^\| (Image|Clips)-to-Clips \| (\d+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+)% \|", out, re.M)
+    assert [r[0] for r in rows] == ["Image", "Clips"], out
+    for _, pixels, walks, cells, corner in rows:
+        assert int(pixels) > 0 and float(cells) >= float(walks) and 0 <= float(corner) <= 100
 
 
 def test_device_budget_runs_in_order_and_skips_what_the_budget_cannot_hold(tmp_path):
