@@ -4,7 +4,8 @@
 # the budget, and skipped when under 40 s are left. A run cut short still leaves its earlier files
 # in $OUT; $OUT/times.txt says when each ended and its status (124: cut at its limit).
 #   BUDGET=400 bash benchmarks/device_budget.sh [run names...]
-# Runs: head, head_mps, base, multiproc, tests, mps8, floors (default: the first five). "base" needs
+# Runs: tests, head, head_mps, base, multiproc, mps8, floors (default: the first five; the CUDA
+# tests first, since session 10 changed the surface kernel, untested on CUDA). "base" needs
 # a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried (else rc=1).
 set -uo pipefail
 T0=$(date +%s); END=$((T0 + ${BUDGET:-570}))
@@ -17,12 +18,12 @@ step() {  # step LIMIT_S NAME command...
   # SIGINT first, so that a load test's finally stops the server it spawned.
   timeout -s INT -k 10 "$max" "$@"; mark "$name" "rc=$?"
   # A run cut inside an MPS step may leave its daemon: later runs are timed without one.
-  pkill -f nvidia-cuda-mps 2>/dev/null
+  pkill -f nvidia-cuda-mps 2>/dev/null || true
 }
 mark start
 lscpu | grep -E "^(Thread|Core|Socket|Model name|CPU\(s\)|NUMA node\(s\))" > "$OUT/lscpu.txt" 2>/dev/null
 LT=(HTTP_WORKERS=6 CLIENT_PROCS=3 LEVELS=${LEVELS:-24,32,48} LT_SECONDS=${LT_SECONDS:-4})
-for run in "${@:-head head_mps base multiproc tests}"; do for r in $run; do case $r in
+for run in "${@:-tests head head_mps base multiproc}"; do for r in $run; do case $r in
   head) step 130 head env "${LT[@]}" PIPELINE_WORKERS=5 TAG=_head bash "$RUN" loadtest-mp;;
   head_mps) step 130 head_mps env "${LT[@]}" PIPELINE_WORKERS=5 SERVER_ARGS=--cuda-mps TAG=_head_mps bash "$RUN" loadtest-mp;;
   base) step 120 base env "${LT[@]}" PIPELINE_WORKERS=5 TAG=_base bash "$RUN" loadtest-base;;

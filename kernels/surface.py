@@ -700,8 +700,8 @@ def resolve_surface_reference(
 ):
     """NumPy twin of :func:`resolve_surface` (float64, per-pixel Python loops: small images only).
 
-    ``stats``, a dict, receives counts of the work the kernel does for these inputs (the kernel
-    walks the same cells): ``pixels``, ``walks`` (surface walks), ``cells`` (cells tested, in all),
+    ``stats``, a dict, receives counts of the work the kernel does for these inputs (it tests the
+    same cells, up to its float32 rounding): ``pixels``, ``walks`` (surface walks), ``cells`` (cells tested, in all),
     ``corner_cells`` (of them, tested by walks that fell back to the four cells around a corner),
     ``fallbacks`` and ``fallback_hits`` (such walks, and those that found a hit there), and
     ``skipped_cells`` (corner cells not tested again: the walk's last cell, which missed).

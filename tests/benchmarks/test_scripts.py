@@ -138,3 +138,14 @@ def test_device_budget_runs_in_order_and_skips_what_the_budget_cannot_hold(tmp_p
     assert re.search(r"^head \S+ \+\d+s rc=0$", times, re.M) and re.search(r"^head_mps \S+ \+\d+s rc=0$", times, re.M)
     assert re.search(r"^tests \S+ \+\d+s skipped \(\d+ s left\)$", times, re.M)
     assert re.search(r"^nonsense \S+ \+\d+s unknown run$", times, re.M)
+
+
+def test_device_budget_default_runs_the_cuda_tests_first_and_exits_0(tmp_path):
+    stub = tmp_path / "stub.sh"
+    stub.write_text('echo "$1" >> "$OUT/calls.txt"\n')
+    env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEVICE_RUN": str(stub), "BUDGET": "600"}
+    proc = subprocess.run(["bash", str(BENCH / "device_budget.sh")], capture_output=True, text=True, timeout=60,
+                          cwd=BENCH.parent, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "calls.txt").read_text().splitlines() == [
+        "tests", "loadtest-mp", "loadtest-mp", "loadtest-base", "multiproc,multiproc-mps"]
