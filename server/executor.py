@@ -360,8 +360,7 @@ class ThreadExecutor(Executor):
         self._broken = False
         self._thread: threading.Thread | None = None
         self.aug: Augmentor | None = None
-        self._step_started = 0.0
-        self._step_warming = False
+        self._step: tuple[float, bool] = (0.0, False)  # (its start, warm-up): one attribute, read whole
         self._step_listener: Callable[[float, bool], None] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------
@@ -416,15 +415,14 @@ class ThreadExecutor(Executor):
         return self._failure is None and not self._gone and self._thread is not None and self._thread.is_alive()
 
     def busy(self) -> tuple[float, bool]:
-        started, warming = self._step_started, self._step_warming
+        started, warming = self._step
         return (time.monotonic() - started, warming) if started else (0.0, False)
 
     def watch_batches(self, listener: Callable[[float, bool], None]) -> None:
         self._step_listener = listener
 
     def _mark_step(self, started: float, warming: bool = False) -> None:
-        self._step_warming = warming
-        self._step_started = started
+        self._step = (started, warming)
         if self._step_listener is not None:
             self._step_listener(started, warming)
 

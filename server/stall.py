@@ -24,12 +24,17 @@ class BatchClock:
         self.limits[self.index] = limit
         self.starts[self.index] = started
 
-    def overdue(self, now: float) -> float | None:
-        """How long the step has run, when that is beyond the limit; else None."""
+    def overdue(self, now: float) -> tuple[float, float] | None:
+        """(how long the step has run, its limit) when that is beyond the limit; else None."""
         started, limit = self.starts[self.index], self.limits[self.index]
-        if started and limit > 0 and now - started > limit:
-            return now - started
+        if started and over_limit(now - started, limit):
+            return now - started, limit
         return None
+
+
+def over_limit(running_s: float, limit_s: float) -> bool:
+    """A step that has run ``running_s`` is stuck under the stall limit ``limit_s`` (0: no watch)."""
+    return limit_s > 0 and running_s > limit_s
 
 
 WARMUP_STALL_S = 900.0

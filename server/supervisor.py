@@ -405,11 +405,12 @@ class Supervisor:
                     self._status = 1
                     self.stop(signal.SIGTERM)
                 continue
-            running = slot.clock.overdue(now)
-            if running is not None:
+            overdue = slot.clock.overdue(now)
+            if overdue is not None:
+                running, limit = overdue
                 slot.stalled_s, slot.killed_at = running, now
                 log.error("%s (pid %d) has been in one step for %.0f s (limit %g s, worker_stall_s): killing it",
-                          slot.label, slot.proc.pid, running, slot.clock.limits[slot.clock.index])
+                          slot.label, slot.proc.pid, running, limit)
                 if slot.kind == "pipeline":
                     from .pool import EXITED
 

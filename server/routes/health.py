@@ -12,7 +12,7 @@ from puzzles_warp import __version__
 
 from ..app import Service, get_service
 from ..errors import error_response
-from ..stall import step_limit
+from ..stall import over_limit, step_limit
 
 router = APIRouter(tags=["health"])
 
@@ -23,7 +23,7 @@ def _stalled(service: Service) -> JSONResponse | None:
     ex = service.executor
     busy, warming = ex.busy()
     limit = step_limit(service.settings, str(getattr(ex, "device", "")), warming) if busy else 0.0
-    if limit <= 0 or busy <= limit:
+    if not over_limit(busy, limit):
         return None
     what = "its warm-up" if warming else "one step of a batch"
     return error_response(503, "stalled", f"a device worker has been in {what} for {busy:.0f} s "
@@ -44,11 +44,11 @@ async def readyz(service: Service = Depends(get_service)) -> JSONResponse:
     """With several devices: ready while at least one worker is healthy (but one stuck in a step
     makes the whole process ``stalled``); the answer lists every worker (``workers``) and the
     indices of those that are not healthy (``unhealthy``)."""
-    ex = service.executor
-    workers = ex.workers()
     stalled = _stalled(service)
     if stalled is not None:
         return stalled
+    ex = service.executor
+    workers = ex.workers()
     if ex.ready:
         body = {"status": "ready", "version": __version__, "device": str(getattr(ex, "device", ""))}
         if workers is not None:
