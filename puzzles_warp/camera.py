@@ -20,6 +20,20 @@ FLOAT32_ORTHONORMAL = 1e-6
 """Deviation of ``R^T R`` from the identity that float32 rounding of an exact rotation can leave
 (a few ulps of 1): below it a rotation is kept bit for bit."""
 
+FOCAL_RANGE = (1.0e-3, 1.0e7)
+"""Accepted focal lengths ``fx, fy`` of an input camera, pixels. Validation is in float64 and the
+cameras are stored as float32: the bounds keep every stored value finite and non-zero (1e39 would
+become inf, 1e-320 zero), and keep the cameras the pipeline derives from them (crops magnify the
+focal by up to the output size over the smallest box, ~1e6) far from float32 overflow."""
+
+MAX_PRINCIPAL = 1.0e7
+"""Largest ``|cx|, |cy|`` of an input camera, pixels (the principal point may lie off the image)."""
+
+MAX_TRANSLATION = 1.0e6
+"""Largest ``|t|`` entry of an input camera pose, in depth units (1,000 km in metres). With depth at
+most :data:`puzzles_warp.types.MAX_DEPTH`, world points stay within ~2e6, whose squared products
+in the kernels' float32 plane tests stay finite."""
+
 
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid 4x4 transforms ``[..., 4, 4]`` (world-to-camera from camera-to-world)."""
@@ -199,7 +213,8 @@ def homography(K_src: np.ndarray, R_src: np.ndarray, K_out: np.ndarray, R_out: n
 
 
 def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
-    """Check a 3x3 pinhole ``K`` (finite, positive focal, zero skew, last row 0 0 1) and return float32."""
+    """Check a 3x3 pinhole ``K`` (finite, focal lengths in :data:`FOCAL_RANGE`, principal point within
+    :data:`MAX_PRINCIPAL`, zero skew, last row 0 0 1) and return float32."""
     K = np.asarray(K)
     if K.shape != (3, 3):
         raise InputError(f"K must have shape (3, 3), got {K.shape}", field)
@@ -210,6 +225,12 @@ def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
         raise InputError("K contains NaN or inf", field)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}", field)
+    lo, hi = FOCAL_RANGE
+    if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+        raise InputError(f"K focal lengths must lie in [{lo:g}, {hi:g}] pixels, got fx={K[0, 0]:g}, fy={K[1, 1]:g}", field)
+    if max(abs(K[0, 2]), abs(K[1, 2])) > MAX_PRINCIPAL:
+        raise InputError(f"K principal point must lie within {MAX_PRINCIPAL:g} pixels of the origin, "
+                         f"got cx={K[0, 2]:g}, cy={K[1, 2]:g}", field)
     if abs(K[0, 1]) > 1e-6 * K[0, 0] or abs(K[1, 0]) > 1e-9 or np.any(np.abs(K[2] - [0, 0, 1]) > 1e-9):
         raise InputError("K must be a zero-skew pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]", field)
     return K.astype(np.float32)
@@ -221,7 +242,8 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     Rotations within ``ORTHONORMAL_TOL`` of orthonormal (``|R^T R - I|``, max abs entry) are projected
     onto SO(3), so that downstream inverses by transpose are exact (rotations already orthonormal to
     float32 precision are kept bit for bit: validation is idempotent); larger deviations, reflections
-    (det < 0), non-finite values and a last row other than ``0 0 0 1`` are rejected.
+    (det < 0), non-finite values, translations beyond :data:`MAX_TRANSLATION` and a last row other
+    than ``0 0 0 1`` are rejected.
     """
     T = np.asarray(T)
     if T.shape != (4, 4):
@@ -233,6 +255,9 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
         raise InputError("camera_pose contains NaN or inf", field)
     if np.any(np.abs(T[3] - [0, 0, 0, 1]) > 1e-6):
         raise InputError("camera_pose last row must be [0, 0, 0, 1]", field)
+    if np.max(np.abs(T[:3, 3])) > MAX_TRANSLATION:
+        raise InputError(f"camera_pose translation must lie within {MAX_TRANSLATION:g} depth units of the origin, "
+                         f"got {T[:3, 3].tolist()}", field)
     R = T[:3, :3]
     dev = np.max(np.abs(R.T @ R - np.eye(3)))
     if dev > ORTHONORMAL_TOL:

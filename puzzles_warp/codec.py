@@ -31,7 +31,7 @@ import safetensors.numpy as stn
 from safetensors import SafetensorError
 
 from .errors import InputError
-from .types import Clip, Frame, View
+from .types import Clip, Frame, View, check_frames
 
 CLIP_MEDIA_TYPE = "application/vnd.puzzles-warp.clip+safetensors"
 FRAMES_MEDIA_TYPE = "application/vnd.puzzles-warp.frames+safetensors"
@@ -39,6 +39,8 @@ WIRE_VERSION = "1"
 DEPTH_DTYPES = {"float32": np.float32, "float16": np.float16}
 
 
+_NUMPY_ST_DTYPES = frozenset({"BOOL", "U8", "I8", "U16", "I16", "F16", "U32", "I32", "F32", "U64", "I64", "F64"})
+"""Safetensors dtypes that NumPy can load (no bfloat16 or float8)."""
 _ST_DTYPES = {np.dtype(np.uint8): "U8", np.dtype(np.float16): "F16", np.dtype(np.float32): "F32",
               np.dtype(np.bool_): "BOOL", np.dtype(np.int32): "I32", np.dtype(np.uint16): "U16", np.dtype(np.float64): "F64"}
 
@@ -156,8 +158,7 @@ def decode_clip(data: bytes) -> Clip:
 def encode_frames(frames: Sequence[Frame], *, depth_dtype: str = "float32") -> bytes:
     """Serialise frames for upload (``camera_pose`` included when every frame has one)."""
     frames = list(frames)
-    if not frames:
-        raise InputError("at least one frame is required", "frames")
+    check_frames(frames)
     if depth_dtype not in DEPTH_DTYPES:
         raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
     tensors = {
@@ -275,6 +276,12 @@ def _load(data: bytes, kind: str) -> tuple[dict[str, np.ndarray], dict[str, Any]
     fmt = meta.get("format")
     if fmt is not None and fmt != f"puzzles-warp.{kind}":
         raise InputError(f"body holds {fmt!r}, expected puzzles-warp.{kind}", "body")
+    for name, entry in header.items():
+        dtype = entry.get("dtype") if isinstance(entry, dict) and name != "__metadata__" else None
+        if dtype is not None and dtype not in _NUMPY_ST_DTYPES:
+            # (safetensors' NumPy loader fails on these with a bare KeyError)
+            raise InputError(f"tensor {name!r} has dtype {dtype!r}, which NumPy cannot hold; "
+                             f"use one of {sorted(_NUMPY_ST_DTYPES)}", name)
     try:
         tensors = stn.load(bytes(data))
     except SafetensorError as e:

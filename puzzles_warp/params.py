@@ -15,6 +15,9 @@ from .errors import InputError
 
 Prob = Annotated[float, Field(ge=0.0, le=1.0)]
 Positive = Annotated[float, Field(gt=0.0, le=1.0e3)]
+BoxScale = Annotated[float, Field(ge=0.01, le=1.0e3)]
+"""A box's width over the largest fitting one. Boxes below 1 % would magnify a pixel past what
+float32 cameras and the splat footprints handle (the upper bound of 1 is checked separately)."""
 
 
 class ClipParams(BaseModel):
@@ -31,7 +34,7 @@ class ClipParams(BaseModel):
     """Output size ``(H, W)`` of every view; boxes take this aspect ratio."""
 
     # --- ordered overlapping patches (paper 3.1) ----------------------------------------------
-    box_scale: tuple[Positive, Positive] = (0.3, 0.9)
+    box_scale: tuple[BoxScale, BoxScale] = (0.3, 0.9)
     """Box size range as a fraction of the largest box of the output aspect ratio that fits the
     source; sampled log-uniformly (small boxes zoom in, large ones zoom out). Ours: the paper gives
     no range."""
@@ -57,7 +60,7 @@ class ClipParams(BaseModel):
     resampled or rendered from that pose); otherwise varying intrinsics
     (crop and scale, paper eq. 2). The paper applies fixed intrinsics "more often" without a value."""
 
-    fixed_focal_scale: Annotated[float, Field(gt=0.0, le=100.0)] | None = None
+    fixed_focal_scale: Annotated[float, Field(ge=0.01, le=100.0)] | None = None
     """Focal of fixed-intrinsics views as a multiple of the source focal. ``None``: chosen so that a
     box of the geometric-mean size is seen at its own scale (``W' / w_mean``); ``1.0`` is the
     paper's choice (source focal, unscaled)."""
@@ -126,7 +129,7 @@ class ClipParams(BaseModel):
     affine_shift: Annotated[float, Field(ge=0.0, le=1.0)] = 0.2
     """Shift up to this fraction of the image size, realised as a principal-point shift (paper: 0.2)."""
 
-    affine_scale: tuple[Annotated[float, Field(gt=0.0, le=4.0)], Annotated[float, Field(gt=0.0, le=4.0)]] = (0.8, 1.0)
+    affine_scale: tuple[Annotated[float, Field(ge=0.05, le=4.0)], Annotated[float, Field(ge=0.05, le=4.0)]] = (0.8, 1.0)
     """Scale range, realised as a focal change (paper: [0.8, 1.0])."""
 
     perspective_prob: Prob = 0.1

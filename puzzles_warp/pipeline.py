@@ -25,7 +25,7 @@ from ._version import __version__
 from .batch import ClipBatch
 from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
-from .kernels._common import check_finite, to_warp
+from .kernels._common import to_warp
 from .keyframes import select_keyframes, split_views, subsample_keys
 from .params import ClipParams
 from .patches import sample_boxes
@@ -332,6 +332,7 @@ class _Plan:
             pose_base[fx_idx] = pose_fix
             self.dolly[fx_idx] = dolly
         self.K_base, self.pose_base = K_base, pose_base
+        self._require_sound_cameras(K_base, pose_base, "calibrated")
 
         # 4. Centroid rotations: all candidates of all gated views scored by one coverage launch.
         gate = (self.m_of > 0) & (rng.uniform(self.keys, rng.ROT_GATE) < params.rotation_prob)
@@ -356,8 +357,29 @@ class _Plan:
         self.pose_final = np.zeros((V, 4, 4), np.float32)
         self.aug_outside = np.zeros(V)
         self._finalize(np.arange(V), K_base, self.pose_rot)
+        self._require_sound_cameras(self.K_final, self.pose_final, "final")
         self.hole_fraction = np.full(V, np.nan)
         return self
+
+    def _require_sound_cameras(self, K: np.ndarray, pose: np.ndarray, stage: str) -> None:
+        """Raise :class:`InputError` (the request's fault, not the service's) when a derived camera
+        is unusable as float32: a non-finite entry, or a focal that is not positive.
+
+        The inputs' bounds (:data:`~puzzles_warp.camera.FOCAL_RANGE`, the box and affine scale
+        bounds of :class:`ClipParams`) keep every camera of real scenes far from this; the check
+        turns a combination of extremes that still gets here into a clear 422 instead of a kernel's
+        failed argument check."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            K32 = np.asarray(K).astype(np.float32)
+            P32 = np.asarray(pose).astype(np.float32)
+        ok = (np.isfinite(K32).all(axis=(1, 2)) & np.isfinite(P32).all(axis=(1, 2))
+              & (K32[:, 0, 0] > 0) & (K32[:, 1, 1] > 0))
+        if not ok.all():
+            v = int(np.flatnonzero(~ok)[0])
+            raise InputError(
+                f"clip {int(self.clip_of[v])} view {int(self.m_of[v])}: its {stage} camera is degenerate in float32 "
+                f"(fx={float(K[v, 0, 0]):.3g}, fy={float(K[v, 1, 1]):.3g}); the scene's cameras and the params "
+                "(box_scale, fixed_focal_scale, affine_scale, resolution) are too extreme together", "params")
 
     def _needs_render(self) -> np.ndarray:
         """Views from another centre than their source's (rotated, or dollied) are rendered; the
@@ -405,8 +427,9 @@ class _Plan:
         camera motion, and do not count against ``max_hole_fraction``."""
         sub = augment2d.Aug2D(**{k: getattr(self.aug, k)[idx] for k in vars(self.aug)})
         Kf, Pf = augment2d.apply(K[idx], pose[idx], sub, self.res)
-        self.K_final[idx] = Kf.astype(np.float32)
-        self.pose_final[idx] = Pf.astype(np.float32)
+        with np.errstate(over="ignore"):  # (an overflow is refused by _require_sound_cameras)
+            self.K_final[idx] = Kf.astype(np.float32)
+            self.pose_final[idx] = Pf.astype(np.float32)
         Hout, Wout = self.res
         n = 24
         gu, gv = np.meshgrid((np.arange(n) + 0.5) / n * Wout - 0.5, (np.arange(n) + 0.5) / n * Hout - 0.5)
@@ -494,7 +517,9 @@ class _Plan:
             h_f = to_warp(f, wp.int32, device, "frame_index")
             # resample checks NumPy inputs only, and these may go up as Warp arrays. (The taps are
             # clipped into range; a NaN ratio, the one escape, comes with a NaN homography.)
-            check_finite("homography", Hm)
+            if not np.isfinite(Hm).all():
+                raise InputError("a view's homography to its source is not finite in float32: the scene's cameras "
+                                 "and the params are too extreme together", "params")
             h_H, h_taps = (to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")) if up \
                 else (Hm, taps)
             h_nb = wp.zeros(len(hs), dtype=wp.bool, device=device) if up else False

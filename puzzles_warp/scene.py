@@ -14,9 +14,8 @@ import numpy as np
 import warp as wp
 
 from . import kernels
-from .errors import InputError
 from .patches import valid_sat
-from .types import Frame
+from .types import Frame, check_frames
 
 
 class Scene:
@@ -42,18 +41,7 @@ class Scene:
 
     def __init__(self, frames: Sequence[Frame], device: Any = None):
         frames = list(frames)
-        if not frames:
-            raise InputError("at least one frame is required", "frames")
-        for i, f in enumerate(frames):
-            if not isinstance(f, Frame):
-                raise InputError(f"frames[{i}] must be a Frame, got {type(f).__name__}", f"frames[{i}]")
-        H, W = frames[0].height, frames[0].width
-        for i, f in enumerate(frames):
-            if (f.height, f.width) != (H, W):
-                raise InputError(
-                    f"frames[{i}] is {f.height}x{f.width}, frames[0] is {H}x{W}: frames of a scene share one size",
-                    f"frames[{i}]",
-                )
+        H, W = check_frames(frames)
         self.frames = frames
         self.num_frames = len(frames)
         self.height, self.width = H, W

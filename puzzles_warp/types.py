@@ -15,11 +15,15 @@ from typing import Any
 
 import numpy as np
 
-from .camera import unproject_depth, validate_intrinsics, validate_pose
+from .camera import MAX_TRANSLATION, unproject_depth, validate_intrinsics, validate_pose
 from .errors import InputError
 
 MAX_SIDE = 16384
 """Largest accepted image side; anything larger is almost certainly a corrupt header."""
+
+MAX_DEPTH = MAX_TRANSLATION
+"""Depth above this (in the input's units) is treated as invalid, like NaN and inf: no sensor
+measures 1,000 km, and a "no return" sentinel of float32 max would overflow the world points."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,12 +32,15 @@ class Frame:
 
     Args:
         rgb: ``[H, W, 3]`` uint8, RGB order.
-        depth: ``[H, W]`` float z-depth (float16/32/64 accepted, stored float32). NaN, inf and
-            negative values are **treated as invalid** (stored as 0), as sensors emit all three for
-            "no measurement"; integer depth is rejected (divide raw sensor units by their scale).
-        K: ``[3, 3]`` intrinsics: finite, ``fx, fy > 0``, zero skew, last row ``0 0 1``.
+        depth: ``[H, W]`` float z-depth (float16/32/64 accepted, stored float32). NaN, inf, negative
+            values and values above :data:`MAX_DEPTH` are **treated as invalid** (stored as 0), as
+            sensors emit all of them for "no measurement"; integer depth is rejected (divide raw
+            sensor units by their scale).
+        K: ``[3, 3]`` intrinsics: finite, ``fx, fy`` in ``[1e-3, 1e7]`` pixels, ``|cx|, |cy| <= 1e7``,
+            zero skew, last row ``0 0 1`` (:func:`~puzzles_warp.camera.validate_intrinsics`).
         camera_pose: ``[4, 4]`` camera-to-world, or ``None`` for the identity. Must be finite, rigid
-            (rotation orthonormal within 1e-3, det +1; it is then projected exactly onto SO(3)).
+            (rotation orthonormal within 1e-3, det +1; it is then projected exactly onto SO(3)), with
+            a translation within ``1e6`` depth units of the origin.
 
     Raises:
         InputError: with a message and the offending field for any violation.
@@ -65,8 +72,9 @@ class Frame:
                 f"depth must be floating point (metres), got {depth.dtype}; divide raw sensor values by their scale",
                 "depth",
             )
-        depth = depth.astype(np.float32, copy=True)
-        depth[~(np.isfinite(depth) & (depth > 0))] = 0.0
+        with np.errstate(over="ignore"):  # (float64 beyond float32's range becomes inf: invalid)
+            depth = depth.astype(np.float32, copy=True)
+        depth[~((depth > 0) & (depth <= MAX_DEPTH))] = 0.0  # (NaN fails both tests; inf the second)
         K = validate_intrinsics(self.K, "K")
         pose = None if self.camera_pose is None else validate_pose(self.camera_pose, "camera_pose")
         object.__setattr__(self, "rgb", np.ascontiguousarray(rgb))
@@ -97,6 +105,27 @@ class Frame:
         """``[H, W, 3]`` float32 world points (0 where depth is invalid)."""
         return unproject_depth(self.depth, self.K, self.pose).astype(np.float32)
 
+
+
+def check_frames(frames: list) -> tuple[int, int]:
+    """Check that ``frames`` is a non-empty list of :class:`Frame` of one size; return ``(H, W)``.
+
+    Raises:
+        InputError: naming the first offending frame.
+    """
+    if not frames:
+        raise InputError("at least one frame is required", "frames")
+    for i, f in enumerate(frames):
+        if not isinstance(f, Frame):
+            raise InputError(f"frames[{i}] must be a Frame, got {type(f).__name__}", f"frames[{i}]")
+    H, W = frames[0].height, frames[0].width
+    for i, f in enumerate(frames):
+        if (f.height, f.width) != (H, W):
+            raise InputError(
+                f"frames[{i}] is {f.height}x{f.width}, frames[0] is {H}x{W}: frames of a scene share one size",
+                f"frames[{i}]",
+            )
+    return H, W
 
 @dataclass(eq=False)
 class View:

@@ -167,7 +167,7 @@ def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | Non
     multiprocess = multiprocess_metrics(settings)
     metrics = Metrics(multiprocess=multiprocess) if len(devices) == 1 else Metrics(devices, multiprocess=multiprocess)
     common = dict(loader=loader, finish_clip=encode_on_worker(metrics.encode), queue_size=settings.queue_size,
-                  max_batch=settings.max_batch,
+                  max_batch=settings.max_batch, max_batch_pixels=settings.max_batch_pixels,
                   batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
                   retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0,
                   pinned_idle_bytes=settings.pinned_idle_bytes)

@@ -1,9 +1,10 @@
 """The service's error responses: ``{"error": {"code", "message", "field"}}`` for every failure.
 
 Status codes: 400 malformed (not JSON, not safetensors, undecodable image, bad scene id), 401
-missing or wrong token, 404 unknown scene or route, 405 method, 406 unsupported Accept, 413 body
-over the limit, 415 wrong content type, 422 invalid values, 429 queue full, 503 draining or not
-ready (both with Retry-After), 504 deadline passed while queued, 500 only for server faults.
+missing or wrong token, 404 unknown scene or route, 405 method, 406 unsupported Accept, 408 a body
+that stopped arriving, 413 body over the limit, 415 wrong content type, 422 invalid values, 429
+queue full, 503 draining or not ready (both with Retry-After), 504 deadline passed while queued,
+500 only for server faults.
 """
 
 from __future__ import annotations

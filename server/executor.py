@@ -251,6 +251,47 @@ class _Pending:
     device hands back exactly the jobs that are not answered yet."""
     running: bool = False
     """In the batch a worker is running (counted in its load until answered)."""
+    taken: bool = False
+    """A worker took it into a batch (never reset: a job past that point is not expired early)."""
+    expired: bool = False
+    """Answered 504 at its deadline while still queued (:func:`await_answer`); the worker skips it."""
+
+
+def _pixels(job: ClipJob | PrepareJob) -> int:
+    """Output pixels of a job's clip (0 for a scene preparation)."""
+    if isinstance(job, ClipJob):
+        H, W = job.params.resolution
+        return job.params.num_views * H * W
+    return 0
+
+
+async def await_answer(it: _Pending, on_expired: Callable[[], None],
+                       drop: Callable[[Any], None] | None = None) -> Any:
+    """The answer to a queued job: its result, or its error raised.
+
+    A job that no worker has taken by its deadline is answered :class:`DeadlineExceeded` at the
+    deadline, not once a worker reaches it behind a long batch: its future is cancelled, so the
+    worker skips it. A job taken before its deadline is awaited to the end. If the awaiting request
+    is cancelled, so is the job (skipped if still queued); a result that came just before is
+    handed to ``drop``.
+    """
+    fut = it.future
+    try:
+        remaining = it.job.deadline - time.monotonic()
+        if remaining > 0:
+            await asyncio.wait((fut,), timeout=remaining)
+        if not fut.done() and not it.taken:
+            it.expired = True
+            fut.cancel()
+            on_expired()
+            raise DeadlineExceeded(time.monotonic() - it.enqueued)
+        return await asyncio.shield(fut)
+    except asyncio.CancelledError:
+        if not fut.done():
+            fut.cancel()
+        elif drop is not None and not fut.cancelled() and fut.exception() is None:
+            drop(fut.result())
+        raise
 
 
 def answer(it: _Pending, value: Any = None, error: BaseException | None = None,
@@ -294,6 +335,8 @@ class ThreadExecutor(Executor):
         loader: ``loader(scene_id) -> frames | None`` for scenes not resident (the disk store).
         queue_size: bound of the queue (429 beyond it).
         max_batch: most jobs per batch.
+        max_batch_pixels: most output pixels (views x H x W) of a batch's clips; a batch always
+            takes its first job. None: no bound.
         batch_window_s: how long a worker that was idle waits for more jobs once one is held (jobs
             that queued while a batch ran are taken at once).
         cache_bytes: device bytes of the resident scene LRU.
@@ -323,6 +366,7 @@ class ThreadExecutor(Executor):
                  loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, warm: bool = True, delay_s: float = 0.0, index: int = 0,
+                 max_batch_pixels: int | None = None,
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
                  fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20,
                  still_stored: Callable[[str], bool] | None = None,
@@ -337,6 +381,7 @@ class ThreadExecutor(Executor):
         self._loader = loader
         self.queue_size = int(queue_size)
         self.max_batch = int(max_batch)
+        self.max_batch_pixels = None if max_batch_pixels is None else int(max_batch_pixels)
         self.batch_window_s = float(batch_window_s)
         self.cache_bytes = int(cache_bytes)
         self.retry_after_s = int(retry_after_s)
@@ -446,14 +491,7 @@ class ThreadExecutor(Executor):
         except WorkerGone:
             raise ApiError(503, f"the worker on {self.device} has stopped: {self._failure or 'shut down'}",
                            code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None
-        # If the awaiting request is cancelled, so is the future: the worker then skips the job.
-        try:
-            return await item.future
-        except asyncio.CancelledError:
-            fut = item.future  # its result may have come just before the cancellation
-            if self._drop_result is not None and fut.done() and not fut.cancelled() and fut.exception() is None:
-                self._drop_result(fut.result())
-            raise
+        return await await_answer(item, self.metrics.jobs.labels("expired").inc, self._drop_result)
 
     def enqueue(self, item: _Pending, *, bounded: bool) -> None:
         """Queue a pending job (any thread).
@@ -479,8 +517,10 @@ class ThreadExecutor(Executor):
         kept = [it for it in self._queue if not it.future.cancelled()]
         dropped = len(self._queue) - len(kept)
         if dropped:
+            # (expired jobs were counted when they were answered)
+            cancelled = sum(not it.expired for it in self._queue if it.future.cancelled())
             self._queue = collections.deque(kept)
-            self.metrics.jobs.labels("cancelled").inc(dropped)
+            self.metrics.jobs.labels("cancelled").inc(cancelled)
         return dropped
 
     # --- scene cache --------------------------------------------------------------------------
@@ -652,7 +692,8 @@ class ThreadExecutor(Executor):
                     batches += 1
                     self._mark_step(time.monotonic())
                     try:
-                        if self._delay_s > 0:
+                        # (the stand-in for compute time: none for a batch of cancelled jobs only)
+                        if self._delay_s > 0 and not all(it.future.cancelled() for it in batch):
                             time.sleep(self._delay_s)
                         if batches == self._fault_at_batch:
                             self._broken = True
@@ -697,7 +738,11 @@ class ThreadExecutor(Executor):
                     self._gone = True
                     return None
                 return []
-            batch = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
+            batch = [self._queue.popleft()]
+            pixels = _pixels(batch[0].job)
+            while self._queue and self._fits(len(batch), pixels, self._queue[0]):
+                pixels += _pixels(self._queue[0].job)
+                batch.append(self._queue.popleft())
             if idle and self.batch_window_s > 0 and not self._stopping:
                 end = time.monotonic() + self.batch_window_s
                 while len(batch) < self.max_batch:
@@ -707,11 +752,20 @@ class ThreadExecutor(Executor):
                             break
                         self._cond.wait(remaining)
                         continue
+                    if not self._fits(len(batch), pixels, self._queue[0]):
+                        break
+                    pixels += _pixels(self._queue[0].job)
                     batch.append(self._queue.popleft())
             for it in batch:
-                it.running = True
+                it.running = it.taken = True
             self._in_flight = len(batch)
             return batch
+
+    def _fits(self, n: int, pixels: int, nxt: _Pending) -> bool:
+        """Whether a batch of ``n`` jobs and ``pixels`` output pixels may take ``nxt`` too."""
+        if n >= self.max_batch:
+            return False
+        return self.max_batch_pixels is None or pixels + _pixels(nxt.job) <= self.max_batch_pixels
 
     def _process(self, batch: list[_Pending]) -> None:
         now = time.monotonic()
@@ -719,7 +773,8 @@ class ThreadExecutor(Executor):
         prepares: list[_Pending] = []
         for it in batch:
             if it.future.cancelled():
-                self.metrics.jobs.labels("cancelled").inc()
+                if not it.expired:
+                    self.metrics.jobs.labels("cancelled").inc()
                 self._finish(it)
                 it.answered = True  # nobody waits for it
                 continue
@@ -785,6 +840,12 @@ class ThreadExecutor(Executor):
         try:
             clips = self.aug.scene_clips(scene, job0.params, [it.job.seed for it in items])
         except InputError as e:
+            if len(items) > 1:
+                # A seed's own draw can make its cameras degenerate (extreme params): only its
+                # job is invalid, so rerun one by one.
+                for it in items:
+                    self._clips([it], picked)
+                return
             self.metrics.jobs.labels("invalid").inc(len(items))
             for it in items:
                 self._fail(it, from_input_error(e))

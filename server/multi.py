@@ -43,7 +43,7 @@ from puzzles_warp.types import Frame
 
 from .errors import ApiError, Draining
 from .executor import (ClipJob, ClipResult, Executor, PrepareJob, SceneInfo, ThreadExecutor, WorkerGone,
-                       WorkerStatus, _Pending, answer)
+                       WorkerStatus, _Pending, answer, await_answer)
 from .metrics import Metrics
 
 log = logging.getLogger("puzzles_warp.server")
@@ -66,7 +66,8 @@ class MultiExecutor(Executor):
             module docstring); 0 disables replication.
         fault_at_batch: testing aid, ``{worker index: batch number}``: that worker's device fails on
             that batch (see :class:`ThreadExecutor`).
-        queue_size, max_batch, batch_window_s, cache_bytes, retry_after_s, delay_s, pinned_idle_bytes: each worker's, as
+        queue_size, max_batch, max_batch_pixels, batch_window_s, cache_bytes, retry_after_s, delay_s,
+        pinned_idle_bytes: each worker's, as
             in :class:`ThreadExecutor` (``queue_size`` and ``cache_bytes`` per device).
 
     Every worker always warms up (one after the other, :func:`~puzzles_warp.server.executor.warmup`):
@@ -78,7 +79,8 @@ class MultiExecutor(Executor):
                  loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, delay_s: float = 0.0, replicate_load: int = 4, pinned_idle_bytes: int = 512 << 20,
-                 fault_at_batch: dict[int, int] | None = None, finish_clip: Callable | None = None):
+                 fault_at_batch: dict[int, int] | None = None, finish_clip: Callable | None = None,
+                 max_batch_pixels: int | None = None):
         devices = [str(d) for d in devices]
         if not devices:
             raise ValueError("at least one device is required")
@@ -97,7 +99,8 @@ class MultiExecutor(Executor):
         self._orphans: dict[str, tuple[list[Frame], SceneInfo]] = {}
         self._workers = [
             ThreadExecutor(d, metrics=self.metrics.for_worker(i), loader=loader, queue_size=queue_size,
-                           max_batch=max_batch, batch_window_s=batch_window_s, cache_bytes=cache_bytes,
+                           max_batch=max_batch, max_batch_pixels=max_batch_pixels, batch_window_s=batch_window_s,
+                           cache_bytes=cache_bytes,
                            retry_after_s=retry_after_s, warm=True, delay_s=delay_s, index=i,
                            on_fault=self._on_fault, fault_at_batch=fault_at_batch.get(i),
                            pinned_idle_bytes=pinned_idle_bytes, finish_clip=finish_clip)
@@ -174,8 +177,8 @@ class MultiExecutor(Executor):
             raise Draining(self.retry_after_s)
         loop = asyncio.get_running_loop()
         item = _Pending(job, loop.create_future(), loop, time.monotonic())
-        self._route(item, bounded=True)
-        return await item.future
+        target = self._route(item, bounded=True)
+        return await await_answer(item, target.metrics.jobs.labels("expired").inc)
 
     def _route(self, item: _Pending, *, bounded: bool) -> ThreadExecutor:
         """Queue the job on the worker the rules choose (any thread). Raises QueueFull (bounded

@@ -102,7 +102,8 @@ class PipelineWorker:
             self.metrics = recorder = Metrics(multiprocess=multiprocess_metrics(settings))
         self.executor = ThreadExecutor(
             devices[index % len(devices)], metrics=recorder, loader=self._load, still_stored=self.store.exists,
-            queue_size=settings.queue_size, max_batch=settings.max_batch, batch_window_s=settings.batch_window_ms / 1000.0,
+            queue_size=settings.queue_size, max_batch=settings.max_batch, max_batch_pixels=settings.max_batch_pixels,
+            batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
             finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body)

@@ -41,6 +41,11 @@ class Settings(BaseSettings):
     timeout_keep_alive_s: int = Field(60, ge=1, le=3600)
     """Seconds an idle keep-alive connection stays open (trainers keep theirs open)."""
 
+    body_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
+    """A request body that stops arriving for this long (no byte in that time) is refused with 408
+    and the connection closed: a stalled or hostile client must not hold a connection and its
+    partial body forever."""
+
     access_log: bool = False
     """Log every request (uvicorn's access log). Off by default: the hot path is many small requests."""
 
@@ -122,12 +127,23 @@ class Settings(BaseSettings):
     max_resolution: int = Field(1024, ge=1, le=8192)
     """Largest side of a clip's views (params.resolution)."""
 
+    max_clip_pixels: int = Field(16 * MiB, ge=1)
+    """Most output pixels of one clip (num_views x H x W: 64 views of 512x512, or 16 of 1024x1024).
+    A clip's memory in the worker and its body (~7 bytes a pixel in float32) grow with it; 8 views
+    of 224x224 are 0.4 M."""
+
     # --- execution ----------------------------------------------------------------------------
     queue_size: int = Field(1024, ge=1)
     """Jobs waiting for the worker beyond which requests are refused with 429 and Retry-After."""
 
     max_batch: int = Field(64, ge=1)
     """Most queued jobs the worker takes into one batch."""
+
+    max_batch_pixels: int = Field(32 * MiB, ge=1)
+    """Most output pixels of the clips of one batch: a worker stops taking jobs into a batch before
+    the next would pass it (it always takes one). 64 clips of 8 views of 224x224 are 25.7 M, so the
+    hot path batches by ``max_batch``; large clips batch fewer at a time, which bounds a batch's
+    memory."""
 
     batch_window_ms: float = Field(2.0, ge=0.0, le=1000.0)
     """How long an idle worker waits for more jobs once it holds one, before running the batch. A

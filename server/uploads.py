@@ -18,6 +18,7 @@ Scene upload as ``multipart/form-data`` (one of two layouts):
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import math
@@ -57,11 +58,12 @@ def require_media_type(request: Request, allowed: tuple[str, ...]) -> str:
     return mt
 
 
-async def read_body(request: Request, limit: int) -> bytes:
+async def read_body(request: Request, limit: int, timeout_s: float | None = None) -> bytes:
     """The whole body, refused with 413 as soon as it is known to exceed ``limit`` bytes.
 
     A declared Content-Length over the limit is refused before reading anything; a body without
     one (chunked) is counted as it streams in and refused the moment the count passes the limit.
+    A body that stops arriving for ``timeout_s`` seconds is refused with 408.
     """
     declared = request.headers.get("content-length")
     if declared is not None:
@@ -73,8 +75,17 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise _too_large(limit)
     chunks: list[bytes] = []
     size = 0
+    stream = request.stream().__aiter__()
     try:
-        async for chunk in request.stream():
+        while True:
+            try:
+                chunk = await asyncio.wait_for(stream.__anext__(), timeout_s)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                raise ApiError(408, f"the request body stopped arriving for {timeout_s:g} s "
+                               f"({size} bytes received)", "body", code="request_timeout",
+                               headers={"Connection": "close"}) from None
             size += len(chunk)
             if size > limit:
                 raise _too_large(limit)

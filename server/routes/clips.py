@@ -11,6 +11,7 @@ event loop.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from typing import Any, Awaitable, Literal
 
@@ -78,6 +79,10 @@ def parse_clip_request(doc: Any, settings: Settings, prefix: str = "") -> tuple[
     if max(params.resolution) > settings.max_resolution:
         raise ApiError(422, f"resolution {list(params.resolution)} exceeds the limit of {settings.max_resolution} per side",
                        prefix + "params.resolution")
+    pixels = params.num_views * params.resolution[0] * params.resolution[1]
+    if pixels > settings.max_clip_pixels:
+        raise ApiError(422, f"num_views x resolution is {pixels} output pixels, over the limit of {settings.max_clip_pixels} "
+                       "a clip (ask for fewer views or smaller ones)", prefix + "params")
     return req, params
 
 
@@ -91,11 +96,12 @@ def negotiate(request: Request) -> str:
         mt, *params = [p.strip() for p in item.split(";")]
         q = 1.0
         for p in params:
-            if p.startswith("q="):
+            if p[:2].lower() == "q=":  # (parameter names are case-insensitive, RFC 9110)
                 try:
                     q = float(p[2:])
                 except ValueError:
                     q = 0.0
+                q = min(q, 1.0) if math.isfinite(q) else 0.0
         mt = mt.lower()
         kind = {codec.CLIP_MEDIA_TYPE: "clip", "application/octet-stream": "clip", "application/*": "clip",
                 "*/*": "clip", PNG: "png", "image/*": "png"}.get(mt)
@@ -189,7 +195,7 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
     kind = negotiate(request)
     require_media_type(request, JSON_TYPES)
     deadline = deadline_of(request, settings)
-    body = await read_body(request, settings.max_json_bytes)
+    body = await read_body(request, settings.max_json_bytes, settings.body_timeout_s)
     req, params = parse_clip_request(parse_json(body), settings)
     frames = None
     if not service.holds(scene_id):
@@ -222,7 +228,7 @@ async def one_shot_clip(request: Request, service: Service = Depends(get_service
     kind = negotiate(request)
     require_media_type(request, ("multipart/form-data",))
     deadline = deadline_of(request, settings)
-    body = await read_body(request, settings.max_body_bytes)
+    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     frames, sid, extras = await run_in_threadpool(
         decode_upload, body, "multipart/form-data", request.headers.get("content-type", ""), settings, ("request",))
     del body

@@ -10,10 +10,11 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from puzzles_warp import codec
-from puzzles_warp.types import Frame
+from puzzles_warp.errors import InputError
+from puzzles_warp.types import Frame, check_frames
 
 from ..app import Service, check_scene_id, get_service
-from ..errors import ApiError, Draining
+from ..errors import ApiError, Draining, from_input_error
 from ..executor import PrepareJob
 from ..settings import Settings
 from ..uploads import FRAMES_TYPES, frames_from_parts, frames_from_safetensors, parse_multipart, read_body, require_media_type
@@ -68,9 +69,12 @@ def decode_upload(body: bytes, media_type: str, content_type: str, settings: Set
                                        settings.max_pixels, extra=extra_parts)
         else:
             frames = frames_from_safetensors(body, settings.max_frames, settings.max_pixels)
+        check_frames(frames)  # (one size: before the content address, and before a pool's encode)
         return frames, codec.scene_id(frames), extras
     except ApiError:
         raise
+    except InputError as e:
+        raise from_input_error(e) from None
     except Exception as e:
         log.warning("upload failed to decode", exc_info=True)
         raise ApiError(400, f"the body could not be decoded ({type(e).__name__})", "body", code="malformed") from None
@@ -88,7 +92,7 @@ async def upload_scene(request: Request, service: Service = Depends(get_service)
     if service.executor.draining:
         raise Draining(settings.retry_after_s)
     mt = require_media_type(request, FRAMES_TYPES + ("multipart/form-data",))
-    body = await read_body(request, settings.max_body_bytes)
+    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     frames, sid, _ = await run_in_threadpool(decode_upload, body, mt, request.headers.get("content-type", ""), settings)
     del body
     lock = service.upload_lock(sid)

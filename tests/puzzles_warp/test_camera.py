@@ -11,6 +11,9 @@ import numpy as np
 import pytest
 
 from puzzles_warp.camera import (
+    FOCAL_RANGE,
+    MAX_PRINCIPAL,
+    MAX_TRANSLATION,
     ORTHONORMAL_TOL,
     crop_intrinsics,
     homography,
@@ -277,6 +280,9 @@ def test_validate_pose_accepts_and_projects_small_deviation(rng):
         (lambda R: np.vstack([make_pose(R, np.zeros(3))[:3], [0.0, 0.0, 0.1, 1.0]]), "last row"),
         (lambda R: make_pose(R, np.zeros(3))[:3], "shape"),
         (lambda R: np.array([["a"] * 4] * 4), "numeric"),
+        # Finite in float64 but inf as float32, and merely absurd: both beyond MAX_TRANSLATION.
+        (lambda R: make_pose(R, np.array([1e39, 0.0, 0.0])), "translation"),
+        (lambda R: make_pose(R, np.array([0.0, -2e6, 0.0])), "translation"),
     ],
 )
 def test_validate_pose_rejects(rng, make, words):
@@ -285,6 +291,17 @@ def test_validate_pose_rejects(rng, make, words):
         validate_pose(make(R), field="frames[3].camera_pose")
     assert words in ei.value.message
     assert ei.value.field == "frames[3].camera_pose"
+
+
+def test_camera_bounds_are_inclusive_and_survive_float32():
+    """The extremes accepted stay finite and non-zero as float32, so the stored camera is the
+    validated one."""
+    lo, hi = FOCAL_RANGE
+    for f in (lo, hi):
+        K = validate_intrinsics([[f, 0, MAX_PRINCIPAL], [0, f, -MAX_PRINCIPAL], [0, 0, 1]])
+        assert np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0
+    T = validate_pose(make_pose(np.eye(3), np.array([MAX_TRANSLATION, -MAX_TRANSLATION, 0.0])))
+    assert np.isfinite(T).all()
 
 
 def test_validate_pose_threshold_is_1e3():
@@ -315,6 +332,12 @@ def test_validate_intrinsics_accepts_pinhole():
         ([[500, 0, np.inf], [0, 500, 240], [0, 0, 1]], "NaN or inf"),
         ([[500, 0, 320], [0, 500, 240]], "shape"),
         (np.array([["a", "b", "c"]] * 3), "numeric"),
+        # Finite in float64 but not as float32 (inf, zero), and beyond the focal range.
+        ([[1e39, 0, 320], [0, 1e39, 240], [0, 0, 1]], "focal lengths must lie"),
+        ([[1e-320, 0, 320], [0, 1e-320, 240], [0, 0, 1]], "focal lengths must lie"),
+        ([[3e38, 0, 320], [0, 3e38, 240], [0, 0, 1]], "focal lengths must lie"),
+        ([[500, 0, 320], [0, 2e-4, 240], [0, 0, 1]], "focal lengths must lie"),
+        ([[500, 0, 1e39], [0, 500, 240], [0, 0, 1]], "principal point"),
     ],
 )
 def test_validate_intrinsics_rejects(K, words):

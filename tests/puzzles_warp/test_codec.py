@@ -199,6 +199,24 @@ def test_encode_frames_needs_poses_for_several(rng):
         encode_frames([])
 
 
+def test_encode_frames_refuses_frames_of_two_sizes(rng):
+    """As a Scene does (same message): a pool's HTTP process encodes uploads before any Scene."""
+    small = make_frames(rng, 1)[0]
+    small = Frame(rgb=small.rgb[:-2], depth=small.depth[:-2], K=small.K, camera_pose=small.camera_pose)
+    with pytest.raises(InputError) as ei:
+        encode_frames([make_frames(rng, 1)[0], small])
+    assert ei.value.field == "frames[1]" and "share one size" in ei.value.message
+
+
+@pytest.mark.parametrize("dtype", ["BF16", "F8_E4M3", "F8_E5M2"])
+def test_decode_frames_names_a_dtype_numpy_cannot_hold(dtype):
+    # safetensors' NumPy loader raises a bare KeyError on these.
+    header = json.dumps({"rgb": {"dtype": dtype, "shape": [1, 2, 2, 3], "data_offsets": [0, 24]}}).encode()
+    with pytest.raises(InputError) as ei:
+        decode_frames(struct.pack("<Q", len(header)) + header + b"\0" * 24)
+    assert ei.value.field == "rgb" and dtype in ei.value.message
+
+
 def test_encode_frames_bad_depth_dtype(rng):
     with pytest.raises(InputError):
         encode_frames(make_frames(rng, 1), depth_dtype="float64")

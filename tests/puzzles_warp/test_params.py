@@ -78,6 +78,13 @@ def test_frozen():
         ({"splat_radius": 9}, "params.splat_radius"),
         ({"overlap_stride": 0}, "params.overlap_stride"),
         ({"fixed_focal_scale": 0}, "params.fixed_focal_scale"),
+        # Positive but degenerate: boxes below 1 % of the frame, focal or affine scales near zero
+        # would reach the kernels as cameras that are not finite in float32.
+        ({"box_scale": [1e-20, 1e-20]}, "params.box_scale.0"),
+        ({"box_scale": [0.005, 0.5]}, "params.box_scale.0"),
+        ({"fixed_focal_scale": 1e-100}, "params.fixed_focal_scale"),
+        ({"affine_scale": [1e-40, 1.0]}, "params.affine_scale.0"),
+        ({"affine_scale": [0.01, 0.02]}, "params.affine_scale.0"),
         ({"no_such_field": 1}, "params.no_such_field"),
     ],
 )

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from puzzles_warp import Augmentor, ClipParams, Frame
+from puzzles_warp.errors import InputError
 from puzzles_warp.samples import SampleScene, sample_frames
 
 @pytest.fixture(scope="module")
@@ -301,3 +302,27 @@ def test_render_passes_upload_before_their_first_launch(device, monkeypatch, cas
         for a, b in zip(g[:5], w[:5]):
             np.testing.assert_array_equal(a, b)
         assert g[5] == w[5]
+
+
+@pytest.mark.parametrize("stage, where", [("calibrated", "calibration.fixed_intrinsics"), ("final", "augment2d.apply")])
+def test_a_camera_degenerate_in_float32_is_the_requests_error_not_a_kernel_failure(aug, monkeypatch, stage, where):
+    """The input and parameter bounds keep derived cameras finite; a combination that still breaks
+    one is an InputError (the service's 422) naming the view, before any kernel sees it."""
+    from puzzles_warp import augment2d, calibration
+
+    mod, name = where.split(".")
+    target = {"augment2d": augment2d, "calibration": calibration}[mod]
+    real = getattr(target, name)
+
+    def overflowing(*a, **k):
+        out = real(*a, **k)
+        K = out[0] if isinstance(out, tuple) else out
+        K[..., 0, 0] = 1e39  # finite in float64, inf as float32
+        return out
+
+    monkeypatch.setattr(target, name, overflowing)
+    params = ClipParams(num_views=3, resolution=(32, 32), fixed_intrinsics_prob=1.0)
+    with pytest.raises(InputError) as ei:
+        aug.image_to_clip(sample_frames(1, 48, 64)[0], params, seed=0)
+    assert ei.value.field == "params"
+    assert f"its {stage} camera is degenerate" in ei.value.message and "clip 0 view 0" in ei.value.message

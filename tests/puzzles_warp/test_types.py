@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from puzzles_warp.errors import InputError
-from puzzles_warp.types import MAX_SIDE, Clip, Frame, View
+from puzzles_warp.types import MAX_DEPTH, MAX_SIDE, Clip, Frame, View
 
 K0 = np.array([[50.0, 0.0, 15.5], [0.0, 52.0, 11.5], [0.0, 0.0, 1.0]])
 
@@ -83,6 +83,19 @@ def test_frame_invalid_depth_values_become_zero(rng):
     assert f.depth[1, 0] == 0 and f.depth[1, 1] == 0
     assert f.valid.sum() == 24 * 32 - 6
     np.testing.assert_array_equal(f.valid, f.depth > 0)
+
+
+def test_frame_depth_beyond_max_depth_is_invalid(rng):
+    """A "no return" sentinel such as float32 max (or float64 values that overflow float32) is
+    invalid depth, like inf: its world points would overflow float32."""
+    depth = rng.uniform(0.5, 3.0, (8, 8))
+    depth[0, :3] = [MAX_DEPTH, np.nextafter(np.float32(MAX_DEPTH), np.float32(np.inf)), 3e38]
+    depth[1, 0] = 1e39  # inf once stored as float32
+    f = make_frame(rng, H=8, W=8, depth=depth)
+    assert f.depth[0, 0] == MAX_DEPTH
+    np.testing.assert_array_equal(f.depth[0, 1:3], 0.0)
+    assert f.depth[1, 0] == 0.0
+    assert np.isfinite(f.pts3d).all()
 
 
 def test_frame_one_pixel(rng):

@@ -19,7 +19,8 @@ PARAMS = {"num_views": 4, "resolution": [64, 64]}
 
 # Limits of the main test server (small, so that limit tests need small bodies).
 LIMITS = ["--max-body-bytes", str(1 << 20), "--max-json-bytes", "4096", "--max-frames", "4",
-          "--max-pixels", str(320 * 240), "--max-views", "8", "--max-resolution", "128"]
+          "--max-pixels", str(320 * 240), "--max-views", "8", "--max-resolution", "128",
+          "--max-clip-pixels", str(8 * 128 * 64), "--body-timeout-s", "2"]
 
 
 @pytest.fixture(scope="session")

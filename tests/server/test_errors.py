@@ -100,6 +100,8 @@ def _corpus(f1, frames1, frames3):
     bad_row[0, 3, 0] = 1.0
     skew_K = f.K.copy()[None]
     skew_K[0, 0, 1] = 3.0
+    huge_K = f.K.copy()[None]
+    huge_K[0, 0, 0] = huge_K[0, 1, 1] = 3e38
     cams = lambda **kw: json.dumps([{"K": f.K.tolist(), "camera_pose": f.pose.tolist(), **kw}])
     pickled = io.BytesIO()
     np.save(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
@@ -124,6 +126,8 @@ def _corpus(f1, frames1, frames3):
         ("K wrong shape", dict(content=_st(frames1, K=np.eye(4, dtype=np.float32)[None]), headers=FT), 422, "K"),
         ("NaN in K", dict(content=_st(frames1, K=nan_K), headers=FT), 422, "frames[0].K"),
         ("skewed K", dict(content=_st(frames1, K=skew_K), headers=FT), 422, "frames[0].K"),
+        ("focal at float32's maximum", dict(content=_st(frames1, K=huge_K), headers=FT), 422, "frames[0].K"),
+        ("bfloat16 tensor", dict(content=_declared([1, 2, 2, 3], dtype="BF16"), headers=FT), 422, "rgb"),
         ("inf in pose", dict(content=_st(frames1, camera_pose=inf_pose), headers=FT), 422, "frames[0].camera_pose"),
         ("non-rigid pose (scaled)", dict(content=_st(frames1, camera_pose=scaled), headers=FT), 422, "frames[0].camera_pose"),
         ("reflection pose", dict(content=_st(frames1, camera_pose=reflect), headers=FT), 422, "frames[0].camera_pose"),
@@ -172,6 +176,12 @@ def _corpus(f1, frames1, frames3):
         ("cameras ragged K", dict(files=_mp(f, cameras=json.dumps([{"K": [[1, 0], [0, 1, 0], [0, 0, 1]]}]))), 422, "cameras[0].K"),
         ("cameras K strings", dict(files=_mp(f, cameras=json.dumps([{"K": "eye"}]))), 422, "cameras[0].K"),
         ("cameras missing K", dict(files=_mp(f, cameras=json.dumps([{}]))), 422, "cameras[0]"),
+        # Finite as JSON (float64) but inf or zero as the stored float32: refused at upload, not
+        # accepted as a scene that no clip can then be made of.
+        ("cameras focal overflowing float32", dict(files=_mp(f, cameras=cams(K=[[1e39, 0, 80], [0, 1e39, 60], [0, 0, 1]]))), 422, "frames[0].K"),
+        ("cameras focal underflowing float32", dict(files=_mp(f, cameras=cams(K=[[1e-320, 0, 80], [0, 1e-320, 60], [0, 0, 1]]))), 422, "frames[0].K"),
+        ("cameras principal point overflowing float32", dict(files=_mp(f, cameras=json.dumps([{"fx": 50, "fy": 50, "cx": 1e39, "cy": 60}]))), 422, "frames[0].K"),
+        ("cameras translation overflowing float32", dict(files=_mp(f, cameras=cams(camera_pose=[[1, 0, 0, 1e39], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))), 422, "frames[0].camera_pose"),
         ("unknown part", dict(files=_mp(f, extra=[("bogus", ("b", b"1", "text/plain"))])), 422, "bogus"),
         ("colour without depth", dict(files=[("color", ("c.png", png, "image/png"))]), 422, "depth"),
         ("frames part with colour", dict(files=[("frames", ("f", codec.encode_frames(frames1), codec.FRAMES_MEDIA_TYPE)),
@@ -202,9 +212,14 @@ def _clip_corpus(scene_id, unknown_id):
         ("num_views over the limit", p, dict(json={"seed": 0, "params": {"num_views": 9, "resolution": [32, 32]}}), 422, "params.num_views"),
         ("num_views absurd", p, dict(json={"seed": 0, "params": {"num_views": 10**9}}), 422, "params.num_views"),
         ("resolution over the limit", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [256, 64]}}), 422, "params.resolution"),
+        ("views x resolution over the pixel limit", p, dict(json={"seed": 0, "params": {"num_views": 8, "resolution": [128, 128]}}), 422, "params"),
         ("resolution negative", p, dict(json={"seed": 0, "params": {"resolution": [-1, 64]}}), 422, "params.resolution.0"),
         ("resolution wrong arity", p, dict(json={"seed": 0, "params": {"resolution": [64]}}), 422, "params.resolution.1"),
         ("inverted range", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [32, 32], "box_scale": [0.9, 0.3]}}), 422, "params.box_scale"),
+        # Positive but degenerate scales: they made cameras that are not finite in float32 (a 500).
+        ("box_scale near zero", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [32, 32], "box_scale": [1e-20, 1e-20]}}), 422, "params.box_scale.0"),
+        ("affine_scale near zero", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [32, 32], "affine_scale": [1e-40, 1e-40]}}), 422, "params.affine_scale.0"),
+        ("fixed_focal_scale near zero", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [32, 32], "fixed_focal_scale": 1e-100}}), 422, "params.fixed_focal_scale"),
         ("probability above one", p, dict(json={"seed": 0, "params": {"rotation_prob": 1.5}}), 422, "params.rotation_prob"),
         ("NaN probability", p, dict(content=b'{"seed": 0, "params": {"rotation_prob": NaN}}', headers=J), 422, "params.rotation_prob"),
         ("depth_dtype float64", p, dict(json={"seed": 0, "depth_dtype": "float64"}), 422, "depth_dtype"),
@@ -292,6 +307,25 @@ def test_request_validation_error_handler_shape():
     assert bad_path.json()["error"]["field"] == "n" and bad_path.json()["error"]["code"] == "invalid_value"
     assert bad_query.status_code == 422 and bad_query.json()["error"]["field"] == "flag"
     assert good.status_code == 200 and good.json() == {"n": 3}
+
+
+@pytest.mark.parametrize("path, ctype", [("/v1/scenes", codec.FRAMES_MEDIA_TYPE), ("/v1/scenes/" + "0" * 32 + "/clips", "application/json")])
+def test_a_body_that_stops_arriving_is_answered_408_and_the_connection_closed(server, h, path, ctype):
+    # (The test server's --body-timeout-s is 2.) A client that declares a body and stalls must not
+    # hold the connection and its partial body forever.
+    head = (b"POST %s HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer %s\r\nContent-Type: %s\r\n"
+            b"Content-Length: 100\r\n\r\n" % (path.encode(), h.TOKEN.encode(), ctype.encode()))
+    with socket.create_connection(("127.0.0.1", server.port), timeout=15) as s:
+        t0 = time.monotonic()
+        s.sendall(head + b"x" * 10)
+        reply = h.read_response(s)
+        waited = time.monotonic() - t0
+    assert reply.startswith(b"HTTP/1.1 408"), reply[:200]
+    assert b'"code":"request_timeout"' in reply and b'"field":"body"' in reply
+    assert b"connection: close" in reply.lower()
+    assert 1.5 < waited < 10
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        assert c.get("/healthz").status_code == 200
 
 
 def test_body_limit_is_enforced_while_reading(server, h):

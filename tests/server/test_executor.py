@@ -62,6 +62,26 @@ def test_jobs_are_batched_and_grouped_by_scene_and_params(scenes, h):
     assert _sample(ex, "puzzles_warp_batch_size_sum") == 1 + 5 + 2 + 3
 
 
+def test_a_batch_stops_before_the_job_that_would_pass_its_pixel_bound(scenes, h):
+    # P4 clips are 4 x 48 x 48 = 9,216 output pixels: a bound of 20,000 holds two of them, and a
+    # batch always takes its first job even when that alone is over the bound.
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, max_batch_pixels=20_000)
+    big = ClipParams(num_views=4, resolution=(96, 96))
+    a = "a" * 32
+
+    async def go():
+        await ex.submit(PrepareJob(a, scenes[a], _far()))
+        first = asyncio.ensure_future(ex.submit(ClipJob(a, P4, 99, _far())))
+        await asyncio.sleep(0.1)
+        jobs = [ClipJob(a, P4, s, _far()) for s in range(5)] + [ClipJob(a, big, 7, _far())]
+        results = await asyncio.gather(*(ex.submit(j) for j in jobs))
+        return await first, results
+
+    first, results = h.run_executor(ex, go)
+    assert first.batch_size == 1
+    assert [r.batch_size for r in results] == [2, 2, 2, 2, 1, 1]
+
+
 def test_only_an_idle_worker_waits_the_batch_window(scenes, h):
     # An idle worker holds its first job for the window and batches what arrives meanwhile; jobs
     # that queued while a batch ran have waited already and go at once, without a second window.

@@ -203,6 +203,35 @@ def test_errors_come_back_from_the_workers_with_their_status(server, fresh, h):
     assert h.faults(fresh.get("/metrics").text) == {}
 
 
+def test_frames_of_two_sizes_are_refused_422_before_the_http_process_encodes_them(server, fresh, h):
+    # An HTTP process of this layout serialises the frames for the store or the worker; frames of
+    # two sizes do not stack, and that was a 500 here (a serving process refuses them in its Scene).
+    import cv2
+    import numpy as np
+
+    big, small = sample_frames(1, 60, 80)[0], sample_frames(1, 40, 48)[0]
+
+    def npy(a):
+        import io
+        b = io.BytesIO()
+        np.save(b, a)
+        return b.getvalue()
+
+    parts = []
+    for f in (big, small):
+        parts += [("color", ("c.png", cv2.imencode(".png", f.rgb[:, :, ::-1])[1].tobytes(), "image/png")),
+                  ("depth", ("d.npy", npy(f.depth), "application/octet-stream"))]
+    parts.append(("cameras", ("c.json", json.dumps([{"K": f.K.tolist(), "camera_pose": f.pose.tolist()}
+                                                    for f in (big, small)]), "application/json")))
+    r = fresh.post("/v1/scenes", files=parts)
+    h.assert_error(r, 422, "frames[1]")
+    assert "share one size" in r.json()["error"]["message"]
+    request = ("request", ("r", json.dumps({"seed": 0, "params": PARAMS}).encode(), "application/json"))
+    h.assert_error(fresh.post("/v1/clips", files=parts + [request]), 422, "frames[1]")
+    assert fresh.get("/readyz").status_code == 200
+    assert h.faults(fresh.get("/metrics").text) == {}
+
+
 def test_upload_is_idempotent_and_delete_reaches_every_worker(server, fresh, h):
     frames = sample_frames(1, 64, 96)
     first = h.upload(fresh, frames)

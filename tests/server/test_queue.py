@@ -66,8 +66,11 @@ def test_expired_job_is_answered_504_without_computing(slow, slow_scene, h):
             first = pool.submit(h.clip_request, c, slow_scene, 1)
             time.sleep(0.2)  # the first job is in the worker now
             late = pool.submit(h.clip_request, c, slow_scene, 2, headers={"X-Request-Timeout-Ms": "100"})
-            assert first.result().status_code == 200
             r = late.result()
+            # Answered at its deadline (~0.1 s), not once the worker reached it behind the first
+            # job (~0.8 s): the first is still being made.
+            assert not first.done()
+            assert first.result().status_code == 200
         h.assert_error(r, 504, None, "deadline_exceeded")
         after = c.get("/metrics").text
     compute = lambda t: h.metric(t, "puzzles_warp_compute_seconds_count")
