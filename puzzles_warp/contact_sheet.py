@@ -43,26 +43,38 @@ def _label(img: np.ndarray, text: str, colour=(255, 255, 255)) -> None:
     cv2.putText(img, text, (3, h + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, th, cv2.LINE_AA)
 
 
-def contact_sheet(clip: Clip, sources: Sequence[Frame] | None = None, *, tile_width: int = 224, columns: int = 8) -> np.ndarray:
+def contact_sheet(clip: Clip, sources: Sequence[Frame] | None = None, *, tile_width: int = 224, columns: int = 8,
+                  max_source_side: int = 640) -> np.ndarray:
     """Render the sheet as an RGB uint8 image.
+
+    Its size is bounded whatever the clip's shapes: a view fits a ``tile_width`` square (a tall,
+    thin view of 1024x1 was ~230,000 rows tall at a fixed tile width, gigabytes to draw), and a
+    source frame is scaled down to ``max_source_side`` (a 640x480 frame is drawn as it is).
 
     Args:
         clip: the clip (its views' ``meta`` give source frame, box and rotation).
         sources: the clip's source frames (drawn with the boxes), or None to show the views only.
-        tile_width: width of each view tile in pixels.
+        tile_width: the longer side of each view tile, in pixels.
         columns: views per row.
+        max_source_side: the longest side a source frame is drawn at.
     """
     views = clip.views
     rows = []
     if sources:
         srcs = []
         for si, f in enumerate(sources):
-            img = np.ascontiguousarray(f.rgb.copy())
+            s = min(1.0, max_source_side / max(f.height, f.width))
+            if s < 1.0:
+                size = (max(1, int(round(f.width * s))), max(1, int(round(f.height * s))))
+                img = np.ascontiguousarray(cv2.resize(f.rgb, size, interpolation=cv2.INTER_AREA))
+            else:
+                img = np.ascontiguousarray(f.rgb.copy())
             for i, v in enumerate(views):
                 if v.meta.get("source_frame") != si or "box" not in v.meta:
                     continue
-                u1, v1, u2, v2 = v.meta["box"]
-                th = max(1, f.width // 300)
+                # Box edges in continuous pixels (pixel j spans [j - 0.5, j + 0.5]), then scaled.
+                u1, v1, u2, v2 = ((c + 0.5) * s - 0.5 for c in v.meta["box"])
+                th = max(1, img.shape[1] // 300)
                 cv2.rectangle(img, (int(round(u1)), int(round(v1))), (int(round(u2)), int(round(v2))), _colour(i), th)
                 cv2.putText(img, str(i), (int(u1) + 3, int(v1) + 16 * th), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * th, _colour(i), th)
             _label(img, f"source {si}")
@@ -72,9 +84,10 @@ def contact_sheet(clip: Clip, sources: Sequence[Frame] | None = None, *, tile_wi
         rows.append(np.concatenate(srcs, axis=1))
     tiles = []
     for i, v in enumerate(views):
-        th = max(1, int(round(tile_width * v.height / max(v.width, 1))))
-        rgb = cv2.resize(v.rgb, (tile_width, th), interpolation=cv2.INTER_AREA)
-        dep = cv2.resize(depth_to_rgb(v.depth), (tile_width, th), interpolation=cv2.INTER_NEAREST)
+        scale = tile_width / max(v.height, v.width, 1)
+        tw, th = max(1, int(round(v.width * scale))), max(1, int(round(v.height * scale)))
+        rgb = cv2.resize(v.rgb, (tw, th), interpolation=cv2.INTER_AREA)
+        dep = cv2.resize(depth_to_rgb(v.depth), (tw, th), interpolation=cv2.INTER_NEAREST)
         tile = np.ascontiguousarray(np.concatenate([rgb, dep], axis=0))
         rot = v.meta.get("rotation")
         text = f"{i} {'F' if v.meta.get('calibration') == 'fixed' else 'V'}"

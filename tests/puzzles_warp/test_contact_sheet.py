@@ -112,3 +112,30 @@ def test_sheet_of_pipeline_clip():
     b = contact_sheet(back, None, tile_width=96)
     assert b.shape[:2] == (2 * 64 + 6 + 4, 3 * 102)
     np.testing.assert_array_equal(a[64:], b)
+
+
+@pytest.mark.parametrize("view_hw", [(1024, 1), (1, 1024), (2048, 3), (1, 1)])
+def test_sheet_size_is_bounded_for_thin_views(rng, view_hw):
+    # At a fixed tile width, a 1024x1 view made a tile ~230,000 rows tall (gigabytes to draw and
+    # encode for a request of a few kilobytes); a view now fits a tile_width square.
+    depth = rng.uniform(0.5, 3, view_hw).astype(np.float32)
+    views = [View(rgb=rng.integers(0, 256, view_hw + (3,), dtype=np.uint8), depth=depth, valid=depth > 0,
+                  K=np.eye(3, dtype=np.float32), camera_pose=np.eye(4, dtype=np.float32), meta={}) for _ in range(3)]
+    sheet = contact_sheet(Clip(views=views, meta={}), tile_width=64)
+    assert sheet.shape[0] <= 2 * 64 + 6 + 4 and sheet.shape[1] <= 3 * (64 + 6)
+
+
+def test_large_sources_are_drawn_scaled_with_their_boxes(rng):
+    H, W = 1200, 1600
+    src = Frame(rgb=np.full((H, W, 3), 128, np.uint8), depth=np.ones((H, W), np.float32), K=np.eye(3))
+    clip = clip_of(rng, 1, n_src=1)
+    clip.views[0].meta["box"] = [399.5, 299.5, 1199.5, 899.5]  # the middle half of the frame
+    sheet = contact_sheet(clip, [src], max_source_side=400)
+    row = sheet[:300, :400]  # scaled by 1/4: 400x300
+    drawn = np.any(row != 128, axis=-1)
+    drawn[:40, :200] = False  # (the "source 0" label)
+    ys, xs = np.nonzero(drawn)
+    # The box's edges land on the scaled box: (c + 0.5) / 4 - 0.5 = 99.5 .. 299.5 and 74.5 .. 224.5.
+    assert abs(xs.min() - 99.5) <= 2 and abs(xs.max() - 299.5) <= 2
+    assert abs(ys.min() - 74.5) <= 2 and abs(ys.max() - 224.5) <= 2
+    assert sheet.shape[1] < W
