@@ -63,6 +63,12 @@ def test_frozen():
         ({"num_views": 1025}, "params.num_views"),
         ({"num_views": 2.5}, "params.num_views"),
         ({"num_views": "many"}, "params.num_views"),
+        # No lax coercion: true is not 1 and "8" is not 8.
+        ({"num_views": True}, "params.num_views"),
+        ({"num_views": "8"}, "params.num_views"),
+        ({"rotation_prob": "0.5"}, "params.rotation_prob"),
+        ({"resolution": [64, "64"]}, "params.resolution"),
+        ({"box_scale": [0.3, False]}, "params.box_scale"),
         ({"resolution": [0, 64]}, "params.resolution.0"),
         ({"resolution": [64, 9000]}, "params.resolution.1"),
         ({"resolution": [64]}, "params.resolution.1"),
