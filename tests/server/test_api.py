@@ -131,6 +131,16 @@ def test_contact_sheet_png(http, scene1, h):
     assert q.headers["content-type"] == codec.CLIP_MEDIA_TYPE
 
 
+def test_contact_sheet_of_thin_views_stays_small(http, scene1, h):
+    # A 128x1 view used to make a 224 x 28,672 tile (a 1024x1 one ~1.5 GB of server memory): the
+    # sheet now fits every view in a tile_width square.
+    r = h.clip_request(http, scene1, 4, {"num_views": 8, "resolution": [128, 1]}, headers={"Accept": "image/png"})
+    assert r.status_code == 200, r.text
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    sources_row = 120 + 4  # the 120x160 source frame and its border
+    assert img.shape[0] <= sources_row + 2 * 224 + 6 + 4, img.shape
+
+
 def test_clips_to_clips_scene(http, frames3, h):
     r = h.upload(http, frames3)
     assert r.status_code in (200, 201) and r.json()["mode"] == "clips_to_clips"
