@@ -138,14 +138,20 @@ class ClipParams(BaseModel):
     perspective_distortion: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     """Perspective distortion scale (paper: 0.1), realised as a small camera rotation's homography."""
 
+    @property
+    def output_pixels(self) -> int:
+        """Output pixels of one clip: ``num_views x H x W`` (what its memory and body grow with)."""
+        return self.num_views * self.resolution[0] * self.resolution[1]
+
     @field_validator("*", mode="before")
     @classmethod
     def _numbers_only(cls, value: Any) -> Any:
         # Every field is a number (or a pair of numbers): pydantic's lax mode would read true as 1
         # and "8" as 8, which hides a client's mistake instead of naming it.
         items = value if isinstance(value, (list, tuple)) else (value,)
-        if any(isinstance(x, (bool, str, bytes)) for x in items):
-            raise ValueError(f"must be a number, got {type(next(x for x in items if isinstance(x, (bool, str, bytes)))).__name__}")
+        bad = next((x for x in items if isinstance(x, (bool, str, bytes))), None)
+        if bad is not None:
+            raise ValueError(f"must be a number, got {type(bad).__name__}")
         return value
 
     @field_validator("box_scale", "iou_first", "iou_last", "theta_range_deg", "affine_scale")

@@ -259,10 +259,7 @@ class _Pending:
 
 def _pixels(job: ClipJob | PrepareJob) -> int:
     """Output pixels of a job's clip (0 for a scene preparation)."""
-    if isinstance(job, ClipJob):
-        H, W = job.params.resolution
-        return job.params.num_views * H * W
-    return 0
+    return job.params.output_pixels if isinstance(job, ClipJob) else 0
 
 
 async def await_answer(it: _Pending, on_expired: Callable[[], None],
@@ -514,14 +511,12 @@ class ThreadExecutor(Executor):
     def _purge_cancelled(self) -> int:
         """Drop queued jobs whose requests went away (called with the lock held, when the queue is
         full): a burst of disconnects must not hold slots that live requests need."""
-        kept = [it for it in self._queue if not it.future.cancelled()]
-        dropped = len(self._queue) - len(kept)
-        if dropped:
+        gone = [it for it in self._queue if it.future.cancelled()]
+        if gone:
+            self._queue = collections.deque(it for it in self._queue if not it.future.cancelled())
             # (expired jobs were counted when they were answered)
-            cancelled = sum(not it.expired for it in self._queue if it.future.cancelled())
-            self._queue = collections.deque(kept)
-            self.metrics.jobs.labels("cancelled").inc(cancelled)
-        return dropped
+            self.metrics.jobs.labels("cancelled").inc(sum(not it.expired for it in gone))
+        return len(gone)
 
     # --- scene cache --------------------------------------------------------------------------
     def queue_depth(self) -> int:
@@ -738,34 +733,33 @@ class ThreadExecutor(Executor):
                     self._gone = True
                     return None
                 return []
-            batch = [self._queue.popleft()]
-            pixels = _pixels(batch[0].job)
-            while self._queue and self._fits(len(batch), pixels, self._queue[0]):
-                pixels += _pixels(self._queue[0].job)
-                batch.append(self._queue.popleft())
+            batch: list[_Pending] = []
+            pixels = self._fill(batch, 0)
             if idle and self.batch_window_s > 0 and not self._stopping:
                 end = time.monotonic() + self.batch_window_s
-                while len(batch) < self.max_batch:
-                    if not self._queue:
-                        remaining = end - time.monotonic()
-                        if remaining <= 0:
-                            break
-                        self._cond.wait(remaining)
-                        continue
-                    if not self._fits(len(batch), pixels, self._queue[0]):
+                # (a job still queued after a fill is one that did not fit: the batch is full)
+                while not self._queue and len(batch) < self.max_batch:
+                    remaining = end - time.monotonic()
+                    if remaining <= 0:
                         break
-                    pixels += _pixels(self._queue[0].job)
-                    batch.append(self._queue.popleft())
+                    self._cond.wait(remaining)
+                    pixels = self._fill(batch, pixels)
             for it in batch:
                 it.running = it.taken = True
             self._in_flight = len(batch)
             return batch
 
-    def _fits(self, n: int, pixels: int, nxt: _Pending) -> bool:
-        """Whether a batch of ``n`` jobs and ``pixels`` output pixels may take ``nxt`` too."""
-        if n >= self.max_batch:
-            return False
-        return self.max_batch_pixels is None or pixels + _pixels(nxt.job) <= self.max_batch_pixels
+    def _fill(self, batch: list[_Pending], pixels: int) -> int:
+        """Move queued jobs into ``batch`` (of ``pixels`` output pixels) while they fit: at most
+        ``max_batch`` jobs and ``max_batch_pixels``, its first job whatever its size. Returns the
+        batch's pixels. Called with the lock held."""
+        while self._queue and len(batch) < self.max_batch:
+            more = _pixels(self._queue[0].job)
+            if batch and self.max_batch_pixels is not None and pixels + more > self.max_batch_pixels:
+                break
+            batch.append(self._queue.popleft())
+            pixels += more
+        return pixels
 
     def _process(self, batch: list[_Pending]) -> None:
         now = time.monotonic()

@@ -79,9 +79,8 @@ def parse_clip_request(doc: Any, settings: Settings, prefix: str = "") -> tuple[
     if max(params.resolution) > settings.max_resolution:
         raise ApiError(422, f"resolution {list(params.resolution)} exceeds the limit of {settings.max_resolution} per side",
                        prefix + "params.resolution")
-    pixels = params.num_views * params.resolution[0] * params.resolution[1]
-    if pixels > settings.max_clip_pixels:
-        raise ApiError(422, f"num_views x resolution is {pixels} output pixels, over the limit of {settings.max_clip_pixels} "
+    if params.output_pixels > settings.max_clip_pixels:
+        raise ApiError(422, f"num_views x resolution is {params.output_pixels} output pixels, over the limit of {settings.max_clip_pixels} "
                        "a clip (ask for fewer views or smaller ones)", prefix + "params")
     return req, params
 
