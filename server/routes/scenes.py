@@ -70,6 +70,11 @@ def decode_upload(body: bytes, media_type: str, content_type: str, settings: Set
         else:
             frames = frames_from_safetensors(body, settings.max_frames, settings.max_pixels)
         check_frames(frames)  # (one size: before the content address, and before a pool's encode)
+        if not any(f.valid.any() for f in frames):
+            # The library renders such a scene (every view empty, every mask false); a service that
+            # stored it would answer 200 with clips no trainer can learn from.
+            raise ApiError(422, "no frame has a valid depth pixel (finite, > 0 and <= 1e6): every view of "
+                                "every clip would be empty", "depth", code="no_valid_depth")
         return frames, codec.scene_id(frames), extras
     except ApiError:
         raise

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import safetensors.numpy as stn
 
-from puzzles_warp import Augmentor, ClipParams, codec
+from puzzles_warp import Augmentor, ClipParams, Frame, codec
 from puzzles_warp.samples import sample_frames
 
 
@@ -148,6 +148,20 @@ def test_clips_to_clips_scene(http, frames3, h):
     assert c.status_code == 200, c.text
     clip = codec.decode_clip(c.content)
     assert clip.meta["mode"] == "clips_to_clips" and len(clip) == 4
+    h.views_consistent(clip)
+
+
+def test_a_frame_without_depth_beside_valid_ones_is_accepted_and_left_out(http, frames3, h):
+    # Only a scene with no valid depth at all is refused (test_errors); a dropped-out frame of a
+    # video is a frame the overlap matrix leaves out of the keyframes.
+    f0, f1, f2 = frames3
+    frames = [f0, Frame(rgb=f1.rgb, depth=np.zeros_like(f1.depth), K=f1.K, camera_pose=f1.pose), f2]
+    r = h.upload(http, frames)
+    assert r.status_code in (200, 201), r.text
+    c = h.clip_request(http, r.json()["id"], 0)
+    assert c.status_code == 200, c.text
+    clip = codec.decode_clip(c.content)
+    assert 1 not in clip.meta["keyframes"] and all(v.valid.any() for v in clip.views)
     h.views_consistent(clip)
 
 

@@ -137,6 +137,8 @@ def _corpus(f1, frames1, frames3):
         ("wrong body kind", dict(content=stn.save({"rgb": np.zeros((1, 2, 2, 3), np.uint8)}, metadata={"format": "puzzles-warp.clip"}), headers=FT), 400, "body"),
         ("too large a frame", dict(content=codec.encode_frames(sample_frames(1, 250, 330)), headers=FT), 422, "rgb"),
         ("too many frames", dict(content=codec.encode_frames(sample_frames(5, 16, 16)), headers=FT), 422, "rgb"),
+        ("no valid depth anywhere", dict(content=_st(frames3, depth=np.full((3, 120, 160), np.nan, np.float32)), headers=FT), 422, "depth"),
+        ("depth zero or beyond 1e6 everywhere", dict(files=_mp(f, depth=_npy(np.full((120, 160), 2e6, np.float32)))), 422, "depth"),
         ("frames of different sizes", dict(files=_mp(f)[:2] + _mp(small)[:2] + [("cameras", ("c.json", json.dumps(
             [{"K": g.K.tolist(), "camera_pose": g.pose.tolist()} for g in (f, small)]), "application/json"))]), 422, "frames[1]"),
         # --- content types ------------------------------------------------------------------
