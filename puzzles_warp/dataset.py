@@ -2,22 +2,33 @@
 
 torch is optional for puzzles-warp; this is the only module that imports it.
 
-Seeds: clip ``i`` of epoch ``e`` has seed ``seed + e * clips_per_epoch + i`` (an infinite dataset,
-``clips_per_epoch=None``, uses ``seed + e * 2**40 + i``) and scene ``scenes[i % len(scenes)]``.
-DataLoader worker ``w`` of ``W`` takes the indices ``i = w, w + W, w + 2W, ...``: no two workers make
-the same clip, no two epochs repeat one, and the set of clips of an epoch does not depend on the
-number of workers (only their order does).
+Seeds: clip ``i`` of epoch ``e`` has seed ``rng.stream_seed(seed, e * clips_per_epoch + i)`` (an
+infinite dataset, ``clips_per_epoch=None``, uses the counter ``e * 2**40 + i``) and scene
+``scenes[i % len(scenes)]``. The stream is a permutation of the seed space keyed by the base seed:
+no two (epoch, index) pairs share a seed, and two base seeds give unrelated streams (``seed=0`` and
+``seed=1`` do not share clips, as shifted counters would).
+
+Sharding: rank ``r`` of ``R`` (``torch.distributed``, or given) takes the indices ``i = r, r + R,
+...``; its DataLoader worker ``w`` of ``W`` takes every ``W``-th of those, from the ``w``-th. No two
+ranks or workers make the same clip, no two epochs repeat one, and the clips of a rank in an epoch
+do not depend on the number of workers (only their order does).
 """
 
 from __future__ import annotations
 
 import collections
 import itertools
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, Iterator, Sequence
+import multiprocessing
+import multiprocessing.context
+import operator
+import queue
+import random
+import threading
+from concurrent.futures import Future
+from typing import Any, Callable, Iterator, Sequence
 
 try:
-    import torch  # noqa: F401
+    import torch
     from torch.utils.data import IterableDataset, get_worker_info
 except ImportError as e:  # pragma: no cover - exercised in a subprocess without torch
     raise ImportError(
@@ -27,10 +38,13 @@ except ImportError as e:  # pragma: no cover - exercised in a subprocess without
 
 from .client import Client, NotFound
 from .params import ClipParams
-from .rng import SEED_MAX
+from .rng import SEED_MAX, stream_seed
 from .types import Frame
 
 INFINITE_EPOCH_STRIDE = 1 << 40
+REUPLOAD_ATTEMPTS = 5
+"""Uploads of an evicted frame scene for one clip before giving up: each is followed by that
+clip's request, but scenes that evict each other from a too-small cache can still win the race."""
 
 
 class ClipDataset(IterableDataset):
@@ -42,26 +56,30 @@ class ClipDataset(IterableDataset):
             uploads when the server does not know them; evicted scenes given as frames are
             re-uploaded transparently.
         params: clip parameters for every clip.
-        seed: base seed of the dataset (different bases give different streams).
-        clips_per_epoch: clips per epoch (the dataset's length), or ``None`` for an endless stream.
+        seed: base seed of the dataset (different bases give unrelated streams).
+        clips_per_epoch: clips per epoch over all ranks, or ``None`` for an endless stream.
         token: bearer token.
         prefetch: requests in flight per DataLoader worker (bounded read-ahead).
         depth_dtype: ``"float32"`` or ``"float16"`` on the wire (views always hold float32).
         dataset_name: the ``dataset`` string of the views.
-        client_kwargs: extra :class:`~puzzles_warp.client.Client` arguments (timeout, retries).
+        client_kwargs: extra :class:`~puzzles_warp.client.Client` arguments (timeout, retries,
+            retry_for_s).
+        rank, world_size: this process's shard of every epoch; default: ``torch.distributed``'s
+            rank and world size when it is initialised, else 0 and 1.
 
     Yields:
         ``clip.to_dust3r_views()``: a list of ``num_views`` dicts (``img``, ``depthmap``,
         ``camera_intrinsics``, ``camera_pose``, ``pts3d``, ``valid_mask``, ``true_shape``, ...).
 
     Note:
-        Call :meth:`set_epoch` before iterating a DataLoader each epoch; with
-        ``persistent_workers=True`` the workers keep the epoch they were started with.
+        Call :meth:`set_epoch` before iterating a DataLoader each epoch. The epoch lives in shared
+        memory, so workers started once (``persistent_workers=True``) see it too.
     """
 
     def __init__(self, url: str, scenes: Sequence[str | Frame | Sequence[Frame]], params: ClipParams | dict | None = None,
                  *, seed: int = 0, clips_per_epoch: int | None = 1024, token: str | None = None, prefetch: int = 4,
-                 depth_dtype: str = "float32", dataset_name: str = "puzzles", client_kwargs: dict | None = None):
+                 depth_dtype: str = "float32", dataset_name: str = "puzzles", client_kwargs: dict | None = None,
+                 rank: int | None = None, world_size: int | None = None):
         super().__init__()
         if isinstance(scenes, (str, Frame)):
             scenes = [scenes]
@@ -83,8 +101,14 @@ class ClipDataset(IterableDataset):
             raise ValueError("clips_per_epoch must be positive or None")
         if prefetch < 1:
             raise ValueError("prefetch must be at least 1")
-        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        seed = _integer(seed, "seed")
+        if not 0 <= seed <= SEED_MAX:
             raise ValueError(f"seed must be an integer in [0, {SEED_MAX}]")
+        if rank is None and world_size is None:
+            rank, world_size = _distributed()
+        rank, world_size = _integer(rank or 0, "rank"), _integer(1 if world_size is None else world_size, "world_size")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got rank {rank} of {world_size}")
         self.url = url
         self.params = ClipParams.parse(params)
         self.seed = seed
@@ -94,40 +118,64 @@ class ClipDataset(IterableDataset):
         self.depth_dtype = depth_dtype
         self.dataset_name = dataset_name
         self.client_kwargs = dict(client_kwargs or {})
-        self.epoch = 0
+        self.rank, self.world_size = rank, world_size
+        # Shared memory (no lock: one writer, and workers read it once per iteration), so that
+        # DataLoader workers started once still follow set_epoch.
+        self._epoch = multiprocessing.RawValue("q", 0)
+
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch.value)
 
     def set_epoch(self, epoch: int) -> None:
-        if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+        epoch = _integer(epoch, "epoch")
+        if epoch < 0:
             raise ValueError("epoch must be a non-negative integer")
-        self.epoch = epoch
+        self._epoch.value = epoch
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        # To a DataLoader worker being started the shared value itself goes (spawn or forkserver);
+        # to any other pickle (a checkpoint, another framework) its current value.
+        if multiprocessing.context.get_spawning_popen() is None:
+            state["_epoch"] = self.epoch
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        if isinstance(state["_epoch"], int):
+            state["_epoch"] = multiprocessing.RawValue("q", state["_epoch"])
+        self.__dict__.update(state)
 
     def __len__(self) -> int:
+        """Clips this rank yields in an epoch (``clips_per_epoch`` with one rank)."""
         if self.clips_per_epoch is None:
             raise TypeError("an endless ClipDataset (clips_per_epoch=None) has no length")
-        return self.clips_per_epoch
+        return len(range(self.rank, self.clips_per_epoch, self.world_size))
 
     def seed_for(self, index: int, epoch: int | None = None) -> int:
         """The seed of clip ``index`` of ``epoch`` (default: the current epoch)."""
         epoch = self.epoch if epoch is None else epoch
         stride = INFINITE_EPOCH_STRIDE if self.clips_per_epoch is None else self.clips_per_epoch
-        s = self.seed + epoch * stride + index
-        if s > SEED_MAX:
-            raise OverflowError("seed space exhausted: lower the base seed or the epoch")
-        return s
+        counter = epoch * stride + index
+        if counter > SEED_MAX:
+            raise OverflowError("seed space exhausted: lower the epoch")
+        return stream_seed(self.seed, counter)
 
     def indices(self, worker: int = 0, num_workers: int = 1) -> Iterator[int]:
-        """The clip indices of one DataLoader worker in the current epoch."""
+        """The clip indices of one DataLoader worker of this rank in an epoch."""
+        start, step = self.rank + self.world_size * worker, self.world_size * num_workers
         if self.clips_per_epoch is None:
-            return itertools.count(worker, num_workers)
-        return iter(range(worker, self.clips_per_epoch, num_workers))
+            return itertools.count(start, step)
+        return iter(range(start, self.clips_per_epoch, step))
 
     def __iter__(self) -> Iterator[list[dict[str, Any]]]:
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         epoch = self.epoch
         client = Client(self.url, self.token, **self.client_kwargs)
-        pool = ThreadPoolExecutor(max_workers=self.prefetch, thread_name_prefix="clipdataset")
+        pool = _Fetchers(self.prefetch)
         pending: collections.deque[Future] = collections.deque()
+        reupload = threading.Lock()
         try:
             ids = [s if isinstance(s, str) else client.ensure_scene(s) for s in self._scenes]
             todo = self.indices(worker, num_workers)
@@ -137,7 +185,7 @@ class ClipDataset(IterableDataset):
                     i = next(todo, None)
                     if i is None:
                         return
-                    pending.append(pool.submit(self._fetch, client, ids, i, epoch))
+                    pending.append(pool.submit(self._fetch, client, ids, i, epoch, reupload))
 
             fill()
             while pending:
@@ -145,12 +193,17 @@ class ClipDataset(IterableDataset):
                 fill()
                 yield views
         finally:
+            # A loop that ends early (break, an exception, the iterator collected) does not wait
+            # for the requests still in flight: they end their retries and finish in the
+            # background (one attempt each, at most one request timeout); the last thread to
+            # finish closes the connections.
             for f in pending:
                 f.cancel()
-            pool.shutdown(wait=True, cancel_futures=True)
-            client.close()
+            client.stop()
+            pool.shutdown(then=client.close)
 
-    def _fetch(self, client: Client, ids: list[str], index: int, epoch: int) -> list[dict[str, Any]]:
+    def _fetch(self, client: Client, ids: list[str], index: int, epoch: int,
+               reupload: threading.Lock) -> list[dict[str, Any]]:
         k = index % len(ids)
         seed = self.seed_for(index, epoch)
         try:
@@ -159,7 +212,90 @@ class ClipDataset(IterableDataset):
             source = self._scenes[k]
             if isinstance(source, str):
                 raise
-            # Evicted from a server without a store: upload again (same content, same id).
-            ids[k] = client.upload_scene(source)
-            clip = client.clip(ids[k], seed, self.params, depth_dtype=self.depth_dtype)
+            clip = self._reupload_and_fetch(client, ids, k, seed, source, reupload)
         return clip.to_dust3r_views(dataset=self.dataset_name)
+
+    def _reupload_and_fetch(self, client: Client, ids: list[str], k: int, seed: int, source: list[Frame],
+                            reupload: threading.Lock):
+        """The clip of a frame scene the server lost (evicted from a server without a store, or
+        deleted): upload it again (same content, same id) and ask again. Within this process the
+        upload and its clip request go together under one lock, so that this worker's other
+        threads cannot evict the scene in between; other processes still can, hence the
+        attempts, with a jittered pause between them."""
+        jitter = random.Random()
+        for attempt in range(REUPLOAD_ATTEMPTS):
+            with reupload:
+                ids[k] = client.upload_scene(source)
+                try:
+                    return client.clip(ids[k], seed, self.params, depth_dtype=self.depth_dtype)
+                except NotFound:
+                    pass
+            client.pause(0.05 * 2 ** attempt * (0.5 + jitter.random()))
+        raise NotFound(404, "scene_not_found",
+                       f"scene {ids[k]} was evicted again before its clip, {REUPLOAD_ATTEMPTS} times after uploading "
+                       "it: the scenes in use do not fit the server's cache together; give the server a --store "
+                       "or more --cache-bytes, or use fewer scenes at once", "scene_id")
+
+
+class _Fetchers:
+    """A fixed set of daemon threads running submitted calls into futures.
+
+    Not a ``ThreadPoolExecutor``: the interpreter joins its threads at exit, so a DataLoader
+    worker whose loop ended while a request hung would wait out that request before exiting
+    (and the DataLoader its worker). Abandoned requests here end with the process."""
+
+    def __init__(self, threads: int):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._threads = threads
+        self._alive = threads
+        self._lock = threading.Lock()
+        self._then: Callable[[], None] | None = None
+        for i in range(threads):
+            threading.Thread(target=self._run, name=f"clipdataset-{i}", daemon=True).start()
+
+    def submit(self, fn: Callable, *args: Any) -> Future:
+        fut: Future = Future()
+        self._jobs.put((fut, fn, args))
+        return fut
+
+    def shutdown(self, then: Callable[[], None]) -> None:
+        """Let each thread exit after its current call (queued calls not yet started are
+        expected to have been cancelled); the last one to exit calls ``then``."""
+        self._then = then
+        for _ in range(self._threads):
+            self._jobs.put(None)
+
+    def _run(self) -> None:
+        try:
+            while (job := self._jobs.get()) is not None:
+                fut, fn, args = job
+                if not fut.set_running_or_notify_cancel():
+                    continue
+                try:
+                    fut.set_result(fn(*args))
+                except BaseException as e:  # (delivered to the consumer, which re-raises it)
+                    fut.set_exception(e)
+        finally:
+            with self._lock:
+                self._alive -= 1
+                last = self._alive == 0
+            if last and self._then is not None:
+                self._then()
+
+
+def _integer(value: Any, name: str) -> int:
+    """``value`` as an int: Python and NumPy integers, never bool."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got bool")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an integer, got {type(value).__name__}") from None
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size) of an initialised ``torch.distributed`` group, else (0, 1)."""
+    dist = getattr(torch, "distributed", None)
+    if dist is not None and dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1

@@ -97,3 +97,32 @@ def unit_vectors(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndar
     norm = np.linalg.norm(g, axis=-1, keepdims=True)
     # A zero-length Gaussian draw has probability 0 but would give NaN; map it to +z.
     return np.where(norm > 1e-12, g / np.maximum(norm, 1e-12), np.array([0.0, 0.0, 1.0]))
+
+
+_M63 = SEED_MAX  # (2**63 - 1: the mask of a 63-bit seed)
+
+
+def _mix_int(x: int) -> int:
+    """splitmix64 finaliser on a Python int (64-bit wrapping)."""
+    x &= _MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return x ^ (x >> 31)
+
+
+def stream_seed(base: int, counter: int) -> int:
+    """Seed number ``counter`` of the stream of base seed ``base``, both in ``[0, SEED_MAX]``.
+
+    For a fixed base this is a bijection of ``[0, SEED_MAX]`` (additions, odd multiplications and
+    right xor-shifts modulo 2**63 are each invertible), so distinct counters never share a seed;
+    streams of different bases are unrelated permutations, so ``base`` and ``base + 1`` do not
+    overlap as shifted counters would (they meet only by chance, ~n**2 / 2**64 for n seeds).
+    """
+    if not (0 <= base <= SEED_MAX and 0 <= counter <= SEED_MAX):
+        raise ValueError(f"base and counter must be within [0, {SEED_MAX}]")
+    k1 = _mix_int(base) & _M63
+    k2 = _mix_int(base ^ 0x5851F42D4C957F2D) & _M63
+    x = (counter + k1) & _M63
+    x = ((x ^ (x >> 31)) * 0xBF58476D1CE4E5B9) & _M63
+    x = (((x ^ (x >> 27)) + k2) * 0x94D049BB133111EB) & _M63
+    return x ^ (x >> 31)

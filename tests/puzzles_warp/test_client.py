@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import email.utils
 import json
+import threading
 import time
 
 import cv2
@@ -13,7 +14,7 @@ import pytest
 
 from puzzles_warp import Augmentor, ClipParams, codec
 from puzzles_warp import client as client_mod
-from puzzles_warp.client import Client, NotFound, ServiceError, Unavailable
+from puzzles_warp.client import BadResponse, Client, NotFound, ServiceError, Unavailable
 from puzzles_warp.samples import sample_frames
 from puzzles_warp.server.process import ServerProcess
 
@@ -25,7 +26,7 @@ PARAMS = {"num_views": 4, "resolution": [64, 64]}
 @pytest.fixture
 def sleeps(monkeypatch):
     calls: list[float] = []
-    monkeypatch.setattr(client_mod.time, "sleep", lambda s: calls.append(s))
+    monkeypatch.setattr(client_mod.Client, "pause", lambda self, s: calls.append(s))
     return calls
 
 
@@ -106,6 +107,105 @@ def test_client_errors_are_not_retried(sleeps):
         with pytest.raises(NotFound):
             c.scene("b" * 32)
     assert len(calls) == 2 and sleeps == []
+
+
+def test_errors_no_retry_can_mend_are_raised_at_once(sleeps):
+    calls = []
+
+    def local_error(request):
+        calls.append(1)
+        raise httpx.LocalProtocolError("Illegal header value")
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(local_error)) as c:
+        with pytest.raises(httpx.LocalProtocolError):
+            c.healthz()
+    assert len(calls) == 1 and sleeps == []
+    # The usual sources of those errors are refused up front, or mended: a secret file's newline.
+    for url in ("127.0.0.1:8000", "ftp://127.0.0.1:1", None):
+        with pytest.raises(ValueError, match="http://"):
+            Client(url)
+    for token in ("a b", "sec\r\nX-Evil: 1", "s\u00e9cret"):
+        with pytest.raises(ValueError, match="token"):
+            Client("http://127.0.0.1:1", token=token)
+    seen = []
+    with Client("http://127.0.0.1:1", token="secret\n", transport=httpx.MockTransport(
+            lambda r: seen.append(r.headers.get("authorization")) or httpx.Response(200, json={}))) as c:
+        c.healthz()
+    assert seen == ["Bearer secret"]
+
+
+def test_retries_end_within_retry_for_s(monkeypatch):
+    clock = [0.0]
+    waits: list[float] = []
+
+    def pause(self, seconds):
+        waits.append(seconds)
+        clock[0] += seconds
+
+    monkeypatch.setattr(client_mod.Client, "pause", pause)
+    monkeypatch.setattr(client_mod.time, "monotonic", lambda: clock[0])
+
+    def refuse(request):
+        raise httpx.ConnectError("refused", request=request)
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(refuse), retries=1000, retry_for_s=30,
+                backoff_s=1.0, max_backoff_s=4.0) as c:
+        with pytest.raises(httpx.ConnectError):
+            c.healthz()
+    # Backoff 1, 2, 4, 4, ... (x [0.5, 1] jitter): every retry began within the 30 s window, and
+    # the window was used, not a fixed count.
+    assert sum(waits) <= 30 and sum(waits) > 30 - 4 and len(waits) >= 7, waits
+
+
+def test_stop_ends_the_retries_of_other_threads():
+    started = threading.Event()
+
+    def refuse(request):
+        started.set()
+        raise httpx.ConnectError("refused", request=request)
+
+    c = Client("http://127.0.0.1:1", transport=httpx.MockTransport(refuse), backoff_s=2.0, max_backoff_s=5.0)
+    errors: list[BaseException] = []
+    t = threading.Thread(target=lambda: errors.append(pytest.raises(RuntimeError, c.healthz).value))
+    t0 = time.monotonic()
+    t.start()
+    assert started.wait(5)
+    c.close()
+    t.join(5)
+    # It was sleeping a backoff of 1-2 s; the close woke it, and no further attempt was made.
+    assert not t.is_alive() and time.monotonic() - t0 < 1.0 and "stopped" in str(errors[0])
+    with pytest.raises(RuntimeError):
+        c.healthz()
+
+
+@pytest.mark.parametrize("reply", [
+    httpx.Response(200, json={"status": "alive"}),
+    httpx.Response(200, content=b"<html>proxy</html>", headers={"content-type": "text/html"}),
+    httpx.Response(200, content=b"\x00" * 64, headers={"content-type": codec.CLIP_MEDIA_TYPE}),
+], ids=["json", "html", "garbage clip"])
+def test_a_success_that_is_not_a_clip_is_a_bad_response(sleeps, reply):
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: reply)) as c:
+        with pytest.raises(BadResponse) as e:
+            c.clip("a" * 32, 0)
+    assert e.value.status == 200 and e.value.code == "bad_response" and "/v1/scenes/" in e.value.message
+
+
+def test_numpy_integer_seeds_are_seeds(sleeps):
+    seen = []
+
+    def handler(request):
+        seen.append(json.loads(request.content)["seed"])
+        return _err(404, "scene_not_found")
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(handler)) as c:
+        for seed in (np.int64(3), np.uint32(4), 5):
+            with pytest.raises(NotFound):
+                c.clip("a" * 32, seed)
+        with pytest.raises(TypeError):
+            c.clip("a" * 32, True)
+        with pytest.raises(TypeError):
+            c.clip("a" * 32, 1.5)
+    assert seen == [3, 4, 5]
 
 
 def test_retry_after_http_date():

@@ -3,9 +3,13 @@ per worker and epoch so that no two workers (or epochs) make the same clip; torc
 
 from __future__ import annotations
 
+import http.server
 import itertools
+import pickle
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -14,8 +18,11 @@ torch = pytest.importorskip("torch")
 
 from torch.utils.data import DataLoader  # noqa: E402
 
-from puzzles_warp.client import Client  # noqa: E402
+from puzzles_warp import Augmentor, codec  # noqa: E402
+from puzzles_warp import dataset as dataset_mod  # noqa: E402
+from puzzles_warp.client import Client, NotFound  # noqa: E402
 from puzzles_warp.dataset import ClipDataset  # noqa: E402
+from puzzles_warp.rng import stream_seed  # noqa: E402
 from puzzles_warp.samples import sample_frames  # noqa: E402
 from puzzles_warp.server.process import ServerProcess  # noqa: E402
 
@@ -44,7 +51,7 @@ def test_two_workers_split_the_seed_space(server, scenes):
     epoch0 = list(loader)
     assert len(epoch0) == len(ds) == 8
     seeds0 = _seeds(epoch0)
-    assert sorted(seeds0) == [ds.seed_for(i, 0) for i in range(8)] == list(range(1000, 1008))
+    assert sorted(seeds0) == sorted(ds.seed_for(i, 0) for i in range(8))
     ds.set_epoch(1)
     epoch1 = list(DataLoader(ds, batch_size=None, num_workers=2))
     seeds1 = _seeds(epoch1)
@@ -67,7 +74,7 @@ def test_the_set_of_clips_does_not_depend_on_the_number_of_workers(server, scene
     ds = ClipDataset(server.url, scenes, PARAMS, seed=5, clips_per_epoch=4)
     two = {int(v[0]["instance"].split("_")[0]): v for v in DataLoader(ds, batch_size=None, num_workers=2)}
     one = {int(v[0]["instance"].split("_")[0]): v for v in ds}  # in this process, no DataLoader
-    assert sorted(two) == sorted(one) == [5, 6, 7, 8]
+    assert sorted(two) == sorted(one) == sorted(ds.seed_for(i) for i in range(4))
     for s in one:
         assert np.array_equal(two[s][0]["depthmap"].numpy(), one[s][0]["depthmap"])
         assert np.array_equal(two[s][-1]["img"].numpy(), one[s][-1]["img"])
@@ -84,7 +91,7 @@ def test_worker_indices_partition_an_epoch():
         len(endless)
     assert list(itertools.islice(endless.indices(1, 2), 3)) == [1, 3, 5]
     endless.set_epoch(2)
-    assert endless.seed_for(0) == 3 + 2 * 2 ** 40
+    assert endless.seed_for(0) == stream_seed(3, 2 * 2 ** 40)
     with pytest.raises(ValueError):
         ClipDataset("http://127.0.0.1:1", [], seed=0)
     with pytest.raises(ValueError):
@@ -98,14 +105,14 @@ def test_endless_stream_and_reupload_of_a_lost_scene(server, scenes):
     ds = ClipDataset(server.url, [frames], PARAMS, clips_per_epoch=None, prefetch=3)
     it = iter(ds)
     first = [next(it) for _ in range(3)]
-    assert _seeds(first) == [0, 1, 2]
+    assert _seeds(first) == [ds.seed_for(i) for i in range(3)]
     with Client(server.url) as c:
         c.delete_scene(sid)
     # The prefetched clips were fetched before the delete; the next ones find the scene gone,
     # upload it again (same content, same id) and carry on.
     more = [next(it) for _ in range(4)]
     it.close()
-    assert _seeds(more) == [3, 4, 5, 6] and more[-1][0]["label"] == sid
+    assert _seeds(more) == [ds.seed_for(i) for i in range(3, 7)] and more[-1][0]["label"] == sid
 
 
 def test_importing_without_torch_fails_clearly_and_nothing_else_imports_torch():
@@ -121,3 +128,154 @@ def test_importing_without_torch_fails_clearly_and_nothing_else_imports_torch():
          "print('torch' in sys.modules)"],
         capture_output=True, text=True, timeout=120)
     assert clean.returncode == 0 and clean.stdout.strip() == "False", clean.stdout + clean.stderr
+
+
+def test_two_base_seeds_give_unrelated_streams_and_seeds_stay_pinned():
+    # seed=rank (or seed=1 for validation) must not reuse the clips of seed=0, as shifted counters
+    # did (seed 0 of epoch 1 was seed 8 of epoch 0).
+    a = ClipDataset("http://127.0.0.1:1", ["a" * 32], seed=0, clips_per_epoch=500)
+    b = ClipDataset("http://127.0.0.1:1", ["a" * 32], seed=1, clips_per_epoch=500)
+    sa = [a.seed_for(i, e) for e in range(3) for i in range(500)]
+    sb = [b.seed_for(i, e) for e in range(3) for i in range(500)]
+    assert len(set(sa)) == len(sa) == len(set(sb)) and not set(sa) & set(sb)
+    assert all(0 <= s <= 2 ** 63 - 1 for s in sa + sb)
+    # Pinned: a dataset's clips must not change between versions.
+    assert [stream_seed(0, 0), stream_seed(0, 1), stream_seed(7, 10 ** 12)] == [
+        2320643033211589025, 4878959675539535207, 6743393803236228876]
+
+
+def _unshift(y: int, s: int) -> int:
+    x = y
+    for k in range(s, 63, s):
+        x ^= y >> k
+    return x
+
+
+def test_a_base_seeds_stream_is_a_permutation_of_the_seed_space():
+    # Each step of stream_seed is inverted here, so distinct counters can never share a seed.
+    from puzzles_warp import rng
+
+    M = 2 ** 63 - 1
+    inv1, inv2 = pow(0xBF58476D1CE4E5B9, -1, 2 ** 63), pow(0x94D049BB133111EB, -1, 2 ** 63)
+    gen = np.random.default_rng(0)
+    for base in (0, 1, 12345, M):
+        k1 = rng._mix_int(base) & M
+        k2 = rng._mix_int(base ^ 0x5851F42D4C957F2D) & M
+        for counter in [0, 1, M] + [int(c) for c in gen.integers(0, M, 200, dtype=np.int64)]:
+            x = _unshift(stream_seed(base, counter), 31)
+            x = (((x * inv2) & M) - k2) & M
+            x = _unshift((_unshift(x, 27) * inv1) & M, 31)
+            assert (x - k1) & M == counter
+
+
+def test_ranks_and_workers_partition_an_epoch_and_numpy_integers_are_accepted():
+    N, R = 23, 3
+    shards = [ClipDataset("http://127.0.0.1:1", ["a" * 32], seed=np.int64(4), clips_per_epoch=N, rank=np.int64(r),
+                          world_size=R) for r in range(R)]
+    per_rank = []
+    for ds in shards:
+        one = sorted(ds.indices(0, 1))
+        for workers in (2, 3):
+            parts = [list(ds.indices(w, workers)) for w in range(workers)]
+            assert sorted(i for p in parts for i in p) == one  # a rank's clips do not depend on its workers
+        assert len(ds) == len(one)
+        per_rank.append(one)
+    flat = [i for p in per_rank for i in p]
+    assert sorted(flat) == list(range(N)) and len(flat) == len(set(flat))
+    shards[0].set_epoch(np.int64(2))
+    assert shards[0].epoch == 2
+    for bad in (dict(rank=3, world_size=3), dict(rank=-1, world_size=2), dict(rank=0, world_size=0)):
+        with pytest.raises(ValueError):
+            ClipDataset("http://127.0.0.1:1", ["a" * 32], **bad)
+    with pytest.raises(ValueError):
+        shards[0].set_epoch(True)
+
+
+def test_persistent_workers_follow_set_epoch_and_pickles_carry_the_epoch(server, scenes):
+    ds = ClipDataset(server.url, scenes, PARAMS, seed=9, clips_per_epoch=4, prefetch=2)
+    loader = DataLoader(ds, batch_size=None, num_workers=2, persistent_workers=True)
+    seen = []
+    for epoch in range(2):
+        ds.set_epoch(epoch)
+        seen.append(sorted(_seeds(loader)))
+        assert seen[-1] == sorted(ds.seed_for(i, epoch) for i in range(4)), epoch
+    assert not set(seen[0]) & set(seen[1])
+    copy = pickle.loads(pickle.dumps(ds))
+    assert copy.epoch == 1
+    copy.set_epoch(5)
+    assert ds.epoch == 1, "a pickled copy has an epoch of its own"
+
+
+class _HangingServer(http.server.ThreadingHTTPServer):
+    """Answers its first clip request with ``body``, then holds every request for ``hold_s``."""
+
+    daemon_threads = True
+
+    def __init__(self, body: bytes, hold_s: float):
+        self.body, self.hold_s, self.served = body, hold_s, 0
+        server = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):
+                self.rfile.read(int(self.headers.get("content-length", 0)))
+                server.served += 1
+                if server.served > 1:
+                    time.sleep(server.hold_s)
+                self.send_response(200)
+                self.send_header("Content-Type", codec.CLIP_MEDIA_TYPE)
+                self.send_header("Content-Length", str(len(server.body)))
+                self.end_headers()
+                self.wfile.write(server.body)
+
+            def log_message(self, *args):
+                pass
+
+        super().__init__(("127.0.0.1", 0), Handler)
+
+
+def test_a_loop_that_ends_early_does_not_wait_for_requests_in_flight():
+    body = codec.encode_clip(Augmentor("cpu").image_to_clip(sample_frames(1, 24, 32)[0], {"num_views": 1, "resolution": (8, 8)}, 0))
+    srv = _HangingServer(body, hold_s=10.0)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        ds = ClipDataset(f"http://127.0.0.1:{srv.server_address[1]}", ["a" * 32], clips_per_epoch=None, prefetch=3)
+        it = iter(ds)
+        assert len(next(it)) == 1
+        t0 = time.monotonic()
+        it.close()  # what break, an exception or the iterator's collection does
+        assert time.monotonic() - t0 < 2.0  # the other requests hold for 10 s
+    finally:
+        srv.shutdown()
+        srv.server_close()
+
+
+def test_scenes_that_evict_each_other_from_a_small_cache_still_give_every_clip(server, scenes):
+    with Client(server.url) as c:
+        nbytes = max(c.scene(c.upload_scene(s))["device_bytes"] for s in scenes)
+    small = ServerProcess(["--device", "cpu", "--cache-bytes", str(int(nbytes * 1.5))]).start()
+    try:
+        ds = ClipDataset(small.url, scenes, PARAMS, seed=2, clips_per_epoch=10, prefetch=4)
+        got = list(ds)
+        assert sorted(_seeds(got)) == sorted(ds.seed_for(i) for i in range(10))
+    finally:
+        small.close()
+
+
+def test_a_cache_that_never_keeps_the_scene_gives_a_clear_error():
+    class Thrashing:
+        uploads = 0
+
+        def clip(self, *args, **kwargs):
+            raise NotFound(404, "scene_not_found", "gone", "scene_id")
+
+        def upload_scene(self, frames):
+            Thrashing.uploads += 1
+            return "b" * 32
+
+        def pause(self, seconds):
+            pass
+
+    ds = ClipDataset("http://127.0.0.1:1", [sample_frames(1, 24, 32)], clips_per_epoch=1)
+    with pytest.raises(NotFound, match="--store"):
+        ds._fetch(Thrashing(), ["b" * 32], 0, 0, threading.Lock())
+    assert Thrashing.uploads == dataset_mod.REUPLOAD_ATTEMPTS
