@@ -185,9 +185,12 @@ def _default_cpu_threads() -> int:
     env = os.environ.get("PUZZLES_WARP_CPU_THREADS", "").strip()
     if env:
         try:
-            return max(1, int(env))
+            n = int(env)
         except ValueError:
-            raise ValueError(f"PUZZLES_WARP_CPU_THREADS: expected a positive integer, got {env!r}") from None
+            n = 0
+        if n < 1:
+            raise ValueError(f"PUZZLES_WARP_CPU_THREADS: expected a positive integer, got {env!r}")
+        return n
     return usable_cores()
 
 

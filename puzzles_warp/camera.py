@@ -218,7 +218,7 @@ def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
     K = np.asarray(K)
     if K.shape != (3, 3):
         raise InputError(f"K must have shape (3, 3), got {K.shape}", field)
-    if not np.issubdtype(K.dtype, np.number):
+    if not _real(K.dtype):
         raise InputError(f"K must be numeric, got dtype {K.dtype}", field)
     K = K.astype(np.float64)
     if not np.all(np.isfinite(K)):
@@ -236,6 +236,11 @@ def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
     return K.astype(np.float32)
 
 
+def _real(dtype: np.dtype) -> bool:
+    """Integer or floating point (complex would lose its imaginary part, silently, to float)."""
+    return np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)
+
+
 def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     """Check a rigid 4x4 camera-to-world pose and return it as float32 with an exact rotation.
 
@@ -248,7 +253,7 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     T = np.asarray(T)
     if T.shape != (4, 4):
         raise InputError(f"camera_pose must have shape (4, 4), got {T.shape}", field)
-    if not np.issubdtype(T.dtype, np.number):
+    if not _real(T.dtype):
         raise InputError(f"camera_pose must be numeric, got dtype {T.dtype}", field)
     T = T.astype(np.float64)
     if not np.all(np.isfinite(T)):
@@ -267,6 +272,7 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     if np.linalg.det(R) < 0:
         raise InputError("camera_pose rotation is a reflection (det < 0)", field)
     out = T.copy()
+    out[3] = (0.0, 0.0, 0.0, 1.0)  # (within 1e-6 of it: exactly it, so that inverses stay rigid)
     # Already orthonormal to float32 precision: keep the bits, so validation is idempotent (a
     # frame validated twice, e.g. after an encode/decode round trip, hashes and renders the same).
     if dev > FLOAT32_ORTHONORMAL:

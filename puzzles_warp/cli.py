@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -88,8 +89,8 @@ def read_depth(path: str, depth_scale: float) -> np.ndarray:
             d = np.load(str(p), allow_pickle=False)
         except (ValueError, OSError) as e:
             raise CliError(f"{path}: not a readable .npy array ({e})") from None
-        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
-            raise CliError(f"{path}: depth .npy must be a 2-D numeric array, got {d.dtype} {d.shape}")
+        if d.ndim != 2 or not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+            raise CliError(f"{path}: depth .npy must be a 2-D integer or float array, got {d.dtype} {d.shape}")
         # Integer arrays hold raw sensor units like a 16-bit PNG; float arrays are already in units.
         return d.astype(np.float32) / np.float32(depth_scale) if np.issubdtype(d.dtype, np.integer) else d.astype(np.float32)
     raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
@@ -142,11 +143,16 @@ def _params(args) -> "ClipParams":
     data = {}
     if getattr(args, "params", None):
         try:
-            data = json.loads(Path(args.params).read_text())
-        except (OSError, json.JSONDecodeError) as e:
+            data = json.loads(Path(args.params).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:  # (JSONDecodeError and UnicodeDecodeError are ValueErrors)
             raise CliError(f"{args.params}: cannot read parameters JSON ({e})") from None
-    data["num_views"] = args.views
-    data["resolution"] = list(args.size)
+        if not isinstance(data, dict):
+            raise CliError(f"{args.params}: parameters JSON must be an object, got {type(data).__name__}")
+    # The flags win over the file when given; the file over the flags' defaults.
+    if args.views is not None or "num_views" not in data:
+        data["num_views"] = 8 if args.views is None else args.views
+    if args.size is not None or "resolution" not in data:
+        data["resolution"] = [224, 224] if args.size is None else list(args.size)
     return ClipParams.parse(data)
 
 
@@ -186,8 +192,8 @@ def cmd_augment(args) -> int:
         raise CliError(f"got {n} --rgb files but {len(args.pose)} --pose files")
     if n > 1 and not args.pose:
         raise CliError("several frames need a --pose file each")
-    if args.depth_scale <= 0:
-        raise CliError("--depth-scale must be positive")
+    if not (math.isfinite(args.depth_scale) and args.depth_scale > 0):
+        raise CliError("--depth-scale must be a positive finite number")
     K = np.array([[args.fx, 0, args.cx], [0, args.fy, args.cy], [0, 0, 1]], dtype=np.float64)
     frames = []
     for i in range(n):
@@ -265,8 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def clip_options(p):
-        p.add_argument("--views", type=int, default=8, help="views per clip (default 8)")
-        p.add_argument("--size", type=_size, default=(224, 224), help="view size WIDTHxHEIGHT (default 224x224)")
+        p.add_argument("--views", type=int, default=None, help="views per clip (default: --params' num_views, else 8)")
+        p.add_argument("--size", type=_size, default=None,
+                       help="view size WIDTHxHEIGHT (default: --params' resolution, else 224x224)")
         p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
         p.add_argument("--params", help="JSON file with further ClipParams fields")
         p.add_argument("--device", default="auto", help="auto (first CUDA device, else cpu), cpu, cuda:0, ...")

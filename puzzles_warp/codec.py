@@ -132,11 +132,27 @@ def decode_clip(data: bytes) -> Clip:
     for name in ("rgb", "depth", "K", "camera_pose"):
         if name not in tensors:
             raise InputError(f"clip body lacks tensor {name!r}", name)
-    depth = tensors["depth"].astype(np.float32)
+    depth = tensors["depth"]
+    if depth.ndim != 3 or depth.dtype not in (np.float32, np.float16):
+        raise InputError(f"depth must be float32 or float16 [M, H, W], got {depth.dtype} {list(depth.shape)}", "depth")
+    M, H, W = depth.shape
+    expected = {"rgb": ((M, H, W, 3), (np.uint8,)), "K": ((M, 3, 3), (np.float32, np.float64)),
+                "camera_pose": ((M, 4, 4), (np.float32, np.float64)), "valid": ((M, H, W), (np.bool_, np.uint8)),
+                "pts3d": ((M, H, W, 3), (np.float32,))}
+    for name, (shape, dtypes) in expected.items():
+        t = tensors.get(name)
+        if t is not None and (t.shape != shape or t.dtype not in dtypes):
+            raise InputError(f"{name} must be {np.dtype(dtypes[0])} {list(shape)} beside depth {list(depth.shape)}, "
+                             f"got {t.dtype} {list(t.shape)}", name)
+    depth = depth.astype(np.float32)
     valid = tensors["valid"].astype(bool) if "valid" in tensors else depth > 0
-    clip_meta = json.loads(meta.get("clip", "{}"))
-    views_meta = json.loads(meta.get("views", "[]"))
-    M = depth.shape[0]
+    try:
+        clip_meta = json.loads(meta.get("clip", "{}"))
+        views_meta = json.loads(meta.get("views", "[]"))
+    except (TypeError, ValueError) as e:
+        raise InputError(f"clip body metadata is not JSON ({e})", "body") from None
+    if not isinstance(clip_meta, dict) or not isinstance(views_meta, list):
+        raise InputError("clip body metadata: 'clip' must be an object and 'views' a list", "body")
     if len(views_meta) != M:
         views_meta = [{} for _ in range(M)]
     views = []
@@ -147,7 +163,7 @@ def decode_clip(data: bytes) -> Clip:
             valid=valid[i],
             K=tensors["K"][i].astype(np.float32),
             camera_pose=tensors["camera_pose"][i].astype(np.float32),
-            meta=views_meta[i],
+            meta=views_meta[i] if isinstance(views_meta[i], dict) else {},
         )
         if "pts3d" in tensors:
             v._pts3d = tensors["pts3d"][i].astype(np.float32)
@@ -161,9 +177,13 @@ def encode_frames(frames: Sequence[Frame], *, depth_dtype: str = "float32") -> b
     check_frames(frames)
     if depth_dtype not in DEPTH_DTYPES:
         raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
+    depth = np.stack([f.depth for f in frames])
+    if depth_dtype == "float16" and depth.size and float(depth.max()) > float(np.finfo(np.float16).max):
+        raise InputError(f"depth up to {float(depth.max()):.6g} does not fit float16 (max 65504): send float32",
+                         "depth_dtype")
     tensors = {
         "rgb": np.stack([f.rgb for f in frames]),
-        "depth": np.stack([f.depth for f in frames]).astype(DEPTH_DTYPES[depth_dtype]),
+        "depth": depth.astype(DEPTH_DTYPES[depth_dtype]),
         "K": np.stack([f.K for f in frames]).astype(np.float32),
     }
     if all(f.camera_pose is not None for f in frames):

@@ -12,7 +12,9 @@ Documented behaviour where the paper is silent (the reference crashes on some of
 
 * one frame: ``[0]``;
 * no valid frame (all isolated, or N >= 2 with nothing above eta): the single frame with the largest
-  overlap with any other frame (ties: lowest index), i.e. ``[0]`` when all overlaps are 0;
+  overlap with any other frame (ties: lowest index), i.e. ``[0]`` when all overlaps are 0; frames
+  named ``empty`` (no valid depth) only when every frame is;
+* the seed is in its own cover set whatever the diagonal holds;
 * seed ties: the candidate with the largest summed overlap over its cover set, then the lowest index;
 * all frames redundant: only the lowest-index frame of the cover set survives pruning;
 * order: frame order when every consecutive pair of kept frames overlaps (``max(O_ij, O_ji) > eta``),
@@ -29,7 +31,10 @@ from .errors import InputError
 
 
 def _check(O: np.ndarray) -> np.ndarray:
-    O = np.asarray(O, dtype=np.float64)
+    try:
+        O = np.asarray(O, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("overlap matrix must be a numeric [N, N] array", "overlap") from None
     if O.ndim != 2 or O.shape[0] != O.shape[1]:
         raise InputError(f"overlap matrix must be square [N, N], got shape {O.shape}", "overlap")
     if O.shape[0] == 0:
@@ -39,7 +44,17 @@ def _check(O: np.ndarray) -> np.ndarray:
     return O
 
 
-def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: float = 0.7) -> list[int]:
+def _threshold(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{name} must be a number, got {type(value).__name__}", name)
+    value = float(value)
+    if not 0.0 <= value <= 1.0:
+        raise InputError(f"{name} must lie within [0, 1], got {value}", name)
+    return value
+
+
+def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: float = 0.7,
+                     empty: np.ndarray | None = None) -> list[int]:
     """Keyframes of a clip, ordered so that consecutive keyframes overlap (see module docstring).
 
     Args:
@@ -47,12 +62,23 @@ def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: flo
         eta: validity threshold (paper: 0.1).
         tau: cover-set threshold (paper: 0.2).
         rho: redundancy threshold (paper: 0.7).
+        empty: ``[N]`` bool, frames without valid depth: the fallback for a matrix without valid
+            frames picks one of them only when all are empty.
 
     Returns:
         Ordered frame indices, never empty.
+
+    Raises:
+        InputError: a matrix that is not square, empty, or has entries outside [0, 1]; thresholds
+            that are not numbers in [0, 1].
     """
     O = _check(O)
+    eta, tau, rho = _threshold(eta, "eta"), _threshold(tau, "tau"), _threshold(rho, "rho")
     N = O.shape[0]
+    if empty is not None:
+        empty = np.asarray(empty, dtype=bool)
+        if empty.shape != (N,):
+            raise InputError(f"empty must have shape ({N},), got {empty.shape}", "empty")
     if N == 1:
         return [0]
     off = O.copy()
@@ -60,9 +86,12 @@ def select_keyframes(O: np.ndarray, eta: float = 0.1, tau: float = 0.2, rho: flo
     best_other = off.max(axis=1)
     valid = np.flatnonzero(best_other > eta)
     if len(valid) == 0:
+        if empty is not None and not empty.all():
+            best_other = np.where(empty, -np.inf, best_other)
         return [int(np.argmax(best_other))]
     sub = O[np.ix_(valid, valid)]
     cover = sub >= tau
+    np.fill_diagonal(cover, True)  # (O[S, S] is 1 in an overlap matrix; a hand-made one may differ)
     counts = cover.sum(axis=1)
     sums = np.where(cover, sub, 0.0).sum(axis=1)
     # Lexicographic argmax over (count, summed overlap, -index): np.lexsort sorts ascending by the

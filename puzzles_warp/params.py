@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import InputError
 
+MAX_VIEW_PIXELS = 1 << 24
+"""Largest ``H x W`` of an output view: per-view pixel counts are float32 sums, exact up to 2**24."""
+
 Prob = Annotated[float, Field(ge=0.0, le=1.0)]
 Positive = Annotated[float, Field(gt=0.0, le=1.0e3)]
 BoxScale = Annotated[float, Field(ge=0.01, le=1.0e3)]
@@ -31,7 +34,8 @@ class ClipParams(BaseModel):
     """Number of views M in the clip (always exactly this many)."""
 
     resolution: tuple[Annotated[int, Field(ge=1, le=8192)], Annotated[int, Field(ge=1, le=8192)]] = (224, 224)
-    """Output size ``(H, W)`` of every view; boxes take this aspect ratio."""
+    """Output size ``(H, W)`` of every view; boxes take this aspect ratio. At most
+    :data:`MAX_VIEW_PIXELS` pixels a view (the kernels' per-view counts are exact float32 sums)."""
 
     # --- ordered overlapping patches (paper 3.1) ----------------------------------------------
     box_scale: tuple[BoxScale, BoxScale] = (0.3, 0.9)
@@ -160,6 +164,13 @@ class ClipParams(BaseModel):
         lo, hi = value
         if lo > hi:
             raise ValueError(f"lower bound {lo} exceeds upper bound {hi}")
+        return value
+
+    @field_validator("resolution")
+    @classmethod
+    def _view_pixels(cls, value: tuple[int, int]) -> tuple[int, int]:
+        if value[0] * value[1] > MAX_VIEW_PIXELS:
+            raise ValueError(f"{value[0]}x{value[1]} is {value[0] * value[1]} pixels a view, over 2**24 = {MAX_VIEW_PIXELS}")
         return value
 
     @field_validator("box_scale")

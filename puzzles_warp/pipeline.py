@@ -54,6 +54,10 @@ class _Spec:
     groups: list[tuple[int, int]]
     union: bool
     meta: dict = field(default_factory=dict)
+    own_frame: bool = False
+    """An Image-to-Clips clip of a call's frame list: its views report ``source_frame`` 0 (its one
+    frame), not the frame's place among the call's distinct frames, so that a clip's metadata does
+    not depend on what else shared its batch."""
 
 
 class Augmentor:
@@ -83,19 +87,20 @@ class Augmentor:
         return self.image_to_clips([frame], params, [seed])[0]
 
     def image_to_clips(
-        self, frames: Sequence[Frame | Scene] | Scene, params: ClipParams | dict | None = None, seeds: Sequence[int] = (0,)
+        self, frames: Sequence[Frame | Scene] | Frame | Scene, params: ClipParams | dict | None = None, seeds: Sequence[int] = (0,)
     ) -> list[Clip]:
         """Many Image-to-Clips clips in one set of launches.
 
         Args:
-            frames: one frame per clip (``len(frames) == len(seeds)``; frames may repeat), or a
-                single-frame ``Scene`` / a one-element list used for every seed.
+            frames: one frame per clip (``len(frames) == len(seeds)``; frames may repeat, and
+                must share one size), or a frame, a single-frame ``Scene`` or a one-element list
+                used for every seed.
             params: shared clip parameters.
             seeds: one seed per clip.
         """
         params = ClipParams.parse(params)
-        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
-        if isinstance(frames, Scene):
+        seeds = _check_seeds(seeds)
+        if isinstance(frames, (Scene, Frame)):
             frames = [frames]
         frames = list(frames)
         if len(frames) == 1 and len(seeds) != 1:
@@ -114,7 +119,7 @@ class Augmentor:
     def clips_to_clips_many(self, frames: Sequence[Frame] | Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> list[Clip]:
         """Several Clips-to-Clips clips of one scene (different seeds) in one set of launches."""
         params = ClipParams.parse(params)
-        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        seeds = _check_seeds(seeds)
         scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
         return self._video_batch(scene, params, seeds).clips()
 
@@ -124,13 +129,15 @@ class Augmentor:
             index = [0] * len(seeds)
         else:
             scene, index = self._scene_of(frames)
-        specs = [_Spec(seed=s, groups=[(i, params.num_views)], union=False) for s, i in zip(seeds, index)]
+        specs = [_Spec(seed=s, groups=[(i, params.num_views)], union=False, meta={"num_source_frames": 1},
+                       own_frame=True) for s, i in zip(seeds, index)]
         return self._synthesize(scene, params, specs, "image_to_clips")
 
     def _video_batch(self, scene: Scene, params: ClipParams, seeds: list[int]) -> ClipBatch:
+        _require_poses(scene, "Clips-to-Clips")
         stride = params.overlap_stride or max(1, int(0.01 * min(scene.height, scene.width)))
         O = scene.overlap_matrix(params.overlap_depth_threshold, stride)
-        keys_all = select_keyframes(O, params.eta, params.tau, params.rho)
+        keys_all = select_keyframes(O, params.eta, params.tau, params.rho, empty=scene.empty)
         keys = subsample_keys(keys_all, params.num_views)
         specs = []
         splits = rng.uniform(rng.clip_keys(seeds), rng.GROUP_SPLIT, len(keys)) if seeds else []
@@ -172,7 +179,7 @@ class Augmentor:
         if not isinstance(scene, Scene):
             raise InputError(f"render_batch takes a Scene, got {type(scene).__name__}", "scene")
         params = ClipParams.parse(params)
-        seeds = [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        seeds = _check_seeds(seeds)
         if scene.num_frames == 1:
             return self._image_batch([scene], params, seeds)
         return self._video_batch(scene, params, seeds)
@@ -180,6 +187,7 @@ class Augmentor:
     def overlap_matrix(self, frames: Sequence[Frame] | Scene, depth_threshold: float | None = None, stride: int = 1) -> np.ndarray:
         """Overlap matrix (paper eq. 9) of posed frames: float32 ``[N, N]``, diagonal 1."""
         scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
+        _require_poses(scene, "the overlap matrix")
         return scene.overlap_matrix(depth_threshold, stride).copy()
 
     @staticmethod
@@ -211,6 +219,21 @@ class Augmentor:
             return ClipBatch.empty(self.device, params.resolution, mode)
         plan = _Plan.build(scene, params, specs)
         return ClipBatch(plan, plan.render_all(self.device), mode, self.pool)
+
+
+def _require_poses(scene: Scene, what: str) -> None:
+    """Frames related by their poses need them: unposed frames would all sit at the origin."""
+    if scene.num_frames > 1:
+        for i, f in enumerate(scene.frames):
+            if f.camera_pose is None:
+                raise InputError(f"{what} of several frames needs a camera_pose in each; frames[{i}] has none",
+                                 f"frames[{i}].camera_pose")
+
+
+def _check_seeds(seeds: Any) -> list[int]:
+    if isinstance(seeds, (str, bytes)) or not hasattr(seeds, "__iter__"):
+        raise InputError(f"seeds must be a sequence of integers, got {type(seeds).__name__}", "seeds")
+    return [_check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
 
 
 def _check_seed(seed: Any, field_name: str) -> int:
@@ -384,7 +407,7 @@ class _Plan:
     def _needs_render(self) -> np.ndarray:
         """Views from another centre than their source's (rotated, or dollied) are rendered; the
         others are exact homographies of the source."""
-        return self.rotated | (self.fixed & (np.abs(self.dolly) > 1e-6 * self.s_depth.max(axis=1, initial=1.0)))
+        return self.rotated | (self.fixed & (np.abs(self.dolly) > 1e-6 * self.s_depth.max(axis=1, initial=0.0)))
 
     def _rotate(self, r_idx: np.ndarray) -> None:
         params = self.params
@@ -716,7 +739,8 @@ class _Plan:
         # Convert every per-view array to Python lists once: a loop of float() calls per field
         # and view costs more than the rest of the host work on large batches.
         L = {
-            "index": self.m_of.tolist(), "frame": self.frame_of.tolist(), "box": self.boxes.tolist(),
+            "index": self.m_of.tolist(), "box": self.boxes.tolist(),
+            "frame": np.where(np.array([s.own_frame for s in self.specs])[self.clip_of], 0, self.frame_of).tolist(),
             "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(), "iou_range": self.iou_range.tolist(),
             "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(), "fixed": self.fixed.tolist(),
             "dolly": self.dolly.tolist(), "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(),

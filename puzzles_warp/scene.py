@@ -14,6 +14,7 @@ import numpy as np
 import warp as wp
 
 from . import kernels
+from .errors import InputError
 from .patches import valid_sat
 from .types import Frame, check_frames
 
@@ -32,6 +33,7 @@ class Scene:
             pixels (a half-resolution cloud).
         row_start: ``[N, 2, H + 1]`` int64: ``row_start[i, s, r]`` is the first point of frame i's
             segment s (0: the half-resolution prefix, 1: the rest) whose pixel row is >= r.
+        empty: ``[N]`` bool, frames without a valid depth pixel.
         depth_range: ``[N, 2]`` float64 smallest and largest valid depth of each frame.
         frustum: ``[N, 8, 3]`` float64 world corners of each frame's frustum between those depths.
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
@@ -52,6 +54,7 @@ class Scene:
         self.K = np.stack([f.K for f in frames]).astype(np.float32)
         self.pose = np.stack([f.pose for f in frames]).astype(np.float32)
         self.valid = self.depth > 0
+        self.empty = ~self.valid.any(axis=(1, 2))
         self.sats = np.stack([valid_sat(v) for v in self.valid])
 
         self.d_rgb = wp.array(self.rgb, dtype=wp.vec3ub, device=dev)
@@ -120,11 +123,22 @@ class Scene:
         return n * (3 + 4 + 12 + 32) + self.num_points * (12 + 12 + 3 + 4 + 4) + self.num_frames * (36 + 64)
 
     def overlap_matrix(self, depth_threshold: float | None, stride: int = 1) -> np.ndarray:
-        """Overlap matrix of the scene's frames (cached per threshold and stride)."""
+        """Overlap matrix of the scene's frames (cached per threshold and stride; read-only, since
+        later clips of the scene read the cached array)."""
+        if depth_threshold is not None:
+            if isinstance(depth_threshold, bool) or not isinstance(depth_threshold, (int, float, np.integer, np.floating)):
+                raise InputError(f"depth_threshold must be a number or None, got {type(depth_threshold).__name__}",
+                                 "depth_threshold")
+            if not (np.isfinite(depth_threshold) and depth_threshold > 0):
+                raise InputError(f"depth_threshold must be positive and finite, got {depth_threshold}", "depth_threshold")
+        if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+            raise InputError(f"stride must be a positive integer, got {stride!r}", "stride")
         key = (None if depth_threshold is None else float(depth_threshold), int(stride))
         if key not in self._overlap_cache:
             O = kernels.overlap_matrix(
                 self.d_depth, self.d_K, self.d_pose, depth_threshold, stride=stride, device=self.device
             )
-            self._overlap_cache[key] = np.asarray(O.numpy() if isinstance(O, wp.array) else O, dtype=np.float32)
+            O = np.array(O.numpy() if isinstance(O, wp.array) else O, dtype=np.float32)
+            O.flags.writeable = False
+            self._overlap_cache[key] = O
         return self._overlap_cache[key]

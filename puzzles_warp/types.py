@@ -42,6 +42,8 @@ class Frame:
             (rotation orthonormal within 1e-3, det +1; it is then projected exactly onto SO(3)), with
             a translation within ``1e6`` depth units of the origin.
 
+    The frame holds read-only copies of its arrays (depth as float32, K and the pose as float32).
+
     Raises:
         InputError: with a message and the offending field for any violation.
     """
@@ -77,7 +79,13 @@ class Frame:
         depth[~((depth > 0) & (depth <= MAX_DEPTH))] = 0.0  # (NaN fails both tests; inf the second)
         K = validate_intrinsics(self.K, "K")
         pose = None if self.camera_pose is None else validate_pose(self.camera_pose, "camera_pose")
-        object.__setattr__(self, "rgb", np.ascontiguousarray(rgb))
+        # Copies of the caller's arrays, read-only: a loader that decodes into one reused buffer
+        # must not change frames already made, and a frame's content (its scene id) is fixed.
+        rgb = np.array(rgb, order="C", copy=True)
+        for a in (rgb, depth, K, pose):
+            if a is not None:
+                a.flags.writeable = False
+        object.__setattr__(self, "rgb", rgb)
         object.__setattr__(self, "depth", depth)
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "camera_pose", pose)

@@ -164,3 +164,14 @@ def test_a_forked_child_gets_its_own_pool(threads):
     finally:
         if p.is_alive():
             p.kill()
+
+
+@pytest.mark.parametrize("value", ["abc", "0", "-3", "1.5"])
+def test_cpu_threads_from_the_environment_must_be_positive_integers(monkeypatch, value):
+    from puzzles_warp.kernels import _common
+
+    monkeypatch.setenv("PUZZLES_WARP_CPU_THREADS", value)
+    with pytest.raises(ValueError, match="PUZZLES_WARP_CPU_THREADS"):
+        _common._default_cpu_threads()
+    monkeypatch.setenv("PUZZLES_WARP_CPU_THREADS", "3")
+    assert _common._default_cpu_threads() == 3

@@ -345,3 +345,15 @@ def test_validate_intrinsics_rejects(K, words):
         validate_intrinsics(np.asarray(K), field="frames[0].K")
     assert words in ei.value.message
     assert ei.value.field == "frames[0].K"
+
+
+def test_complex_cameras_are_refused_and_a_pose_last_row_is_made_exact():
+    # Complex values would lose their imaginary part to float without an error.
+    K = np.array([[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]])
+    with pytest.raises(InputError, match="numeric"):
+        validate_intrinsics(K.astype(np.complex128))
+    with pytest.raises(InputError, match="numeric"):
+        validate_pose(np.eye(4, dtype=np.complex64))
+    T = np.eye(4)
+    T[3] = [9e-7, 0, 0, 1 + 5e-7]
+    assert validate_pose(T)[3].tolist() == [0.0, 0.0, 0.0, 1.0]

@@ -237,6 +237,32 @@ def test_augment_params_file(tmp_path, files, capsys):
     assert all(v.meta["calibration"] == "varying" and v.meta["rotation"] is None for v in clip.views)
 
 
+def test_params_file_sets_views_and_size_unless_the_flags_do(tmp_path, files, capsys):
+    p = tmp_path / "params.json"
+    p.write_text('{"num_views": 2, "resolution": [24, 40], "rotation_prob": 0.0}')
+    base = ["augment", "--rgb", files["rgb0"], "--depth", files["depth0"], *files["intrinsics"], "--params", str(p)]
+    rc, _, err = run_main(base + ["-o", str(tmp_path / "a")], capsys)
+    assert rc == 0, err
+    check_outputs(tmp_path / "a", 2, hw=(24, 40))
+    rc, _, err = run_main(base + ["-o", str(tmp_path / "b"), "--views", "3", "--size", "32x16"], capsys)
+    assert rc == 0, err
+    check_outputs(tmp_path / "b", 3, hw=(16, 32))
+
+
+@pytest.mark.parametrize("content, words", [
+    (b'[1, 2]', "must be an object, got list"),
+    (b'"fast"', "must be an object, got str"),
+    (b'{"num_views": "\xff"}', "cannot read parameters JSON"),
+    (b'{"num_views": ', "cannot read parameters JSON"),
+])
+def test_error_bad_params_file(tmp_path, files, capsys, content, words):
+    p = tmp_path / "params.json"
+    p.write_bytes(content)
+    rc, _, err = run_main(["augment", "--rgb", files["rgb0"], "--depth", files["depth0"], *files["intrinsics"],
+                           "--params", str(p), "-o", str(tmp_path / "o"), *SMALL], capsys)
+    assert_one_error_line(rc, err, words)
+
+
 # --------------------------------------------------------------------------------------------------
 # errors: one line, exit status 2
 # --------------------------------------------------------------------------------------------------
@@ -277,7 +303,9 @@ def test_error_mismatched_sizes(tmp_path, files, capsys):
         (["--rgb", "{rgb0}", "{rgb1}", "--depth", "{depth0}"], "2 --rgb files but 1 --depth"),
         (["--rgb", "{rgb0}", "{rgb1}", "--depth", "{depth0}", "{depth1}"], "several frames need a --pose"),
         (["--rgb", "{rgb0}", "--depth", "{depth0}", "--pose", "{pose0}", "{pose1}"], "1 --rgb files but 2 --pose"),
-        (["--rgb", "{rgb0}", "--depth", "{depth0}", "--depth-scale", "0"], "--depth-scale must be positive"),
+        (["--rgb", "{rgb0}", "--depth", "{depth0}", "--depth-scale", "0"], "--depth-scale must be a positive finite"),
+        (["--rgb", "{rgb0}", "--depth", "{depth0}", "--depth-scale", "nan"], "--depth-scale must be a positive finite"),
+        (["--rgb", "{rgb0}", "--depth", "{depth0}", "--depth-scale", "inf"], "--depth-scale must be a positive finite"),
         (["--rgb", "{rgb0}", "--depth", "{depth0}", "--views", "0"], "num_views"),
         (["--rgb", "{rgb0}", "--depth", "{depth0}", "--seed", "-1"], "seed"),
         (["--rgb", "{rgb0}", "--depth", "{depth0}", "--fx", "-5"], "frame 0: K must have positive focal"),

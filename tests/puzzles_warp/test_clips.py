@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from puzzles_warp import Augmentor, ClipParams
+from puzzles_warp import Augmentor, ClipParams, Frame
+from puzzles_warp.errors import InputError
 from puzzles_warp.kernels import reference as ref
 from puzzles_warp.samples import sample_frames
 
@@ -140,3 +141,37 @@ def test_dust3r_views_collate(aug, orbit):
     for key in ("depthmap", "camera_intrinsics", "camera_pose", "pts3d"):
         assert batch[0][key].dtype == torch.float32
     assert batch[0]["true_shape"].dtype == torch.int32 and batch[0]["valid_mask"].dtype == torch.bool
+
+
+def test_several_unposed_frames_are_refused(aug, orbit):
+    # Without poses the frames would all sit at the origin and fuse into one wrong cloud.
+    unposed = [Frame(rgb=f.rgb, depth=f.depth, K=f.K) for f in orbit[:2]]
+    for frames, where in ((unposed, 0), ([orbit[0], unposed[1]], 1)):
+        with pytest.raises(InputError) as e:
+            aug.clips_to_clips(frames, ClipParams(num_views=2, resolution=(16, 16)))
+        assert e.value.field == f"frames[{where}].camera_pose"
+        with pytest.raises(InputError):
+            aug.overlap_matrix(frames)
+    # Image-to-Clips of independent unposed frames is fine.
+    assert len(aug.image_to_clips(unposed, ClipParams(num_views=2, resolution=(16, 16)), [0, 1])) == 2
+
+
+def test_an_empty_first_frame_is_not_the_fallback_keyframe(aug, orbit, check_view):
+    empty = Frame(rgb=orbit[0].rgb, depth=np.zeros_like(orbit[0].depth), K=orbit[0].K, camera_pose=orbit[0].pose)
+    far = orbit[2]  # (the overlap matrix of the pair is the identity: no valid frame)
+    clip = aug.clips_to_clips([empty, far], ClipParams(num_views=3, resolution=(24, 24)), seed=0)
+    assert clip.meta["keyframes"] == [1]
+    assert all(v.valid.any() for v in clip.views)
+    for v in clip.views:
+        check_view(v, [empty, far])
+
+
+def test_the_cached_overlap_matrix_cannot_be_edited_and_its_arguments_are_checked(aug, orbit):
+    scene = aug.scene(orbit)
+    O = scene.overlap_matrix(0.1, 4)
+    with pytest.raises(ValueError):
+        O[0, 1] = 0.0
+    for kwargs in (dict(depth_threshold="0.1"), dict(depth_threshold=True), dict(depth_threshold=-1.0),
+                   dict(stride=None), dict(stride=0)):
+        with pytest.raises(InputError):
+            aug.overlap_matrix(scene, **{"depth_threshold": 0.1, **kwargs})

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import safetensors.numpy as stn
 
+from puzzles_warp import Augmentor, codec
 from puzzles_warp.codec import (
     decode_clip,
     decode_frames,
@@ -17,6 +18,7 @@ from puzzles_warp.codec import (
     scene_id,
 )
 from puzzles_warp.errors import InputError
+from puzzles_warp.samples import sample_frames
 from puzzles_warp.types import Clip, Frame, View
 
 H, W = 12, 16
@@ -428,3 +430,31 @@ def test_clip_bodies_are_byte_identical_and_strided_sources_ok(rng):
     back = stn.load(body)
     np.testing.assert_array_equal(back["x"], base[:, ::2])
     np.testing.assert_array_equal(back["y"], base.astype(np.float16))
+
+
+def test_frames_beyond_float16_are_refused_not_made_inf():
+    f = sample_frames(1, 12, 16)[0]
+    far = Frame(rgb=f.rgb, depth=np.where(f.depth > 0, 70000.0, 0.0).astype(np.float32), K=f.K, camera_pose=f.pose)
+    with pytest.raises(InputError) as e:
+        codec.encode_frames([far], depth_dtype="float16")
+    assert e.value.field == "depth_dtype"
+    assert codec.decode_frames(codec.encode_frames([far]))[0].valid.sum() == far.valid.sum()
+
+
+def test_decode_clip_checks_shapes_and_metadata():
+    clip = Augmentor("cpu").image_to_clip(sample_frames(1, 24, 32)[0], {"num_views": 2, "resolution": (8, 8)}, 0)
+    t = {k: np.ascontiguousarray(v) for k, v in clip.stacked().items() if k != "valid"}
+    meta = {"format": "puzzles-warp.clip", "version": codec.WIRE_VERSION, "clip": "{}", "views": "[]"}
+    bad = [
+        (dict(t, K=np.zeros((6, 3), np.float32)), meta, "K"),
+        (dict(t, depth=t["depth"].reshape(-1)), meta, "depth"),
+        (dict(t, rgb=t["rgb"][:1]), meta, "rgb"),
+        (dict(t, camera_pose=t["camera_pose"].astype(np.int32)), meta, "camera_pose"),
+        (t, dict(meta, clip="{not json"), "body"),
+        (t, dict(meta, views='{"a": 1}'), "body"),
+    ]
+    for tensors, md, field in bad:
+        with pytest.raises(InputError) as e:
+            codec.decode_clip(stn.save(tensors, metadata=md))
+        assert e.value.field == field, (field, e.value)
+    assert len(codec.decode_clip(stn.save(t, metadata=meta))) == 2

@@ -264,3 +264,24 @@ def test_subsample_keys(length, num_views):
         # Evenly spaced: gaps differ by at most one position.
         gaps = np.diff(pos)
         assert gaps.max() - gaps.min() <= 1
+
+
+def test_never_empty_and_thresholds_checked():
+    # A hand-made matrix whose diagonal is below tau: the seed still covers itself.
+    assert select_keyframes(np.full((3, 3), 0.15)) == [0]
+    for name, bad in (("eta", np.nan), ("tau", 5.0), ("rho", -0.1), ("eta", "0.1"), ("tau", True)):
+        with pytest.raises(InputError) as e:
+            select_keyframes(np.eye(2), **{name: bad})
+        assert e.value.field == name
+    with pytest.raises(InputError) as e:
+        select_keyframes(np.array([["a", "b"], ["c", "d"]]))
+    assert e.value.field == "overlap"
+
+
+def test_fallback_skips_frames_without_depth():
+    O = np.eye(3)
+    assert select_keyframes(O) == [0]
+    assert select_keyframes(O, empty=[True, False, False]) == [1]
+    assert select_keyframes(O, empty=[True, True, True]) == [0]
+    with pytest.raises(InputError):
+        select_keyframes(O, empty=[True, False])

@@ -72,6 +72,9 @@ def test_frozen():
         ({"resolution": [0, 64]}, "params.resolution.0"),
         ({"resolution": [64, 9000]}, "params.resolution.1"),
         ({"resolution": [64]}, "params.resolution.1"),
+        # Each side within 8192 but a view over 2**24 pixels (the kernels' exact-count limit).
+        ({"resolution": [4097, 4096]}, "params.resolution"),
+        ({"resolution": [8192, 8192]}, "params.resolution"),
         ({"eta": 1.5}, "params.eta"),
         ({"tau": -0.1}, "params.tau"),
         ({"rho": math.nan}, "params.rho"),

@@ -326,3 +326,33 @@ def test_a_camera_degenerate_in_float32_is_the_requests_error_not_a_kernel_failu
         aug.image_to_clip(sample_frames(1, 48, 64)[0], params, seed=0)
     assert ei.value.field == "params"
     assert f"its {stage} camera is degenerate" in ei.value.message and "clip 0 view 0" in ei.value.message
+
+
+def test_a_scene_in_tiny_units_renders_its_dollied_views(check_clip, aug, room):
+    # The dolly that decides between a homography and a rendered view is relative to the patch's
+    # depth: in units of 1e-7 (the same room, 0.1-0.6 um deep) a dollied view must still render.
+    tiny = Frame(rgb=room.rgb, depth=room.depth.astype(np.float64) * 1e-7, K=room.K)
+    params = ClipParams(num_views=4, resolution=(24, 24), fixed_intrinsics_prob=1.0, rotation_prob=0.0, affine_prob=0.0)
+    clip = aug.image_to_clip(tiny, params, seed=1)
+    check_clip(clip, [tiny])
+    dollied = [v for v in clip.views if v.meta["dolly"]]
+    assert dollied and all(v.meta["render"] == "splat" for v in dollied)
+
+
+def test_a_clips_metadata_does_not_depend_on_its_batch(aug):
+    a, b = sample_frames(2, 48, 64, seed=8, kind="orbit")
+    params = ClipParams(num_views=3, resolution=(16, 16))
+    alone = aug.image_to_clip(b, params, seed=4)
+    mixed = aug.image_to_clips([a, b], params, [9, 4])[1]
+    assert mixed.meta == alone.meta and mixed.meta["num_source_frames"] == 1
+    assert [v.meta for v in mixed.views] == [v.meta for v in alone.views]
+    assert all(v.meta["source_frame"] == 0 for v in mixed.views)
+
+
+def test_call_shapes_of_image_to_clips(aug, room):
+    params = ClipParams(num_views=1, resolution=(8, 8))
+    assert len(aug.image_to_clips(room, params, [0, 1])) == 2  # a bare frame, like a one-frame scene
+    for seeds in (5, "01"):
+        with pytest.raises(InputError) as e:
+            aug.image_to_clips([room], params, seeds)
+        assert e.value.field == "seeds"

@@ -293,3 +293,21 @@ def test_a_copied_pipeline_clip_stacks_its_own_views(how):
     twin = copy.deepcopy(clip) if how == "deepcopy" else pickle.loads(pickle.dumps(clip))
     twin.views[0].rgb[...] = 7  # in place, in the copy only
     assert np.all(twin.stacked()["rgb"][0] == 7) and not np.all(clip.stacked()["rgb"][0] == 7)
+
+
+def test_frame_owns_read_only_copies_of_its_arrays(rng):
+    # A loader decoding into one reused buffer must not change frames it already made, and a
+    # frame's content (its scene id) cannot change after construction.
+    buf = rng.integers(0, 255, (6, 8, 3), dtype=np.uint8)
+    depth = np.ones((6, 8), np.float32)
+    K = np.array([[10.0, 0, 3.5], [0, 10.0, 2.5], [0, 0, 1]], np.float32)
+    pose = np.eye(4, dtype=np.float32)
+    f = Frame(rgb=buf, depth=depth, K=K, camera_pose=pose)
+    first = f.rgb.copy()
+    buf[:] = 0
+    depth[:] = 5.0
+    assert np.array_equal(f.rgb, first) and np.all(f.depth == 1.0)
+    for a in (f.rgb, f.depth, f.K, f.camera_pose):
+        with pytest.raises(ValueError):
+            a[0] = 0
+    assert buf.flags.writeable and K.flags.writeable and pose.flags.writeable  # the caller's stay writable

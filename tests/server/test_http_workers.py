@@ -195,13 +195,15 @@ def test_metrics_aggregate_every_child(server, fresh, h, frames1):
     assert set(answered) == children, answered
     sent = sum(answered.values())
     # Each child's scrape counts the requests of both (a count lands just after its response is
-    # sent, so allow a moment for the last one).
+    # sent, so allow a moment for the last one; the other child's gauges are as fresh as its last
+    # periodic refresh, so allow for that too).
     deadline = time.monotonic() + 5
     while True:
         pages = _from_both(lambda: fresh.get("/metrics"), children)
         counts = {pid: _clip_count(r.text, h) - before for pid, r in pages.items()}
         resident = {pid: h.metric(r.text, "puzzles_warp_resident_scenes") for pid, r in pages.items()}
-        if (all(c == sent for c in counts.values()) and all(v >= 2 for v in resident.values())) \
+        idle = all(h.metric(r.text, "puzzles_warp_queue_depth") == 0.0 for r in pages.values())
+        if (all(c == sent for c in counts.values()) and all(v >= 2 for v in resident.values()) and idle) \
                 or time.monotonic() > deadline:
             break
         time.sleep(0.2)

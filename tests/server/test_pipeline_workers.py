@@ -18,9 +18,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
-from puzzles_warp import Augmentor, ClipParams, codec
+from puzzles_warp import Augmentor, ClipParams, Frame, codec
 from puzzles_warp.samples import sample_frames
 from puzzles_warp.server.process import ServerProcess
 from puzzles_warp.server.settings import Settings
@@ -192,8 +193,8 @@ def test_encodings_travel_to_the_workers(server, fresh, h, frames1):
 
 def test_errors_come_back_from_the_workers_with_their_status(server, fresh, h):
     # Depth beyond float16's range: the worker refuses the float16 body it was asked for (422).
-    frames = sample_frames(1, 60, 80)
-    frames[0].depth[:] = frames[0].depth * 0 + 70000.0
+    f = sample_frames(1, 60, 80)[0]
+    frames = [Frame(rgb=f.rgb, depth=np.full_like(f.depth, 70000.0), K=f.K, camera_pose=f.pose)]
     sid = h.upload(fresh, frames).json()["id"]
     r = h.clip_request(fresh, sid, 0, PARAMS, depth_dtype="float16")
     h.assert_error(r, 422, "depth_dtype")
@@ -207,7 +208,6 @@ def test_frames_of_two_sizes_are_refused_422_before_the_http_process_encodes_the
     # An HTTP process of this layout serialises the frames for the store or the worker; frames of
     # two sizes do not stack, and that was a 500 here (a serving process refuses them in its Scene).
     import cv2
-    import numpy as np
 
     big, small = sample_frames(1, 60, 80)[0], sample_frames(1, 40, 48)[0]
 
