@@ -137,7 +137,7 @@ class Augmentor:
         _require_poses(scene, "Clips-to-Clips")
         stride = params.overlap_stride or max(1, int(0.01 * min(scene.height, scene.width)))
         O = scene.overlap_matrix(params.overlap_depth_threshold, stride)
-        keys_all = select_keyframes(O, params.eta, params.tau, params.rho, empty=scene.empty)
+        keys_all = scene.keyframes(params.overlap_depth_threshold, stride, params.eta, params.tau, params.rho)
         keys = subsample_keys(keys_all, params.num_views)
         specs = []
         splits = rng.uniform(rng.clip_keys(seeds), rng.GROUP_SPLIT, len(keys)) if seeds else []

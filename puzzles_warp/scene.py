@@ -15,6 +15,7 @@ import warp as wp
 
 from . import kernels
 from .errors import InputError
+from .keyframes import select_keyframes
 from .patches import valid_sat
 from .types import Frame, check_frames
 
@@ -115,6 +116,7 @@ class Scene:
         self.d_point_frame = wp.array(point_frame, dtype=wp.int32, device=dev)
         self.d_point_pixel = wp.array((flat % (H * W)).astype(np.int32), dtype=wp.int32, device=dev)
         self._overlap_cache: dict[tuple, np.ndarray] = {}
+        self._keyframe_cache: dict[tuple, list[int]] = {}
 
     @property
     def nbytes(self) -> int:
@@ -142,3 +144,12 @@ class Scene:
             O.flags.writeable = False
             self._overlap_cache[key] = O
         return self._overlap_cache[key]
+
+    def keyframes(self, depth_threshold: float | None, stride: int, eta: float, tau: float, rho: float) -> list[int]:
+        """:func:`~puzzles_warp.keyframes.select_keyframes` of :meth:`overlap_matrix`, cached: a
+        service asks for the same ones on every batch, and ordering many keyframes is cubic."""
+        key = (None if depth_threshold is None else float(depth_threshold), int(stride), float(eta), float(tau), float(rho))
+        if key not in self._keyframe_cache:
+            O = self.overlap_matrix(depth_threshold, stride)
+            self._keyframe_cache[key] = select_keyframes(O, eta, tau, rho, empty=self.empty)
+        return list(self._keyframe_cache[key])

@@ -175,3 +175,22 @@ def test_the_cached_overlap_matrix_cannot_be_edited_and_its_arguments_are_checke
                    dict(stride=None), dict(stride=0)):
         with pytest.raises(InputError):
             aug.overlap_matrix(scene, **{"depth_threshold": 0.1, **kwargs})
+
+
+def test_a_scenes_keyframes_are_chosen_once(aug, orbit, monkeypatch):
+    # Ordering many keyframes is cubic in their number; a service asks for the same ones on
+    # every batch of a scene.
+    from puzzles_warp import scene as scene_mod
+
+    calls = []
+    real = scene_mod.select_keyframes
+    monkeypatch.setattr(scene_mod, "select_keyframes", lambda *a, **k: calls.append(1) or real(*a, **k))
+    scene = aug.scene(orbit)
+    params = ClipParams(num_views=4, resolution=(16, 16))
+    first = aug.scene_clips(scene, params, [0, 1])
+    again = aug.scene_clips(scene, params, [0, 1])
+    assert len(calls) == 1
+    assert [c.meta["keyframes_selected"] for c in first] == [c.meta["keyframes_selected"] for c in again]
+    keys = scene.keyframes(0.1, 4, 0.1, 0.2, 0.7)
+    keys.append(99)
+    assert 99 not in scene.keyframes(0.1, 4, 0.1, 0.2, 0.7)
