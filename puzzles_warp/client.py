@@ -74,7 +74,6 @@ class Client:
 
     Args:
         url: base URL, e.g. ``http://127.0.0.1:8000``.
-        token: bearer token, if the server requires one.
         token: bearer token, if the server requires one (surrounding whitespace, such as a secret
             file's newline, is stripped).
         timeout: seconds per HTTP request (connect, read, write).

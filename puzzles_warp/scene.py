@@ -8,6 +8,8 @@ kernels on data that is already there.
 
 from __future__ import annotations
 
+import collections
+import threading
 from typing import Any, Sequence
 
 import numpy as np
@@ -115,8 +117,11 @@ class Scene:
         self.d_colors = wp.array(self.rgb.reshape(-1, 3)[flat], dtype=wp.vec3ub, device=dev)
         self.d_point_frame = wp.array(point_frame, dtype=wp.int32, device=dev)
         self.d_point_pixel = wp.array((flat % (H * W)).astype(np.int32), dtype=wp.int32, device=dev)
-        self._overlap_cache: dict[tuple, np.ndarray] = {}
-        self._keyframe_cache: dict[tuple, list[int]] = {}
+        # Bounded: a service's clients choose the thresholds, and each distinct one would
+        # otherwise keep an N x N matrix for the life of the scene.
+        self._overlap_cache: collections.OrderedDict[tuple, np.ndarray] = collections.OrderedDict()
+        self._keyframe_cache: collections.OrderedDict[tuple, list[int]] = collections.OrderedDict()
+        self._cache_lock = threading.Lock()  # (a scene may be shared by threads)
 
     @property
     def nbytes(self) -> int:
@@ -136,20 +141,42 @@ class Scene:
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
             raise InputError(f"stride must be a positive integer, got {stride!r}", "stride")
         key = (None if depth_threshold is None else float(depth_threshold), int(stride))
-        if key not in self._overlap_cache:
+        O = _cached(self._overlap_cache, key, self._cache_lock)
+        if O is None:
             O = kernels.overlap_matrix(
                 self.d_depth, self.d_K, self.d_pose, depth_threshold, stride=stride, device=self.device
             )
             O = np.array(O.numpy() if isinstance(O, wp.array) else O, dtype=np.float32)
             O.flags.writeable = False
-            self._overlap_cache[key] = O
-        return self._overlap_cache[key]
+            _store(self._overlap_cache, key, O, self._cache_lock)
+        return O
 
     def keyframes(self, depth_threshold: float | None, stride: int, eta: float, tau: float, rho: float) -> list[int]:
         """:func:`~puzzles_warp.keyframes.select_keyframes` of :meth:`overlap_matrix`, cached: a
         service asks for the same ones on every batch, and ordering many keyframes is cubic."""
         key = (None if depth_threshold is None else float(depth_threshold), int(stride), float(eta), float(tau), float(rho))
-        if key not in self._keyframe_cache:
-            O = self.overlap_matrix(depth_threshold, stride)
-            self._keyframe_cache[key] = select_keyframes(O, eta, tau, rho, empty=self.empty)
-        return list(self._keyframe_cache[key])
+        keys = _cached(self._keyframe_cache, key, self._cache_lock)
+        if keys is None:
+            keys = select_keyframes(self.overlap_matrix(depth_threshold, stride), eta, tau, rho, empty=self.empty)
+            _store(self._keyframe_cache, key, keys, self._cache_lock)
+        return list(keys)
+
+
+CACHE_ENTRIES = 8
+"""Overlap matrices (and keyframe choices) a scene keeps, least recently used first out."""
+
+
+def _cached(cache: collections.OrderedDict, key: tuple, lock: threading.Lock) -> Any:
+    with lock:
+        value = cache.get(key)
+        if value is not None:
+            cache.move_to_end(key)
+        return value
+
+
+def _store(cache: collections.OrderedDict, key: tuple, value: Any, lock: threading.Lock) -> None:
+    with lock:
+        cache[key] = value
+        cache.move_to_end(key)
+        while len(cache) > CACHE_ENTRIES:
+            cache.popitem(last=False)

@@ -194,3 +194,16 @@ def test_a_scenes_keyframes_are_chosen_once(aug, orbit, monkeypatch):
     keys = scene.keyframes(0.1, 4, 0.1, 0.2, 0.7)
     keys.append(99)
     assert 99 not in scene.keyframes(0.1, 4, 0.1, 0.2, 0.7)
+
+
+def test_a_scene_keeps_a_bounded_number_of_overlap_matrices(aug, orbit):
+    # The thresholds come from a service's clients: one matrix each would grow without bound.
+    from puzzles_warp import scene as scene_mod
+
+    scene = aug.scene(orbit[:2])
+    for i in range(scene_mod.CACHE_ENTRIES + 5):
+        scene.overlap_matrix(0.05 + 0.01 * i, 8)
+        scene.keyframes(0.05 + 0.01 * i, 8, 0.1, 0.2, 0.7)
+    assert len(scene._overlap_cache) == len(scene._keyframe_cache) == scene_mod.CACHE_ENTRIES
+    recent = scene.overlap_matrix(0.05 + 0.01 * (scene_mod.CACHE_ENTRIES + 4), 8)
+    assert scene.overlap_matrix(0.05 + 0.01 * (scene_mod.CACHE_ENTRIES + 4), 8) is recent
