@@ -142,6 +142,17 @@ class ClipParams(BaseModel):
     perspective_distortion: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
     """Perspective distortion scale (paper: 0.1), realised as a small camera rotation's homography."""
 
+    def model_copy(self, *, update: dict[str, Any] | None = None, deep: bool = False) -> "ClipParams":
+        """A copy with ``update`` applied, **validated** like a new instance (pydantic's own
+        ``model_copy`` skips validation, and an invalid copy would fail deep inside planning).
+
+        Raises:
+            InputError: naming the offending field.
+        """
+        if not update:
+            return super().model_copy(deep=deep)
+        return type(self).parse({**self.model_dump(), **update})
+
     @property
     def output_pixels(self) -> int:
         """Output pixels of one clip: ``num_views x H x W`` (what its memory and body grow with)."""

@@ -152,3 +152,13 @@ def test_json_round_trip():
     d = ClipParams().model_dump(mode="json")
     assert set(d) == set(ClipParams.model_fields)
     assert ClipParams.parse(json.loads(json.dumps(d))) == ClipParams()
+
+
+def test_copies_with_updates_are_validated():
+    p = ClipParams(num_views=4)
+    q = p.model_copy(update={"resolution": (32, 48)})
+    assert q.resolution == (32, 48) and q.num_views == 4 and p.resolution == (224, 224)
+    assert p.model_copy() == p
+    with pytest.raises(InputError) as e:
+        p.model_copy(update={"num_views": 0})
+    assert e.value.field == "params.num_views"
