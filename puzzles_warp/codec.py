@@ -97,19 +97,23 @@ def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool
     return bytes(encode_clip_buffer(clip, depth_dtype=depth_dtype, include_valid=include_valid, include_pts3d=include_pts3d))
 
 
-def _clip_tensors(clip: Clip, depth_dtype: str, include_valid: bool, include_pts3d: bool):
+def _wire_depth_dtype(depth: np.ndarray, depth_dtype: str) -> type:
+    """The NumPy dtype of ``depth_dtype`` for ``depth`` on the wire; float16 only when every value
+    fits it (beyond 65504 a value would become inf, and then invalid)."""
     if depth_dtype not in DEPTH_DTYPES:
         raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
+    if depth_dtype == "float16" and depth.size and float(depth.max()) > float(np.finfo(np.float16).max):
+        raise InputError(f"depth up to {float(depth.max()):.6g} does not fit float16 (max 65504): use float32",
+                         "depth_dtype")
+    return DEPTH_DTYPES[depth_dtype]
+
+
+def _clip_tensors(clip: Clip, depth_dtype: str, include_valid: bool, include_pts3d: bool):
     arrays = clip.stacked()
-    if depth_dtype == "float16" and arrays["depth"].size and float(arrays["depth"].max()) > float(np.finfo(np.float16).max):
-        raise InputError(
-            f"depth up to {float(arrays['depth'].max()):.6g} does not fit float16 (max 65504): ask for float32",
-            "depth_dtype",
-        )
     tensors = {
         "rgb": arrays["rgb"],
         # float16 is converted during the one copy into the body, not in a temporary.
-        "depth": (arrays["depth"], DEPTH_DTYPES[depth_dtype]),
+        "depth": (arrays["depth"], _wire_depth_dtype(arrays["depth"], depth_dtype)),
         "K": arrays["K"].astype(np.float32, copy=False),
         "camera_pose": arrays["camera_pose"].astype(np.float32, copy=False),
     }
@@ -175,15 +179,10 @@ def encode_frames(frames: Sequence[Frame], *, depth_dtype: str = "float32") -> b
     """Serialise frames for upload (``camera_pose`` included when every frame has one)."""
     frames = list(frames)
     check_frames(frames)
-    if depth_dtype not in DEPTH_DTYPES:
-        raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
     depth = np.stack([f.depth for f in frames])
-    if depth_dtype == "float16" and depth.size and float(depth.max()) > float(np.finfo(np.float16).max):
-        raise InputError(f"depth up to {float(depth.max()):.6g} does not fit float16 (max 65504): send float32",
-                         "depth_dtype")
     tensors = {
         "rgb": np.stack([f.rgb for f in frames]),
-        "depth": depth.astype(DEPTH_DTYPES[depth_dtype]),
+        "depth": depth.astype(_wire_depth_dtype(depth, depth_dtype)),
         "K": np.stack([f.K for f in frames]).astype(np.float32),
     }
     if all(f.camera_pose is not None for f in frames):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 
 class InputError(ValueError):
     """A caller's input is invalid: wrong shape, dtype or value.
@@ -20,3 +22,11 @@ class InputError(ValueError):
         """The same error with ``prefix`` put in front of its field (``frames[1]`` + ``.K``)."""
         field = prefix if not self.field else f"{prefix}.{self.field}"
         return InputError(self.message, field)
+
+
+def real_number(value: object, field: str) -> float:
+    """``value`` as a float if it is a real number (Python or NumPy; never a bool or a string),
+    else :class:`InputError` naming ``field``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InputError(f"{field} must be a number, got {type(value).__name__}", field)
+    return float(value)

@@ -27,7 +27,7 @@ import itertools
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, real_number
 
 
 def _check(O: np.ndarray) -> np.ndarray:
@@ -45,9 +45,7 @@ def _check(O: np.ndarray) -> np.ndarray:
 
 
 def _threshold(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise InputError(f"{name} must be a number, got {type(value).__name__}", name)
-    value = float(value)
+    value = real_number(value, name)
     if not 0.0 <= value <= 1.0:
         raise InputError(f"{name} must lie within [0, 1], got {value}", name)
     return value

@@ -223,11 +223,10 @@ class Augmentor:
 
 def _require_poses(scene: Scene, what: str) -> None:
     """Frames related by their poses need them: unposed frames would all sit at the origin."""
-    if scene.num_frames > 1:
-        for i, f in enumerate(scene.frames):
-            if f.camera_pose is None:
-                raise InputError(f"{what} of several frames needs a camera_pose in each; frames[{i}] has none",
-                                 f"frames[{i}].camera_pose")
+    i = scene.first_unposed
+    if scene.num_frames > 1 and i is not None:
+        raise InputError(f"{what} of several frames needs a camera_pose in each; frames[{i}] has none",
+                         f"frames[{i}].camera_pose")
 
 
 def _check_seeds(seeds: Any) -> list[int]:

@@ -16,7 +16,7 @@ import numpy as np
 import warp as wp
 
 from . import kernels
-from .errors import InputError
+from .errors import InputError, real_number
 from .keyframes import select_keyframes
 from .patches import valid_sat
 from .types import Frame, check_frames
@@ -37,6 +37,8 @@ class Scene:
         row_start: ``[N, 2, H + 1]`` int64: ``row_start[i, s, r]`` is the first point of frame i's
             segment s (0: the half-resolution prefix, 1: the rest) whose pixel row is >= r.
         empty: ``[N]`` bool, frames without a valid depth pixel.
+        first_unposed: index of the first frame given without a ``camera_pose`` (its pose is the
+            identity), or ``None``.
         depth_range: ``[N, 2]`` float64 smallest and largest valid depth of each frame.
         frustum: ``[N, 8, 3]`` float64 world corners of each frame's frustum between those depths.
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
@@ -58,6 +60,7 @@ class Scene:
         self.pose = np.stack([f.pose for f in frames]).astype(np.float32)
         self.valid = self.depth > 0
         self.empty = ~self.valid.any(axis=(1, 2))
+        self.first_unposed = next((i for i, f in enumerate(frames) if f.camera_pose is None), None)
         self.sats = np.stack([valid_sat(v) for v in self.valid])
 
         self.d_rgb = wp.array(self.rgb, dtype=wp.vec3ub, device=dev)
@@ -133,9 +136,7 @@ class Scene:
         """Overlap matrix of the scene's frames (cached per threshold and stride; read-only, since
         later clips of the scene read the cached array)."""
         if depth_threshold is not None:
-            if isinstance(depth_threshold, bool) or not isinstance(depth_threshold, (int, float, np.integer, np.floating)):
-                raise InputError(f"depth_threshold must be a number or None, got {type(depth_threshold).__name__}",
-                                 "depth_threshold")
+            depth_threshold = real_number(depth_threshold, "depth_threshold")
             if not (np.isfinite(depth_threshold) and depth_threshold > 0):
                 raise InputError(f"depth_threshold must be positive and finite, got {depth_threshold}", "depth_threshold")
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
