@@ -4,7 +4,9 @@ Status codes: 400 malformed (not JSON, not safetensors, undecodable image, bad s
 missing or wrong token, 404 unknown scene or route, 405 method, 406 unsupported Accept, 408 a body
 that stopped arriving, 413 body over the limit, 415 wrong content type, 422 invalid values, 429
 queue full, 503 draining or not ready (both with Retry-After), 504 deadline passed while queued,
-500 only for server faults.
+500 only for server faults. (Requests that are not HTTP, headers that do not arrive in time and
+connections over the cap are answered in the same shape before the app, by
+:mod:`puzzles_warp.server.connections`.)
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from typing import Callable, Sequence
 import uvicorn
 from pydantic import ValidationError
 
+from .connections import guarded_protocol, raise_open_file_limit
 from .settings import Settings
 
 log = logging.getLogger("puzzles_warp.server")
@@ -102,6 +103,7 @@ def uvicorn_config(app, settings: Settings) -> uvicorn.Config:
         timeout_keep_alive=settings.timeout_keep_alive_s,
         timeout_graceful_shutdown=int(math.ceil(settings.drain_timeout_s)),
         lifespan="on",
+        http=guarded_protocol(settings.header_timeout_s, settings.max_connections, settings.retry_after_s),
     )
 
 
@@ -154,6 +156,7 @@ def build_server(settings: Settings, executor=None) -> DrainingServer | None:
     from .app import create_app
 
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
+    raise_open_file_limit(settings.max_connections)
     if executor is None:  # an HTTP process of a pipeline pool runs no kernels itself
         from puzzles_warp import kernels
 

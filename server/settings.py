@@ -46,6 +46,16 @@ class Settings(BaseSettings):
     and the connection closed: a stalled or hostile client must not hold a connection and its
     partial body forever."""
 
+    header_timeout_s: float = Field(20.0, ge=0.0, le=3600.0)
+    """A request's headers must arrive within this many seconds of the connection's opening or of
+    the request's first byte, else 408 and the connection is closed: without it a client that sends
+    nothing, or a header line now and then, holds a connection and its descriptor forever. 0: no
+    limit."""
+
+    max_connections: int = Field(1024, ge=1, le=1_000_000)
+    """Open connections each serving process holds; one beyond it is answered 503 with Retry-After
+    and closed. The process raises its open-file limit to fit (within the hard limit)."""
+
     access_log: bool = False
     """Log every request (uvicorn's access log). Off by default: the hot path is many small requests."""
 

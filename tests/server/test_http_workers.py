@@ -103,6 +103,18 @@ def test_a_burst_of_new_connections_reaches_both_children(server):
     assert "2 HTTP workers on a listening socket each (SO_REUSEPORT)" in server.log()
 
 
+def test_children_guard_their_connections(server, h):
+    """The children serve with the connection guards (server/connections.py) too: a request that
+    does not parse is answered in the JSON error shape, not in uvicorn's plain text."""
+    import socket
+
+    for _ in range(6):  # new connections, hashed over both children
+        with socket.create_connection(("127.0.0.1", server.port), timeout=15) as s:
+            s.sendall(b"NOT HTTP\r\n\r\n")
+            reply = h.read_response(s)
+        assert reply.startswith(b"HTTP/1.1 400") and b'"code":"bad_request"' in reply, reply[:300]
+
+
 def test_many_clips_over_several_connections_agree_whichever_child_made_them(server, fresh, h, frames1):
     up = h.upload(fresh, frames1)
     assert up.status_code in (200, 201)
