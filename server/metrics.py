@@ -53,6 +53,10 @@ class Metrics:
         dev = [] if devices is None else ["worker", "device"]
         self.requests = Counter("puzzles_warp_http_requests", "HTTP requests by route, method and status",
                                 ["route", "method", "status"], registry=r)
+        self.connections_refused = Counter(
+            "puzzles_warp_connections_refused",
+            "Requests and connections answered and closed before the app, by code: bad_request (not HTTP/1.1), "
+            "header_timeout, headers_too_large, too_many_connections", ["code"], registry=r)
         self.request_seconds = Histogram("puzzles_warp_http_request_seconds", "HTTP request duration by route",
                                          ["route"], buckets=_LATENCY_BUCKETS, registry=r)
         self.queue_wait = Histogram("puzzles_warp_queue_wait_seconds", "Time a job waited in the queue",
@@ -115,6 +119,10 @@ class Metrics:
         if self.devices is None:
             raise ValueError("per-worker metrics need Metrics(devices=...)")
         return WorkerMetrics(self, str(index), self.devices[index])
+
+    def connection_refused(self, code: str) -> None:
+        """Count one answer of the connection guards (:mod:`puzzles_warp.server.connections`)."""
+        self.connections_refused.labels(code).inc()
 
     def bind_executor(self, queue_depth: Callable[[], int], resident: Callable[[], tuple[int, int]],
                       ready: Callable[[], bool]) -> None:

@@ -92,8 +92,9 @@ def configure_logging(settings: Settings) -> None:
     logging.getLogger("puzzles_warp").setLevel(level)
 
 
-def uvicorn_config(app, settings: Settings) -> uvicorn.Config:
-    """uvicorn's configuration of one server process (alone, or one HTTP worker child)."""
+def uvicorn_config(app, settings: Settings, on_refuse: Callable[[str], None] | None = None) -> uvicorn.Config:
+    """uvicorn's configuration of one server process (alone, or one HTTP worker child);
+    ``on_refuse`` counts the connection guards' answers (:mod:`puzzles_warp.server.connections`)."""
     return uvicorn.Config(
         app,
         host=settings.host,
@@ -103,7 +104,8 @@ def uvicorn_config(app, settings: Settings) -> uvicorn.Config:
         timeout_keep_alive=settings.timeout_keep_alive_s,
         timeout_graceful_shutdown=int(math.ceil(settings.drain_timeout_s)),
         lifespan="on",
-        http=guarded_protocol(settings.header_timeout_s, settings.max_connections, settings.retry_after_s),
+        http=guarded_protocol(settings.header_timeout_s, settings.max_header_bytes, settings.max_connections,
+                              settings.retry_after_s, on_refuse),
     )
 
 
@@ -166,7 +168,8 @@ def build_server(settings: Settings, executor=None) -> DrainingServer | None:
     except ValueError as e:
         print(f"puzzles-warp serve: invalid settings\n  {e}", file=sys.stderr)
         return None
-    return DrainingServer(uvicorn_config(app, settings), on_drain=app.state.service.executor.begin_drain)
+    config = uvicorn_config(app, settings, on_refuse=app.state.service.metrics.connection_refused)
+    return DrainingServer(config, on_drain=app.state.service.executor.begin_drain)
 
 
 if __name__ == "__main__":

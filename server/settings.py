@@ -47,10 +47,15 @@ class Settings(BaseSettings):
     partial body forever."""
 
     header_timeout_s: float = Field(20.0, ge=0.0, le=3600.0)
-    """A request's headers must arrive within this many seconds of the connection's opening or of
-    the request's first byte, else 408 and the connection is closed: without it a client that sends
-    nothing, or a header line now and then, holds a connection and its descriptor forever. 0: no
+    """A request's headers must arrive within this many seconds of the connection's opening, of the
+    request's first byte, or of any byte after a response that starts no request, else 408 and the
+    connection is closed: without it a client that sends nothing, or a header line now and then,
+    holds a connection and its descriptor forever. 0: no
     limit."""
+
+    max_header_bytes: int = Field(64 * 1024, ge=1024, le=16 * MiB)
+    """Longest request line and headers of a request, in bytes; longer ones are answered 431 and the
+    connection is closed."""
 
     max_connections: int = Field(1024, ge=1, le=1_000_000)
     """Open connections each serving process holds; one beyond it is answered 503 with Retry-After

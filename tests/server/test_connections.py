@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -12,18 +13,21 @@ import time
 import httpx
 import pytest
 
+from puzzles_warp import codec
 from puzzles_warp.server.connections import error_response
 from puzzles_warp.server.process import ServerProcess
 
 HEADER_TIMEOUT_S = 1.5
 MAX_CONNECTIONS = 6
+MAX_HEADER_BYTES = 4096
 
 
 @pytest.fixture(scope="module")
 def guarded():
     proc = ServerProcess(["--device", "cpu", "--header-timeout-s", str(HEADER_TIMEOUT_S),
                           "--max-connections", str(MAX_CONNECTIONS), "--retry-after-s", "2",
-                          "--timeout-keep-alive-s", "30"])
+                          "--max-header-bytes", str(MAX_HEADER_BYTES), "--timeout-keep-alive-s", "30",
+                          "--worker-delay-ms", "1000", "--batch-window-ms", "1"])
     proc.start()
     yield proc
     proc.close()
@@ -48,6 +52,25 @@ def _closed(sock: socket.socket) -> bool:
         return sock.recv(1) == b""
     except ConnectionResetError:
         return True
+
+
+def _read_answers(sock: socket.socket, n: int) -> list[bytes]:
+    """The next ``n`` responses (each with a Content-Length body) of a connection, split apart."""
+    data, answers = b"", []
+    while len(answers) < n:
+        head, sep, rest = data.partition(b"\r\n\r\n")
+        if sep:
+            length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                          if line.lower().startswith(b"content-length:"))
+            if len(rest) >= length:
+                answers.append(head + sep + rest[:length])
+                data = rest[length:]
+                continue
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        data += chunk
+    return answers
 
 
 def _healthy(server) -> None:
@@ -143,6 +166,95 @@ def test_connections_beyond_the_cap_get_503_and_the_server_recovers(guarded, h):
             time.sleep(0.1)
 
 
+def test_headers_over_the_size_bound_get_431_at_once(guarded, h):
+    with _connect(guarded) as s:
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Pad: " + b"a" * (MAX_HEADER_BYTES - 100) + b"\r\n\r\n")
+        assert h.read_response(s).startswith(b"HTTP/1.1 200")  # just under the bound: served
+    with _connect(guarded) as s:
+        t0 = time.monotonic()
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Endless: ")
+        reply = b""
+        for _ in range(64):  # an endless header line, 1 KiB at a time
+            try:
+                s.sendall(b"b" * 1024)
+            except (BrokenPipeError, ConnectionResetError):
+                break
+        reply = h.read_response(s)
+        # Refused by size, well before the header deadline.
+        assert time.monotonic() - t0 < HEADER_TIMEOUT_S
+    _error(reply, 431, "headers_too_large")
+    _healthy(guarded)
+
+
+@pytest.mark.parametrize("stray", [b"\r\n", b"\r\n\r\n\r\n"])
+def test_blank_lines_after_a_response_do_not_hold_the_connection(guarded, h, stray):
+    # Blank lines between requests start no request (the parser skips them), and they stop
+    # uvicorn's keep-alive timer: the header deadline must take over.
+    with _connect(guarded) as s:
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        assert h.read_response(s).startswith(b"HTTP/1.1 200")
+        t0 = time.monotonic()
+        s.sendall(stray)
+        reply = h.read_response(s)
+        waited = time.monotonic() - t0
+        _error(reply, 408, "header_timeout")
+        assert _closed(s)
+    assert waited < HEADER_TIMEOUT_S + 5  # not the 30 s keep-alive timeout, and not never
+
+
+def test_the_rest_of_a_body_answered_early_does_not_hold_the_connection(guarded, h):
+    with _connect(guarded) as s:
+        # A wrong Content-Type is answered 415 before the body is read.
+        s.sendall(b"POST /v1/scenes HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: text/plain\r\n"
+                  b"Content-Length: 20000\r\n\r\n" + b"x" * 1000)
+        assert h.read_response(s).startswith(b"HTTP/1.1 415")
+        s.sendall(b"x" * 19000)
+        reply = h.read_response(s)
+        _error(reply, 408, "header_timeout")
+        assert _closed(s)
+
+
+def test_pipelined_junk_is_answered_after_the_requests_before_it(guarded, h):
+    get = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+    with _connect(guarded) as s:
+        s.sendall(get + get + b"GARBAGE\r\n\r\n")
+        answers = _read_answers(s, 3)
+        assert _closed(s)
+    assert [a[:12] for a in answers] == [b"HTTP/1.1 200", b"HTTP/1.1 200", b"HTTP/1.1 400"], answers
+    _error(answers[2], 400, "bad_request")
+
+
+def test_a_client_gone_behind_pipelined_requests_leaves_no_traceback(guarded, h, frames1):
+    with httpx.Client(base_url=guarded.url, timeout=60) as c:
+        sid = h.upload(c, frames1).json()["id"]
+    body = json.dumps({"seed": 1, "params": h.PARAMS}).encode()
+    clip = (b"POST /v1/scenes/%s/clips HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+            b"Accept: %s\r\nContent-Length: %d\r\n\r\n%s" % (sid.encode(), codec.CLIP_MEDIA_TYPE.encode(), len(body), body))
+    s = _connect(guarded)
+    # A clip (the worker takes 1 s over it) with a request pipelined behind it, then a reset.
+    s.sendall(clip + b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    time.sleep(0.3)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    s.close()
+    time.sleep(2.0)  # the clip finishes after its client has gone
+    log = guarded.log()
+    assert "Traceback" not in log and "unable to perform operation" not in log, log[-3000:]
+    _healthy(guarded)
+
+
+def test_the_guards_answers_are_counted(guarded):
+    # Runs after the tests above (file order), each of which drew at least one of these answers.
+    with httpx.Client(base_url=guarded.url, timeout=10) as c:
+        text = c.get("/metrics").text
+    counts = {}
+    for line in text.splitlines():
+        if line.startswith("puzzles_warp_connections_refused_total{"):
+            code = line.split('code="', 1)[1].split('"', 1)[0]
+            counts[code] = float(line.rsplit(" ", 1)[1])
+    assert set(counts) == {"bad_request", "header_timeout", "headers_too_large", "too_many_connections"}, counts
+    assert all(v >= 1 for v in counts.values()), counts
+
+
 def test_error_response_is_a_complete_http_message():
     raw = error_response(503, "too_many_connections", "full", ((b"retry-after", b"1"),))
     head, _, body = raw.partition(b"\r\n\r\n")
@@ -167,14 +279,31 @@ def test_the_open_file_limit_is_raised_to_fit_the_connection_cap():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-def test_refusals_are_logged_at_most_once_in_ten_seconds(caplog):
+def test_refusals_are_logged_at_most_once_in_ten_seconds_and_a_burst_is_reported(caplog):
     from puzzles_warp.server.connections import _Refusals
 
-    r = _Refusals(every_s=10.0)
+    class Loop:  # the loop's clock and timers, by hand
+        def __init__(self):
+            self.now, self.timers = 0.0, []
+
+        def time(self):
+            return self.now
+
+        def call_later(self, delay, fn):
+            self.timers.append((self.now + delay, fn))
+            return object()
+
+    loop, r = Loop(), _Refusals(every_s=10.0)
     with caplog.at_level("WARNING", logger="puzzles_warp.server"):
-        for t in (0.0, 1.0, 2.0, 9.9, 10.0, 10.5):
-            r.note(t, 8)
+        for t in (0.0, 1.0, 2.0, 9.9):
+            loop.now = t
+            r.note(loop, 8)
+        assert len(caplog.records) == 1 and len(loop.timers) == 1  # one flush scheduled for the burst
+        due, flush = loop.timers.pop()
+        assert due == 10.0
+        loop.now = due
+        flush()
     lines = [rec.getMessage() for rec in caplog.records]
     assert lines == ["refused 1 connection(s) over --max-connections 8 since the last such warning",
-                     "refused 4 connection(s) over --max-connections 8 since the last such warning"]
-    assert r.count == 1
+                     "refused 3 connection(s) over --max-connections 8 since the last such warning"]
+    assert r.count == 0

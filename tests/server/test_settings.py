@@ -69,7 +69,7 @@ def test_switch_interval_is_the_serving_process_setting():
     with pytest.raises(Exception):
         run.load_settings(["--switch-interval-ms", "0"])
     code = ("import sys; from puzzles_warp.server import run; "
-            "run.uvicorn_config = lambda app, s: (_ for _ in ()).throw(SystemExit(int(sys.getswitchinterval() * 1e6)))\n"
+            "run.uvicorn_config = lambda app, s, **k: (_ for _ in ()).throw(SystemExit(int(sys.getswitchinterval() * 1e6)))\n"
             "run.main(['--device', 'cpu', '--no-warmup', '--switch-interval-ms', '0.25'])")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 250, proc.stderr[-2000:]
@@ -108,7 +108,7 @@ def test_cpu_threads_default_to_the_cores_shared_by_the_http_workers(monkeypatch
         Settings(cpu_threads=0)
     # The serving entry point applies it (in a real process: it is process-wide).
     code = ("import sys; from puzzles_warp import kernels; from puzzles_warp.server import run; "
-            "run.uvicorn_config = lambda app, s: (_ for _ in ()).throw(SystemExit(kernels.cpu_threads()))\n"
+            "run.uvicorn_config = lambda app, s, **k: (_ for _ in ()).throw(SystemExit(kernels.cpu_threads()))\n"
             "run.main(['--device', 'cpu', '--no-warmup', '--cpu-threads', '3'])")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr[-2000:]
