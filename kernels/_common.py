@@ -23,6 +23,16 @@ import warp as wp
 # Warp prints a line per module load; a library inside a server should not write to stdout.
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
 
+# With tile storage in stack memory (Warp's default), a CPU kernel on x86-64 points one process-wide
+# static at its launch's storage and restores the previous value on exit: two threads launching at
+# once (launch_by_view, the splat's work list, several device workers planning boxes) race on it, and
+# a launch writes through a pointer into the other thread's stack (Warp's debug mode shows it: a
+# SIGSEGV within a few hundred concurrent launches). No kernel here uses tiles. Warp's automatic
+# choice keeps stack memory only on AArch64, where the pointer is a reserved register of each thread.
+# Set before any module of this package is built (every kernel module imports this one first).
+if wp.config.enable_tiles_in_stack_memory is True:
+    wp.config.enable_tiles_in_stack_memory = None
+
 # Shape placeholder: any non-negative size, bound by name across the arguments of one call.
 Dim = str | int | None
 
@@ -48,6 +58,20 @@ def call_device(device: Any, *arrays: Any) -> wp.context.Device:
             if isinstance(a, wp.array):
                 return a.device
     return resolve_device(device)
+
+
+def check_index_array(name: str, a: Any, lo: int, hi: int) -> None:
+    """Integer dtype and values in [lo, hi) for NumPy inputs (Warp inputs are guarded in-kernel)."""
+    if any_warp(a):
+        if a.dtype != wp.int32:
+            raise ValueError(f"{name}: Warp array must be int32, got {a.dtype.__name__}")
+        return
+    arr = np.asarray(a)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name}: expected an integer array, got dtype {arr.dtype}")
+    if arr.size and (arr.min() < lo or arr.max() >= hi):
+        bad = int(arr[(arr < lo) | (arr >= hi)].flat[0])
+        raise ValueError(f"{name}: values must lie in [{lo}, {hi}), got {bad}")
 
 
 def is_warp(a: Any) -> bool:

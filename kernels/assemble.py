@@ -22,19 +22,25 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 @wp.kernel
 def _scatter_f32(src: wp.array3d(dtype=wp.float32), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.float32)):
     v, y, x = wp.tid()
-    dst[slots[v], y, x] = src[v, y, x]
+    s = slots[v]
+    if s >= 0 and s < dst.shape[0]:  # a slot out of range writes nothing (Warp slots are not checked on the host)
+        dst[s, y, x] = src[v, y, x]
 
 
 @wp.kernel
 def _scatter_bool(src: wp.array3d(dtype=wp.bool), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.bool)):
     v, y, x = wp.tid()
-    dst[slots[v], y, x] = src[v, y, x]
+    s = slots[v]
+    if s >= 0 and s < dst.shape[0]:  # a slot out of range writes nothing (Warp slots are not checked on the host)
+        dst[s, y, x] = src[v, y, x]
 
 
 @wp.kernel
 def _scatter_rgb(src: wp.array3d(dtype=wp.vec3ub), slots: wp.array(dtype=wp.int32), dst: wp.array3d(dtype=wp.vec3ub)):
     v, y, x = wp.tid()
-    dst[slots[v], y, x] = src[v, y, x]
+    s = slots[v]
+    if s >= 0 and s < dst.shape[0]:  # a slot out of range writes nothing (Warp slots are not checked on the host)
+        dst[s, y, x] = src[v, y, x]
 
 
 _KERNELS = {wp.float32: _scatter_f32, wp.bool: _scatter_bool, wp.vec3ub: _scatter_rgb}

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_finite, check_shape, launch_by_view, to_output, to_warp
+from ._common import any_warp, call_device, check_finite, check_index_array, check_shape, launch_by_view, to_output, to_warp
 from .unproject import depth_is_valid
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
@@ -144,30 +144,16 @@ def _as_size(name: str, x: Any) -> int:
     return n
 
 
-def _check_index_array(name: str, a: Any, lo: int, hi: int) -> None:
-    """Integer dtype and values in [lo, hi) for NumPy inputs (Warp inputs are guarded in-kernel)."""
-    if any_warp(a):
-        if a.dtype != wp.int32:
-            raise ValueError(f"{name}: Warp array must be int32, got {a.dtype.__name__}")
-        return
-    arr = np.asarray(a)
-    if arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"{name}: expected an integer array, got dtype {arr.dtype}")
-    if arr.size and (arr.min() < lo or arr.max() >= hi):
-        bad = int(arr[(arr < lo) | (arr >= hi)].flat[0])
-        raise ValueError(f"{name}: values must lie in [{lo}, {hi}), got {bad}")
-
-
 def _taps_array(taps: Any, V: int, dims: dict[str, int]) -> Any:
     if any_warp(taps):
         check_shape("taps", taps, ["V"], dims)
-        _check_index_array("taps", taps, 1, MAX_TAPS + 1)
+        check_index_array("taps", taps, 1, MAX_TAPS + 1)
         return taps
     arr = np.asarray(taps)
     if arr.ndim == 0:
         arr = np.full(V, arr)
     check_shape("taps", arr, ["V"], dims)
-    _check_index_array("taps", arr, 1, MAX_TAPS + 1)
+    check_index_array("taps", arr, 1, MAX_TAPS + 1)
     return arr.astype(np.int32)
 
 
@@ -247,7 +233,7 @@ def resample(
     _check_rgb_dtype(rgb)
     check_finite("homography", homography)
     F, V = dims["F"], dims["V"]
-    _check_index_array("frame_index", frame_index, 0, F)
+    check_index_array("frame_index", frame_index, 0, F)
     H, W = _as_size("height", height), _as_size("width", width)
     taps_a = _taps_array(taps, V, dims)
     fill_c = _fill_colour(fill)

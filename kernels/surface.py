@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_shape, launch_by_view, to_output, to_warp
+from ._common import any_warp, call_device, check_index_array, check_shape, launch_by_view, to_output, to_warp
 
 # Forward kernels only (no adjoints: faster builds), optimised like CUDA builds on the CPU too.
 # No unrolling of the fixed loops and no grid-stride loop: the surface walk, unrolled (Warp's
@@ -33,6 +33,10 @@ _EDGE_EPS = wp.constant(1.0e-4)
 DEFER_SUSPECTS_ON_CUDA = True
 """Default of ``resolve_surface(deferred=None)`` on CUDA: resolve suspects in a second launch (the
 benchmarks switch it off to measure the one-launch form on the same card)."""
+
+MAX_FILL_RADIUS = 8
+"""Largest ``fill_radius`` of :func:`resolve_surface`: a suspect scans (2r+1)^2 neighbours, so an
+unbounded radius is an unbounded launch."""
 
 RESOLVE_BLOCK_DIM = 128
 """CUDA threads per block of the surface-resolution launch (register-heavy: 128 beat 64 and 256
@@ -147,6 +151,19 @@ def _cell_hit(
 
 
 @wp.func
+def _point_in_range(
+    j: int, point_frame: wp.array(dtype=wp.int32), point_pixel: wp.array(dtype=wp.int32),
+    src_rgb: wp.array3d(dtype=wp.vec3ub),
+) -> bool:
+    """Point j exists, and its frame and pixel lie in the source images."""
+    if j < 0 or j >= point_frame.shape[0] or j >= point_pixel.shape[0]:
+        return False
+    f = point_frame[j]
+    q = point_pixel[j]
+    return f >= 0 and f < src_rgb.shape[0] and q >= 0 and q < src_rgb.shape[1] * src_rgb.shape[2]
+
+
+@wp.func
 def _walk(
     j: int,
     ray: wp.vec3,
@@ -165,11 +182,19 @@ def _walk(
     the ray meets the current cell's plane, until the hit lies inside its own triangle."""
     hit = _Hit()
     hit.t = -1.0
-    f = point_frame[j]
-    hit.f = f
     Hc = planes.shape[1]
     Wc = planes.shape[2]
+    # Indices from Warp inputs are not checked on the host (NumPy ones are): one out of range is no
+    # hit, never a read outside the arrays.
+    if j < 0 or j >= points.shape[0]:
+        return hit
+    f = point_frame[j]
+    if f < 0 or f >= planes.shape[0] or f >= src_pose.shape[0] or f >= src_K.shape[0]:
+        return hit
+    hit.f = f
     qpix = point_pixel[j]
+    if qpix < 0 or qpix >= (Hc + 1) * (Wc + 1):
+        return hit
     qx = qpix % (Wc + 1)
     qy = qpix // (Wc + 1)
     p = points[j]
@@ -395,7 +420,7 @@ def _resolve_pixel(
         depth[v, y, x] = best.t
         valid[v, y, x] = True
         source[v, y, x] = f
-    elif i >= 0:
+    elif _point_in_range(i, point_frame, point_pixel, src_rgb):
         # Something is there but its depth is uncertain (an occlusion edge): colour, no depth.
         f = point_frame[i]
         q = point_pixel[i]
@@ -605,7 +630,8 @@ def resolve_surface(
         src_rgb: ``[F, Hs, Ws, 3]`` uint8; src_K ``[F, 3, 3]``; src_pose ``[F, 4, 4]``.
         K: ``[V, 3, 3]``; camera_pose: ``[V, 4, 4]`` camera-to-world, of the views.
         edge_rel: relative depth margin of the occlusion and bleed-through tests.
-        fill_radius: neighbourhood (pixels) searched by suspects; 0 disables the search.
+        fill_radius: neighbourhood (pixels) searched by suspects, 0 to :data:`MAX_FILL_RADIUS`;
+            0 disables the search.
         background: colour of empty pixels.
         deferred: resolve suspects in a second launch (the first queues them), so that the
             neighbour scans of the few do not hold up the many; the same outputs either way.
@@ -634,6 +660,11 @@ def resolve_surface(
     check_shape("K", K, ("V", 3, 3), dims)
     check_shape("camera_pose", camera_pose, ("V", 4, 4), dims)
     V, H, W = dims["V"], dims["H"], dims["W"]
+    check_index_array("index", index, -1, dims["P"])
+    check_index_array("point_frame", point_frame, 0, dims["F"])
+    check_index_array("point_pixel", point_pixel, 0, dims["Hs"] * dims["Ws"])
+    if isinstance(fill_radius, bool) or not isinstance(fill_radius, (int, np.integer)) or not 0 <= fill_radius <= MAX_FILL_RADIUS:
+        raise ValueError(f"fill_radius: expected an integer in [0, {MAX_FILL_RADIUS}], got {fill_radius!r}")
     pshape = planes.shape if isinstance(planes, wp.array) else np.shape(planes)[:4]
     if tuple(pshape[1:3]) != (max(dims["Hs"] - 1, 0), max(dims["Ws"] - 1, 0)):
         raise ValueError(f"planes: cells {tuple(pshape[1:3])} do not match frames of {dims['Hs']}x{dims['Ws']}")

@@ -126,8 +126,12 @@ def test_split_launch_uses_several_threads(threads, monkeypatch):
 
     def spy(kernel, *a, **k):
         import threading
+        import time
 
         seen.add(threading.get_ident())
+        # Long enough that a pool thread done with its part cannot also take the next one before
+        # the other pool thread wakes (the pool's threads are idle ones reused from earlier tests).
+        time.sleep(0.05)
         return real(kernel, *a, **k)
 
     monkeypatch.setattr(_common.wp, "launch", spy)
@@ -175,3 +179,44 @@ def test_cpu_threads_from_the_environment_must_be_positive_integers(monkeypatch,
         _common._default_cpu_threads()
     monkeypatch.setenv("PUZZLES_WARP_CPU_THREADS", "3")
     assert _common._default_cpu_threads() == 3
+
+
+_RACE = '''
+import sys, tempfile, threading
+import warp as wp
+wp.config.mode = "debug"  # bounds and tile-storage checks in every kernel
+wp.config.kernel_cache_dir = tempfile.mkdtemp()
+import puzzles_warp.kernels  # noqa: F401  (chooses the tile storage)
+assert wp.config.enable_tiles_in_stack_memory is not True
+
+@wp.kernel
+def busy(a: wp.array(dtype=float), n: int):
+    i = wp.tid()
+    s = float(0.0)
+    for k in range(n):
+        s += wp.sin(float(k + i))
+    a[i] = s
+
+wp.load_module(busy.module, device="cpu")
+arrs = [wp.zeros(64, dtype=float, device="cpu") for _ in range(2)]
+def worker(j):
+    for _ in range(400):
+        wp.launch(busy, dim=64, inputs=[arrs[j], 50], device="cpu")
+ts = [threading.Thread(target=worker, args=(j,)) for j in range(2)]
+for t in ts: t.start()
+for t in ts: t.join()
+'''
+
+
+def test_concurrent_cpu_launches_do_not_share_tile_storage(tmp_path):
+    """Two threads launching CPU kernels at once, as launch_by_view does. With Warp's default tile
+    storage (stack memory behind one static pointer on x86-64) this script dies of SIGSEGV in debug
+    mode within a few hundred launches (Warp 1.19, checked when this test was written); with the
+    package's choice it runs through. In a child process: debug mode builds its own modules."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "race.py"  # a file: Warp reads a kernel's source back
+    script.write_text(_RACE)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])

@@ -322,3 +322,48 @@ def test_scatter_views(device, rng):
             np.testing.assert_array_equal(out[[1, 3, 5]], dst[[1, 3, 5]])
     with pytest.raises(ValueError, match="distinct"):
         kernels.scatter_views(wsrc, np.array([1, 1, 2], np.int32), wdst)
+
+
+def test_out_of_range_indices_are_refused_or_guarded(small_scene, device):
+    """NumPy indices out of range are a ValueError; Warp ones (not checked on the host) are no hit,
+    never a read outside the arrays (found by running the kernels under Warp's bounds checks)."""
+    import warp as wp
+
+    scene, rgb, depth, K, pose = small_scene
+    inp = _scene_inputs(rgb, depth, K, pose)
+    args, (d0, c0, v0, s0) = _render(inp, K[None], pose[None], 36, 48, device)
+    P, npix = len(inp["points"]), 36 * 48
+    names = ("index", "point_frame", "point_pixel")
+    for pos, name, bad in ((0, "index", P), (0, "index", -2), (4, "point_frame", 1), (4, "point_frame", -1),
+                           (5, "point_pixel", npix), (5, "point_pixel", -1)):
+        a = list(args)
+        arr = np.array(a[pos], copy=True)
+        arr.flat[arr.size // 2] = bad
+        a[pos] = arr
+        with pytest.raises(ValueError, match=names[(0, 4, 5).index(pos)]):
+            kernels.resolve_surface(*a, device=device)
+        # The same as Warp arrays: the kernel guards them.
+        a[pos] = wp.array(arr, dtype=wp.int32, device=device)
+        d, c, v, s = (np.asarray(x.numpy()) for x in kernels.resolve_surface(*a, device=device))
+        assert np.isfinite(d).all() and set(np.unique(s)) <= {-1, 0}
+        if name == "index":
+            # That pixel's point does not exist: it is empty, the rest as before (its
+            # neighbours may have used it as their nearest splat).
+            y, x = divmod(arr.size // 2, 48)
+            assert not v[0, y, x] and s[0, y, x] == -1
+            assert (v != v0).sum() <= 9
+    from puzzles_warp.kernels.surface import MAX_FILL_RADIUS
+
+    for r in (-1, MAX_FILL_RADIUS + 1, 2.5, True):
+        with pytest.raises(ValueError, match="fill_radius"):
+            kernels.resolve_surface(*args, fill_radius=r, device=device)
+
+
+def test_scatter_views_ignores_device_slots_out_of_range(device):
+    import warp as wp
+
+    src = wp.array(np.ones((3, 2, 2), np.float32), dtype=wp.float32, device=device)
+    dst = wp.zeros((4, 2, 2), dtype=wp.float32, device=device)
+    kernels.scatter_views(src, wp.array([1, 7, -3], dtype=wp.int32, device=device), dst)
+    out = dst.numpy()
+    assert out[1].all() and not out[[0, 2, 3]].any()
