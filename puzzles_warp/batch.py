@@ -42,7 +42,7 @@ class ClipBatch:
         self._plan, self._out, self._pool = plan, out, pool
         self.rgb, self.depth, self.valid = out["rgb"], out["depth"], out["valid"]
         self.K = plan.K_final
-        self.camera_pose = plan.pose_final
+        self.camera_pose = plan.pose_out
         self.offsets = plan.offsets
         self.seeds = [s.seed for s in plan.specs]
         self.mode = mode

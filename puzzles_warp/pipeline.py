@@ -383,6 +383,12 @@ class _Plan:
         self.hole_fraction = np.full(V, np.nan)
         return self
 
+    @property
+    def pose_out(self) -> np.ndarray:
+        """The views' final poses in the world (planned and rendered in the scene's frame; a view
+        rendered again in a later pass changes its final pose, so this is derived when asked)."""
+        return self.scene.to_world(self.pose_final)
+
     def _require_sound_cameras(self, K: np.ndarray, pose: np.ndarray, stage: str) -> None:
         """Raise :class:`InputError` (the request's fault, not the service's) when a derived camera
         is unusable as float32: a non-finite entry, or a focal that is not positive.
@@ -735,6 +741,7 @@ class _Plan:
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
         V = self.V
+        pose_out = self.pose_out
         # Convert every per-view array to Python lists once: a loop of float() calls per field
         # and view costs more than the rest of the host work on large batches.
         L = {
@@ -743,7 +750,7 @@ class _Plan:
             "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(), "iou_range": self.iou_range.tolist(),
             "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(), "fixed": self.fixed.tolist(),
             "dolly": self.dolly.tolist(), "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(),
-            "axis": self.rot_axis.tolist(), "centroid": self.centroid.tolist(),
+            "axis": self.rot_axis.tolist(), "centroid": self.scene.point_to_world(self.centroid).tolist(),
             "front": np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
             "img": np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
             "splat": self.splat.tolist(), "holes": np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
@@ -791,7 +798,7 @@ class _Plan:
                     depth=out["depth"][v],
                     valid=out["valid"][v],
                     K=self.K_final[v].copy(),
-                    camera_pose=self.pose_final[v].copy(),
+                    camera_pose=pose_out[v].copy(),
                     meta=meta,
                 )
             )

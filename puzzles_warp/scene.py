@@ -29,8 +29,10 @@ class Scene:
         frames: the input frames.
         num_frames, height, width: sizes.
         device: the Warp device holding the arrays.
-        rgb, depth, K, pose: stacked host arrays ``[N, ...]`` (float32 / uint8).
-        pts3d, normals: ``[N, H, W, 3]`` host copies of the world points and normals.
+        origin: ``[3]`` float64, the world point the scene's own frame is centred on (see below).
+        rgb, depth, K, pose: stacked host arrays ``[N, ...]`` (float32 / uint8); ``pose`` in the
+            scene's frame.
+        pts3d, normals: ``[N, H, W, 3]`` host copies of the points (scene frame) and normals.
         point_range: ``[N, 2]`` int32 range of each frame's valid points in the union cloud.
         coarse_range: ``[N, 2]`` the prefix of each frame's range holding its even-row, even-column
             pixels (a half-resolution cloud).
@@ -40,10 +42,21 @@ class Scene:
         first_unposed: index of the first frame given without a ``camera_pose`` (its pose is the
             identity), or ``None``.
         depth_range: ``[N, 2]`` float64 smallest and largest valid depth of each frame.
-        frustum: ``[N, 8, 3]`` float64 world corners of each frame's frustum between those depths.
+        frustum: ``[N, 8, 3]`` float64 corners (scene frame) of each frame's frustum between those depths.
         d_*: device arrays (``d_rgb`` vec3ub ``[N, H, W]``, ``d_depth``, ``d_K``, ``d_pose``,
             ``d_pts3d`` vec3 ``[N, H, W]``, ``d_points``, ``d_colors``, ``d_normals``, ``d_point_frame``,
             ``d_point_pixel``: the union cloud of valid points, their frame and flat pixel index).
+
+    Convention:
+        Poses, points and frusta are held in the scene's frame: the world translated by
+        ``-origin``, where ``origin`` is the mean camera centre rounded to a multiple of
+        :data:`ORIGIN_GRID` metres (0 for scenes near the world origin). Float32 kernels lose their
+        precision in world coordinates far from the origin (a ray-plane hit subtracts two numbers of
+        the size of the offset): at 1e5 m, 15 % of the rendered pixels disagreed with their source and
+        were masked. The grid keeps the round trip exact: a float32 world translation minus a
+        multiple of 64 m is again a float32 (whenever it is no larger than the translation, as for
+        every camera on the same side of the world origin as the mean centre), so :meth:`to_world`
+        gives back the frames' poses bit for bit.
     """
 
     def __init__(self, frames: Sequence[Frame], device: Any = None):
@@ -57,7 +70,10 @@ class Scene:
         self.rgb = np.stack([f.rgb for f in frames])
         self.depth = np.stack([f.depth for f in frames])
         self.K = np.stack([f.K for f in frames]).astype(np.float32)
-        self.pose = np.stack([f.pose for f in frames]).astype(np.float32)
+        world = np.stack([f.pose for f in frames]).astype(np.float64)
+        self.origin = np.round(world[:, :3, 3].mean(axis=0) / ORIGIN_GRID) * ORIGIN_GRID if len(frames) else np.zeros(3)
+        world[:, :3, 3] -= self.origin
+        self.pose = world.astype(np.float32)
         self.valid = self.depth > 0
         self.empty = ~self.valid.any(axis=(1, 2))
         self.first_unposed = next((i for i, f in enumerate(frames) if f.camera_pose is None), None)
@@ -126,6 +142,16 @@ class Scene:
         self._keyframe_cache: collections.OrderedDict[tuple, list[int]] = collections.OrderedDict()
         self._cache_lock = threading.Lock()  # (a scene may be shared by threads)
 
+    def to_world(self, pose: np.ndarray) -> np.ndarray:
+        """Camera-to-world poses ``[..., 4, 4]`` of the scene's frame in the world (float32)."""
+        out = np.array(pose, dtype=np.float64)
+        out[..., :3, 3] += self.origin
+        return out.astype(np.float32)
+
+    def point_to_world(self, points: np.ndarray) -> np.ndarray:
+        """Points ``[..., 3]`` of the scene's frame in the world (float64)."""
+        return np.asarray(points, dtype=np.float64) + self.origin
+
     @property
     def nbytes(self) -> int:
         """Bytes held on the device (for byte-bounded caches)."""
@@ -162,6 +188,11 @@ class Scene:
             _store(self._keyframe_cache, key, keys, self._cache_lock)
         return list(keys)
 
+
+ORIGIN_GRID = 64.0
+"""Metres between the possible origins of a scene's frame (:class:`Scene`): a multiple of the
+float32 spacing of every accepted translation (at most 0.0625 below 1e6), so that moving a float32
+translation by the origin is exact."""
 
 CACHE_ENTRIES = 8
 """Overlap matrices (and keyframe choices) a scene keeps, least recently used first out."""
