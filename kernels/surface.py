@@ -152,15 +152,18 @@ def _cell_hit(
 
 @wp.func
 def _point_in_range(
-    j: int, point_frame: wp.array(dtype=wp.int32), point_pixel: wp.array(dtype=wp.int32),
-    src_rgb: wp.array3d(dtype=wp.vec3ub),
+    j: int, point_frame: wp.array(dtype=wp.int32), point_pixel: wp.array(dtype=wp.int32), num_frames: int,
+    num_pixels: int,
 ) -> bool:
-    """Point j exists, and its frame and pixel lie in the source images."""
-    if j < 0 or j >= point_frame.shape[0] or j >= point_pixel.shape[0]:
+    """Point j exists, and its frame and pixel lie in the source frames (``num_frames`` of
+    ``num_pixels`` each). Indices from Warp inputs are not checked on the host (NumPy ones are):
+    one out of range is no point, never a read outside the arrays. (The host binds the point
+    count of every per-point array, and the frame count and size of every per-frame one.)"""
+    if j < 0 or j >= point_frame.shape[0]:
         return False
     f = point_frame[j]
     q = point_pixel[j]
-    return f >= 0 and f < src_rgb.shape[0] and q >= 0 and q < src_rgb.shape[1] * src_rgb.shape[2]
+    return f >= 0 and f < num_frames and q >= 0 and q < num_pixels
 
 
 @wp.func
@@ -184,17 +187,11 @@ def _walk(
     hit.t = -1.0
     Hc = planes.shape[1]
     Wc = planes.shape[2]
-    # Indices from Warp inputs are not checked on the host (NumPy ones are): one out of range is no
-    # hit, never a read outside the arrays.
-    if j < 0 or j >= points.shape[0]:
+    if not _point_in_range(j, point_frame, point_pixel, planes.shape[0], (Hc + 1) * (Wc + 1)):
         return hit
     f = point_frame[j]
-    if f < 0 or f >= planes.shape[0] or f >= src_pose.shape[0] or f >= src_K.shape[0]:
-        return hit
     hit.f = f
     qpix = point_pixel[j]
-    if qpix < 0 or qpix >= (Hc + 1) * (Wc + 1):
-        return hit
     qx = qpix % (Wc + 1)
     qy = qpix // (Wc + 1)
     p = points[j]
@@ -420,7 +417,7 @@ def _resolve_pixel(
         depth[v, y, x] = best.t
         valid[v, y, x] = True
         source[v, y, x] = f
-    elif _point_in_range(i, point_frame, point_pixel, src_rgb):
+    elif _point_in_range(i, point_frame, point_pixel, src_rgb.shape[0], src_rgb.shape[1] * src_rgb.shape[2]):
         # Something is there but its depth is uncertain (an occlusion edge): colour, no depth.
         f = point_frame[i]
         q = point_pixel[i]

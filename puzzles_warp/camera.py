@@ -218,7 +218,7 @@ def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
     K = np.asarray(K)
     if K.shape != (3, 3):
         raise InputError(f"K must have shape (3, 3), got {K.shape}", field)
-    if not _real(K.dtype):
+    if not real_dtype(K.dtype):
         raise InputError(f"K must be numeric, got dtype {K.dtype}", field)
     K = K.astype(np.float64)
     if not np.all(np.isfinite(K)):
@@ -236,7 +236,7 @@ def validate_intrinsics(K: np.ndarray, field: str = "K") -> np.ndarray:
     return K.astype(np.float32)
 
 
-def _real(dtype: np.dtype) -> bool:
+def real_dtype(dtype: np.dtype) -> bool:
     """Integer or floating point (complex would lose its imaginary part, silently, to float)."""
     return np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)
 
@@ -253,7 +253,7 @@ def validate_pose(T: np.ndarray, field: str = "camera_pose") -> np.ndarray:
     T = np.asarray(T)
     if T.shape != (4, 4):
         raise InputError(f"camera_pose must have shape (4, 4), got {T.shape}", field)
-    if not _real(T.dtype):
+    if not real_dtype(T.dtype):
         raise InputError(f"camera_pose must be numeric, got dtype {T.dtype}", field)
     T = T.astype(np.float64)
     if not np.all(np.isfinite(T)):

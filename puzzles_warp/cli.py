@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from .camera import real_dtype
 from .errors import InputError
 
 if TYPE_CHECKING:
@@ -89,7 +90,7 @@ def read_depth(path: str, depth_scale: float) -> np.ndarray:
             d = np.load(str(p), allow_pickle=False)
         except (ValueError, OSError) as e:
             raise CliError(f"{path}: not a readable .npy array ({e})") from None
-        if d.ndim != 2 or not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+        if d.ndim != 2 or not real_dtype(d.dtype):
             raise CliError(f"{path}: depth .npy must be a 2-D integer or float array, got {d.dtype} {d.shape}")
         # Integer arrays hold raw sensor units like a 16-bit PNG; float arrays are already in units.
         return d.astype(np.float32) / np.float32(depth_scale) if np.issubdtype(d.dtype, np.integer) else d.astype(np.float32)

@@ -102,14 +102,6 @@ def unit_vectors(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndar
 _M63 = SEED_MAX  # (2**63 - 1: the mask of a 63-bit seed)
 
 
-def _mix_int(x: int) -> int:
-    """splitmix64 finaliser on a Python int (64-bit wrapping)."""
-    x &= _MASK64
-    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
-    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
-    return x ^ (x >> 31)
-
-
 def stream_seed(base: int, counter: int) -> int:
     """Seed number ``counter`` of the stream of base seed ``base``, both in ``[0, SEED_MAX]``.
 
@@ -120,8 +112,7 @@ def stream_seed(base: int, counter: int) -> int:
     """
     if not (0 <= base <= SEED_MAX and 0 <= counter <= SEED_MAX):
         raise ValueError(f"base and counter must be within [0, {SEED_MAX}]")
-    k1 = _mix_int(base) & _M63
-    k2 = _mix_int(base ^ 0x5851F42D4C957F2D) & _M63
+    k1, k2 = (int(k) & _M63 for k in mix64(np.array([base, base ^ 0x5851F42D4C957F2D], dtype=np.uint64)))
     x = (counter + k1) & _M63
     x = ((x ^ (x >> 31)) * 0xBF58476D1CE4E5B9) & _M63
     x = (((x ^ (x >> 27)) + k2) * 0x94D049BB133111EB) & _M63

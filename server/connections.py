@@ -133,7 +133,7 @@ class GuardedProtocol(HttpToolsProtocol):
                 self._refuse(431, "headers_too_large",
                              f"the request line and headers exceed {self.max_header_bytes} bytes")
                 return
-        if self._header_timer is None and (self.cycle is None or self.cycle.response_complete):
+        if self._header_timer is None and not self._busy():
             # Bytes that start no request (blank lines between requests, the rest of a body whose
             # request was answered early) stop uvicorn's keep-alive timer and start no other: the
             # header deadline keeps such a connection from being held forever.
@@ -194,7 +194,7 @@ class GuardedProtocol(HttpToolsProtocol):
         self._header_timer = None
         if self.transport is None or self.transport.is_closing() or self._deferred is not None:
             return
-        if self.cycle is not None and not self.cycle.response_complete:
+        if self._busy():
             # A pipelined request waits for the response before it: the server's delay, not the client's.
             self._arm()
             return

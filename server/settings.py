@@ -50,8 +50,7 @@ class Settings(BaseSettings):
     """A request's headers must arrive within this many seconds of the connection's opening, of the
     request's first byte, or of any byte after a response that starts no request, else 408 and the
     connection is closed: without it a client that sends nothing, or a header line now and then,
-    holds a connection and its descriptor forever. 0: no
-    limit."""
+    holds a connection and its descriptor forever. 0: no limit."""
 
     max_header_bytes: int = Field(64 * 1024, ge=1024, le=16 * MiB)
     """Longest request line and headers of a request, in bytes; longer ones are answered 431 and the

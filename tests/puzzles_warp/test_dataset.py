@@ -159,8 +159,7 @@ def test_a_base_seeds_stream_is_a_permutation_of_the_seed_space():
     inv1, inv2 = pow(0xBF58476D1CE4E5B9, -1, 2 ** 63), pow(0x94D049BB133111EB, -1, 2 ** 63)
     gen = np.random.default_rng(0)
     for base in (0, 1, 12345, M):
-        k1 = rng._mix_int(base) & M
-        k2 = rng._mix_int(base ^ 0x5851F42D4C957F2D) & M
+        k1, k2 = (int(k) & M for k in rng.mix64(np.array([base, base ^ 0x5851F42D4C957F2D], dtype=np.uint64)))
         for counter in [0, 1, M] + [int(c) for c in gen.integers(0, M, 200, dtype=np.int64)]:
             x = _unshift(stream_seed(base, counter), 31)
             x = (((x * inv2) & M) - k2) & M
