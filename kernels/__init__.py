@@ -17,13 +17,14 @@ from .normals import normals
 from .overlap import overlap_matrix
 from .resample import resample
 from .splat import splat
-from .surface import count_per_view, mask_disagreeing, resolve_surface, surface_planes
+from .surface import count_per_view, count_within, mask_disagreeing, resolve_surface, surface_planes
 from .unproject import unproject
 
 __all__ = [
     "agreement",
     "choose_boxes",
     "count_per_view",
+    "count_within",
     "coverage",
     "cpu_threads",
     "mask_disagreeing",

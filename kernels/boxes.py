@@ -153,14 +153,19 @@ def _choose_kernel(
                         cand_iou = v
             vf = _valid_fraction(sats, f, c0, c1, c2, c3)
             good = _F64(0.0)
+            short = vf
             if vf >= min_valid:
                 good = two
+                short = _F64(0.0)
             # Lexicographic: schedule satisfied, enough valid depth, then (for misses) the
-            # smallest IoU miss, then the most valid depth; ties go to the earliest candidate.
-            score = good + vf
+            # smallest IoU miss, then (only below min_valid) the most valid depth; ties go to the
+            # earliest candidate. Acceptable boxes tie: ranking them by valid depth too would pick
+            # the smallest box on real depth (holes gather at the borders), against the
+            # log-uniform sizes of box_scale.
+            score = good + short
             if m > 0:
                 if ok:
-                    score = _F64(4.0) + good + vf
+                    score = _F64(4.0) + good + short
                 else:
                     score = good - miss_min
             if score > best:
@@ -205,7 +210,9 @@ def choose_boxes(
     earlier box (the previous one when ``u_ref < 0.75``), half of them at a scale near that box's
     (even candidates), and must reach an IoU in ``schedule[m]`` with some earlier box. The chosen
     candidate is the first best by: schedule satisfied, valid-depth fraction >= ``min_valid_fraction``,
-    smallest IoU miss (when no candidate satisfies the schedule), largest valid fraction.
+    smallest IoU miss (when no candidate satisfies the schedule), largest valid fraction (only among
+    candidates short of ``min_valid_fraction``: acceptable boxes tie, so that their sizes keep the
+    distribution they were drawn from instead of shrinking towards the box with the fewest holes).
 
     Convention:
         Boxes ``(u1, v1, u2, v2)`` in continuous source pixels (pixel ``j`` covers
@@ -338,8 +345,10 @@ def choose_boxes_reference(u_scale, u_x, u_y, u_ref, frame_hw, sats, frame_of_cl
             cand_iou = np.take_along_axis(all_iou, cand_ref[..., None], -1)[..., 0]
             cand_miss = np.min(miss, axis=-1)
         cand_vf = box_valid_fraction_reference(sats, cand, frame)
-        good = np.where(cand_vf >= min_valid_fraction, 2.0, 0.0)
-        score = good + cand_vf if m == 0 else np.where(cand_ok, 4.0 + good + cand_vf, good - cand_miss)
+        passes = cand_vf >= min_valid_fraction
+        good = np.where(passes, 2.0, 0.0)
+        short = np.where(passes, 0.0, cand_vf)
+        score = good + short if m == 0 else np.where(cand_ok, 4.0 + good + short, good - cand_miss)
         pick = np.argmax(score, axis=-1)
         boxes[:, m] = cand[rows, pick]
         ref[:, m] = cand_ref[rows, pick]

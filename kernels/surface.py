@@ -512,6 +512,37 @@ def _count_index_rows_kernel(index: wp.array3d(dtype=wp.int32), counts: wp.array
         wp.atomic_add(counts, v, n)
 
 
+@wp.kernel
+def _count_within_rows_kernel(
+    index: wp.array3d(dtype=wp.int32), to_ref: wp.array(dtype=wp.mat33d), counts: wp.array2d(dtype=wp.int32)
+):
+    v, y = wp.tid()
+    H = index.shape[1]
+    W = index.shape[2]
+    M = to_ref[v]
+    half = wp.float64(0.5)
+    n_in = int(0)
+    n_hit = int(0)
+    n_all = int(0)
+    for x in range(W):
+        hit = index[v, y, x] >= 0
+        if hit:
+            n_all += 1
+        h = M * wp.vec3d(wp.float64(x), wp.float64(y), wp.float64(1.0))
+        if h[2] > wp.float64(0.0):
+            px = h[0] / h[2]
+            py = h[1] / h[2]
+            if px >= -half and px < wp.float64(W) - half and py >= -half and py < wp.float64(H) - half:
+                n_in += 1
+                if hit:
+                    n_hit += 1
+    if n_in > 0:
+        wp.atomic_add(counts, v, 0, n_hit)
+        wp.atomic_add(counts, v, 1, n_in)
+    if n_all > 0:
+        wp.atomic_add(counts, v, 2, n_all)
+
+
 def surface_planes(
     pts3d: Any, depth: Any, camera_pose: Any, *, edge_rel: float = 0.05, min_cos: float = 0.1, device: Any = None
 ) -> Any:
@@ -948,3 +979,43 @@ def count_per_view(mask: Any, *, device: Any = None) -> Any:
             w = to_warp(mask, wp.bool, dev, "mask")
             wp.launch(_count_rows_kernel, dim=(dims["V"], dims["H"]), inputs=[w, counts], device=dev)
     return to_output(counts, as_warp)
+
+
+def count_within(index: Any, to_ref: Any, *, device: Any = None) -> Any:
+    """Per view of an index or source map ``[V, H, W]`` (-1: empty): ``[V, 3]`` int32, the pixels
+    that are not empty and the pixels, both counted only where a pixel's image under ``to_ref[v]``
+    lies inside an ``H x W`` reference image, then the pixels that are not empty anywhere. With the
+    view before its 2D augmentation as the reference, the first two give the holes of the camera
+    motion apart from what the augmentation moved outside the view.
+
+    Convention:
+        ``to_ref [V, 3, 3]`` maps homogeneous pixel centres ``(x, y, 1)`` of the view to the
+        reference (float64); a pixel counts when its image has ``w > 0`` and lies in
+        ``[-0.5, W - 0.5) x [-0.5, H - 0.5)``. Non-finite homographies count no pixel.
+    """
+    dev = call_device(device, index, to_ref)
+    as_warp = any_warp(index)
+    dims: dict[str, int] = {}
+    check_shape("index", index, ("V", "H", "W"), dims)
+    check_shape("to_ref", to_ref, ("V", 3, 3), dims)
+    counts = wp.zeros((dims["V"], 3), dtype=wp.int32, device=dev)
+    if dims["V"] * dims["H"] > 0:
+        w = to_warp(index, wp.int32, dev, "index")
+        m = to_warp(to_ref, wp.mat33d, dev, "to_ref")
+        wp.launch(_count_within_rows_kernel, dim=(dims["V"], dims["H"]), inputs=[w, m, counts], device=dev)
+    return to_output(counts, as_warp)
+
+
+def count_within_reference(index: np.ndarray, to_ref: np.ndarray) -> np.ndarray:
+    """NumPy twin of :func:`count_within`."""
+    index = np.asarray(index)
+    V, H, W = index.shape
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    grid = np.stack([x.ravel(), y.ravel(), np.ones(H * W)])
+    with np.errstate(all="ignore"):
+        h = np.asarray(to_ref, np.float64) @ grid
+        px, py = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
+    inside = (h[:, 2] > 0) & (px >= -0.5) & (px < W - 0.5) & (py >= -0.5) & (py < H - 0.5)
+    full = index.reshape(V, -1) >= 0
+    return np.stack([(inside & full).sum(axis=1), inside.sum(axis=1), full.sum(axis=1)], axis=1).astype(np.int32)
+

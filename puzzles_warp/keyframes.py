@@ -154,11 +154,15 @@ def split_views(num_views: int, num_keys: int, u: np.ndarray) -> list[int]:
     return sizes
 
 
-def subsample_keys(keys: list[int], num_views: int) -> list[int]:
-    """At most ``num_views`` keyframes, evenly spaced along the order (first and last kept)."""
+def subsample_keys(keys: list[int], num_views: int, u: float = 0.0) -> list[int]:
+    """At most ``num_views`` keyframes: a run of consecutive ones of the order, starting at the
+    position the uniform draw ``u`` in [0, 1) picks (seeded per clip, so clips cover the chain).
+
+    Consecutive keyframes of the order overlap (:func:`order_keyframes`); keyframes taken every
+    n-th along it need not: evenly spaced, the first and last of a 16-frame loop for 2 views
+    overlapped 0.05 (below eta), and the clip's two views shared no point.
+    """
     if len(keys) <= num_views:
         return list(keys)
-    if num_views == 1:
-        return [keys[0]]
-    pos = np.round(np.linspace(0, len(keys) - 1, num_views)).astype(int)
-    return [keys[p] for p in pos]
+    start = min(int(u * (len(keys) - num_views + 1)), len(keys) - num_views)
+    return list(keys[start:start + num_views])

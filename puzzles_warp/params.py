@@ -40,8 +40,9 @@ class ClipParams(BaseModel):
     # --- ordered overlapping patches (paper 3.1) ----------------------------------------------
     box_scale: tuple[BoxScale, BoxScale] = (0.3, 0.9)
     """Box size range as a fraction of the largest box of the output aspect ratio that fits the
-    source; sampled log-uniformly (small boxes zoom in, large ones zoom out). Ours: the paper gives
-    no range."""
+    source; sampled log-uniformly (small boxes zoom in, large ones zoom out): view 0's size exactly,
+    later views' half the time near the earlier box they are placed by, within the IoU schedule.
+    Ours: the paper gives no range."""
 
     iou_first: tuple[Prob, Prob] = (0.5, 0.8)
     """IoU range with an earlier box required of the second view; the range moves linearly to
@@ -65,9 +66,10 @@ class ClipParams(BaseModel):
     (crop and scale, paper eq. 2). The paper applies fixed intrinsics "more often" without a value."""
 
     fixed_focal_scale: Annotated[float, Field(ge=0.01, le=100.0)] | None = None
-    """Focal of fixed-intrinsics views as a multiple of the source focal. ``None``: chosen so that a
-    box of the geometric-mean size is seen at its own scale (``W' / w_mean``); ``1.0`` is the
-    paper's choice (source focal, unscaled)."""
+    """Focal of fixed-intrinsics views as a multiple of the source focal. ``None``: chosen so that
+    the clip's first box is seen at its own scale (``W' / w_first``: view 0 needs no dolly, later
+    views dolly in or out as their boxes shrink or grow); ``1.0`` is the paper's choice (source
+    focal, unscaled)."""
 
     # --- camera motion: centroid rotation (paper eqs. 4-8) ------------------------------------
     rotation_prob: Prob = 0.5
@@ -94,7 +96,9 @@ class ClipParams(BaseModel):
 
     max_hole_fraction: Prob = 0.35
     """A rendered view with a larger fraction of empty (white) pixels drops its rotation (the paper
-    discards it); an unrotated fixed-intrinsics view falls back to varying intrinsics."""
+    discards it); an unrotated fixed-intrinsics view falls back to varying intrinsics. Counted
+    where the view maps into itself before its 2D augmentation (``motion_hole_fraction``): what a
+    roll or shift brings in from outside is the augmentation's, not the camera motion's."""
 
     coverage_samples: Annotated[int, Field(ge=2, le=64)] = 12
     """Patch points used for the centroid, the dolly depth and coverage: a grid of this many per side."""
@@ -140,7 +144,10 @@ class ClipParams(BaseModel):
     """Probability of the perspective augmentation ("low" in the paper; the value is ours)."""
 
     perspective_distortion: Annotated[float, Field(ge=0.0, le=1.0)] = 0.1
-    """Perspective distortion scale (paper: 0.1), realised as a small camera rotation's homography."""
+    """Perspective distortion scale (paper: 0.1), realised as a small camera rotation's homography:
+    the tilt is solved so that the image corners move as far as torchvision's RandomPerspective
+    allows, ``u * scale * W'/2`` in x and ``* H'/2`` in y at most, ``u`` uniform. (A tilt also zooms
+    the image centre a little: up to ~6 % for long focals at the paper's 0.1.)"""
 
     def model_copy(self, *, update: dict[str, Any] | None = None, deep: bool = False) -> "ClipParams":
         """A copy with ``update`` applied, **validated** like a new instance (pydantic's own

@@ -60,6 +60,11 @@ class _Spec:
     not depend on what else shared its batch."""
 
 
+# Clips-to-Clips' depth test (eq. 9's tau): the default of Augmentor.overlap_matrix too, so that
+# the matrix it hands out is the one the clips' keyframes come from.
+_OVERLAP_TAU = ClipParams.model_fields["overlap_depth_threshold"].default
+
+
 class Augmentor:
     """Makes clips from RGB-D frames on one Warp device.
 
@@ -138,11 +143,14 @@ class Augmentor:
         stride = params.overlap_stride or max(1, int(0.01 * min(scene.height, scene.width)))
         O = scene.overlap_matrix(params.overlap_depth_threshold, stride)
         keys_all = scene.keyframes(params.overlap_depth_threshold, stride, params.eta, params.tau, params.rho)
-        keys = subsample_keys(keys_all, params.num_views)
+        n_keys = min(len(keys_all), params.num_views)
         specs = []
-        splits = rng.uniform(rng.clip_keys(seeds), rng.GROUP_SPLIT, len(keys)) if seeds else []
+        ckeys = rng.clip_keys(seeds)
+        splits = rng.uniform(ckeys, rng.GROUP_SPLIT, n_keys) if seeds else []
+        windows = rng.uniform(ckeys, rng.KEY_WINDOW) if seeds else []
         overlap = np.round(O.astype(np.float64), 6).tolist()
-        for s, u in zip(seeds, splits):
+        for s, u, w in zip(seeds, splits, windows):
+            keys = subsample_keys(keys_all, params.num_views, float(w))
             sizes = split_views(params.num_views, len(keys), u)
             specs.append(
                 _Spec(
@@ -184,8 +192,16 @@ class Augmentor:
             return self._image_batch([scene], params, seeds)
         return self._video_batch(scene, params, seeds)
 
-    def overlap_matrix(self, frames: Sequence[Frame] | Scene, depth_threshold: float | None = None, stride: int = 1) -> np.ndarray:
-        """Overlap matrix (paper eq. 9) of posed frames: float32 ``[N, N]``, diagonal 1."""
+    def overlap_matrix(self, frames: Sequence[Frame] | Scene, depth_threshold: float | None = _OVERLAP_TAU,
+                       stride: int = 1) -> np.ndarray:
+        """Overlap matrix (paper eq. 9) of posed frames: float32 ``[N, N]``, diagonal 1.
+
+        Args:
+            frames: posed frames, or a scene of them.
+            depth_threshold: eq. 9's tau in depth units (the default is ``ClipParams``', which
+                Clips-to-Clips uses); ``None`` counts frustum inclusion only (no depth test).
+            stride: every n-th source row and column (``ClipParams.overlap_stride``'s meaning).
+        """
         scene = frames if isinstance(frames, Scene) else self.scene(list(frames))
         _require_poses(scene, "the overlap matrix")
         return scene.overlap_matrix(depth_threshold, stride).copy()
@@ -212,7 +228,8 @@ class Augmentor:
                 where[id(f)] = len(distinct)
                 distinct.append(f)
             index.append(where[id(f)])
-        return Scene(distinct, self.device), index
+        # Own origins: each frame's clips as they would be alone, however far apart the frames are.
+        return Scene(distinct, self.device, own_origins=True), index
 
     def _synthesize(self, scene: Scene, params: ClipParams, specs: list[_Spec], mode: str) -> ClipBatch:
         if not specs:
@@ -378,16 +395,18 @@ class _Plan:
         self.K_final = np.zeros((V, 3, 3), np.float32)
         self.pose_final = np.zeros((V, 4, 4), np.float32)
         self.aug_outside = np.zeros(V)
+        self.to_unaugmented = np.zeros((V, 3, 3))
         self._finalize(np.arange(V), K_base, self.pose_rot)
         self._require_sound_cameras(self.K_final, self.pose_final, "final")
         self.hole_fraction = np.full(V, np.nan)
+        self.motion_holes = np.full(V, np.nan)
         return self
 
     @property
     def pose_out(self) -> np.ndarray:
         """The views' final poses in the world (planned and rendered in the scene's frame; a view
         rendered again in a later pass changes its final pose, so this is derived when asked)."""
-        return self.scene.to_world(self.pose_final)
+        return self.scene.to_world(self.pose_final, self.frame_of)
 
     def _require_sound_cameras(self, K: np.ndarray, pose: np.ndarray, stage: str) -> None:
         """Raise :class:`InputError` (the request's fault, not the service's) when a derived camera
@@ -450,9 +469,10 @@ class _Plan:
 
     def _finalize(self, idx: np.ndarray, K: np.ndarray, pose: np.ndarray) -> None:
         """Apply the views' 2D augmentation to cameras ``(K, pose)`` of views ``idx`` (float32 out),
-        and measure the part of each view that the augmentation moves outside the un-augmented
-        view (the corners a roll uncovers): those pixels are empty by design, not holes of the
-        camera motion, and do not count against ``max_hole_fraction``."""
+        and the map from each view's pixels to the un-augmented view: ``max_hole_fraction`` is tested
+        on the pixels it maps inside (holes of the camera motion), not on the corners a roll or a
+        shift brings in, which the source may never have seen. ``aug_outside`` is the share of the
+        view outside (sampled on a grid; metadata)."""
         sub = augment2d.Aug2D(**{k: getattr(self.aug, k)[idx] for k in vars(self.aug)})
         Kf, Pf = augment2d.apply(K[idx], pose[idx], sub, self.res)
         with np.errstate(over="ignore"):  # (an overflow is refused by _require_sound_cameras)
@@ -463,6 +483,7 @@ class _Plan:
         gu, gv = np.meshgrid((np.arange(n) + 0.5) / n * Wout - 0.5, (np.arange(n) + 0.5) / n * Hout - 0.5)
         grid = np.stack([gu.ravel(), gv.ravel(), np.ones(n * n)])
         Hm = homography(K[idx], pose[idx, :3, :3], Kf, Pf[:, :3, :3])
+        self.to_unaugmented[idx] = Hm
         h = Hm @ grid
         with np.errstate(all="ignore"):
             x, y = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
@@ -492,8 +513,8 @@ class _Plan:
             if len(todo) == 0:
                 break
             self._render(todo, out, device)
-            motion_holes = self.hole_fraction[todo] - self.aug_outside[todo]
-            over = todo[self.splat[todo] & (motion_holes > self.params.max_hole_fraction)]
+            # (NaN for exact views: never over.)
+            over = todo[self.splat[todo] & (self.motion_holes[todo] > self.params.max_hole_fraction)]
             if len(over) == 0:
                 break
             # Too many holes: a rotated view drops its rotation; an unrotated fixed-intrinsics view
@@ -512,6 +533,7 @@ class _Plan:
             self.splat = self._needs_render()
             self._finalize(over, self.K_base, self.pose_rot)
             self.hole_fraction[back] = np.nan
+            self.motion_holes[back] = np.nan
             todo = over
         return out
 
@@ -557,6 +579,7 @@ class _Plan:
             ranges = self._splat_ranges(ss, radius, coarse)
             s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
             s_nb = wp.full(len(ss), True, dtype=wp.bool, device=device) if up else True
+            s_ref = to_warp(self.to_unaugmented[ss], wp.mat33d, device, "to_ref") if up else self.to_unaugmented[ss]
             s_slots = self._slots(ss, device)
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, s_K, s_P, Hout, Wout, radius=radius,
@@ -566,9 +589,10 @@ class _Plan:
                 index, splat_depth, scene.d_points, scene.d_normals, scene.d_point_frame, scene.d_point_pixel,
                 scene.d_planes, scene.d_rgb, scene.d_K, scene.d_pose, s_K, s_P, device=device,
             )
-            # Holes: pixels that no point covered and no neighbour's surface filled (counted now,
-            # read after the exact views' launches, so that the wait overlaps their host work).
-            covered = kernels.count_per_view(source, device=device)  # (a device array)
+            # Holes: pixels that no point covered and no neighbour's surface filled, in the whole view
+            # and where it maps into the un-augmented view (counted now, read after the exact
+            # views' launches, so that the wait overlaps their host work).
+            covered = kernels.count_within(source, s_ref, device=device)  # (a device array)
             agree, _, pre = kernels.agreement(
                 depth, s_K, s_P, source, scene.d_depth, scene.d_K, scene.d_pose,
                 rel_tol=EXACT_TOL, neighbourhood=s_nb, device=device,
@@ -587,7 +611,11 @@ class _Plan:
             self._place(out, h_slots, rgb, depth, valid)
             out["pending"].append((hs, stats, "exact"))
         if len(ss):
-            self.hole_fraction[ss] = 1.0 - _np(covered) / float(Hout * Wout)
+            c = _np(covered).astype(np.float64)
+            self.hole_fraction[ss] = 1.0 - c[:, 2] / float(Hout * Wout)
+            # A view that maps nowhere into its un-augmented view (no such augmentation is drawn)
+            # is judged on all its pixels.
+            self.motion_holes[ss] = np.where(c[:, 1] > 0, 1.0 - c[:, 0] / np.maximum(c[:, 1], 1.0), self.hole_fraction[ss])
 
     @staticmethod
     def _settle(out: dict) -> None:
@@ -750,10 +778,11 @@ class _Plan:
             "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(), "iou_range": self.iou_range.tolist(),
             "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(), "fixed": self.fixed.tolist(),
             "dolly": self.dolly.tolist(), "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(),
-            "axis": self.rot_axis.tolist(), "centroid": self.scene.point_to_world(self.centroid).tolist(),
+            "axis": self.rot_axis.tolist(), "centroid": self.scene.point_to_world(self.centroid, self.frame_of).tolist(),
             "front": np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
             "img": np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
             "splat": self.splat.tolist(), "holes": np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
+            "motion_holes": np.where(np.isfinite(self.motion_holes), self.motion_holes, -1.0).tolist(),
             "outside": self.aug_outside.tolist(), "n_valid": out["stats"][:, 0].astype(np.int64).tolist(),
             "n_agree": out["stats"][:, 1].astype(np.int64).tolist(), "worst": out["stats"][:, 2].tolist(),
             "masked": out["masked"].tolist(), "clip": self.clip_of.tolist(),
@@ -781,6 +810,7 @@ class _Plan:
                 "img_cov": None if L["img"][v] < 0 else L["img"][v],
                 "render": "splat" if splat else "homography",
                 "hole_fraction": L["holes"][v] if splat and L["holes"][v] >= 0 else None,
+                "motion_hole_fraction": L["motion_holes"][v] if splat and L["motion_holes"][v] >= 0 else None,
                 "outside_fraction_2d": L["outside"][v],
                 "augment_2d": self.aug.meta(v),
                 "agreement": {

@@ -30,6 +30,8 @@ class Scene:
         num_frames, height, width: sizes.
         device: the Warp device holding the arrays.
         origin: ``[3]`` float64, the world point the scene's own frame is centred on (see below).
+        frame_origin: ``[N, 3]`` float64, each frame's origin: ``origin`` on every row, or with
+            ``own_origins`` each frame's own.
         rgb, depth, K, pose: stacked host arrays ``[N, ...]`` (float32 / uint8); ``pose`` in the
             scene's frame.
         pts3d, normals: ``[N, H, W, 3]`` host copies of the points (scene frame) and normals.
@@ -57,9 +59,14 @@ class Scene:
         multiple of 64 m is again a float32 (whenever it is no larger than the translation, as for
         every camera on the same side of the world origin as the mean centre), so :meth:`to_world`
         gives back the frames' poses bit for bit.
+
+        With ``own_origins`` (Image-to-Clips batches of unrelated frames, which never meet) each
+        frame has the origin it would have alone: a clip does not depend on which frames share
+        its batch, however far apart they are. Such a scene has no common frame (``origin`` is
+        None): nothing that relates its frames (overlap matrix, keyframes, union cloud) applies.
     """
 
-    def __init__(self, frames: Sequence[Frame], device: Any = None):
+    def __init__(self, frames: Sequence[Frame], device: Any = None, *, own_origins: bool = False):
         frames = list(frames)
         H, W = check_frames(frames)
         self.frames = frames
@@ -71,8 +78,12 @@ class Scene:
         self.depth = np.stack([f.depth for f in frames])
         self.K = np.stack([f.K for f in frames]).astype(np.float32)
         world = np.stack([f.pose for f in frames]).astype(np.float64)
-        self.origin = np.round(world[:, :3, 3].mean(axis=0) / ORIGIN_GRID) * ORIGIN_GRID if len(frames) else np.zeros(3)
-        world[:, :3, 3] -= self.origin
+        centres = world[:, :3, 3] if own_origins else world[:, :3, 3].mean(axis=0, keepdims=True)
+        origins = np.round(centres / ORIGIN_GRID) * ORIGIN_GRID if len(frames) else np.zeros((1, 3))
+        self.frame_origin = np.broadcast_to(origins, (len(frames), 3)).copy()
+        shared = len(frames) == 0 or bool((self.frame_origin == self.frame_origin[0]).all())
+        self.origin = (self.frame_origin[0].copy() if len(frames) else np.zeros(3)) if shared else None
+        world[:, :3, 3] -= self.frame_origin
         self.pose = world.astype(np.float32)
         self.valid = self.depth > 0
         self.empty = ~self.valid.any(axis=(1, 2))
@@ -142,15 +153,23 @@ class Scene:
         self._keyframe_cache: collections.OrderedDict[tuple, list[int]] = collections.OrderedDict()
         self._cache_lock = threading.Lock()  # (a scene may be shared by threads)
 
-    def to_world(self, pose: np.ndarray) -> np.ndarray:
-        """Camera-to-world poses ``[..., 4, 4]`` of the scene's frame in the world (float32)."""
+    def _origin_of(self, frame: Any) -> np.ndarray:
+        if frame is not None:
+            return self.frame_origin[np.asarray(frame, np.int64)]
+        if self.origin is None:
+            raise ValueError("this scene's frames have their own origins: name the frame of each pose or point")
+        return self.origin
+
+    def to_world(self, pose: np.ndarray, frame: Any = None) -> np.ndarray:
+        """Camera-to-world poses ``[..., 4, 4]`` of the scene's frame in the world (float32);
+        ``frame`` (``[...]`` indices) names the frame each pose belongs to (needed with own origins)."""
         out = np.array(pose, dtype=np.float64)
-        out[..., :3, 3] += self.origin
+        out[..., :3, 3] += self._origin_of(frame)
         return out.astype(np.float32)
 
-    def point_to_world(self, points: np.ndarray) -> np.ndarray:
-        """Points ``[..., 3]`` of the scene's frame in the world (float64)."""
-        return np.asarray(points, dtype=np.float64) + self.origin
+    def point_to_world(self, points: np.ndarray, frame: Any = None) -> np.ndarray:
+        """Points ``[..., 3]`` of the scene's frame in the world (float64); ``frame`` as in :meth:`to_world`."""
+        return np.asarray(points, dtype=np.float64) + self._origin_of(frame)
 
     @property
     def nbytes(self) -> int:
@@ -161,6 +180,8 @@ class Scene:
     def overlap_matrix(self, depth_threshold: float | None, stride: int = 1) -> np.ndarray:
         """Overlap matrix of the scene's frames (cached per threshold and stride; read-only, since
         later clips of the scene read the cached array)."""
+        if self.origin is None:
+            raise ValueError("the frames of a scene with own origins are unrelated: no overlap matrix")
         if depth_threshold is not None:
             depth_threshold = real_number(depth_threshold, "depth_threshold")
             if not (np.isfinite(depth_threshold) and depth_threshold > 0):

@@ -53,6 +53,33 @@ def test_matches_the_twin_on_the_real_frame(rng, tum_frame):
     assert got[4].min() < 1.0  # some chosen box does hold invalid pixels: the fraction is exercised
 
 
+@pytest.mark.parametrize("choose", [kb.choose_boxes, kb.choose_boxes_reference], ids=["kernel", "twin"])
+def test_acceptable_boxes_keep_their_drawn_sizes(tum_frame, choose):
+    # Every candidate that meets min_valid_fraction ranks the same, so view 0 keeps the first one
+    # drawn. Ranking them by valid depth as well picked the smallest box on the real frame (its
+    # invalid Kinect depth gathers at the borders): median view-0 scale 0.31 where the log-uniform
+    # draw over (0.3, 0.9) has 0.52, and almost no box above 0.6.
+    mask = tum_frame["depth"] > 0
+    H, W = mask.shape
+    for min_valid in (0.5, 0.9):
+        args, kw = _inputs(np.random.default_rng(7), 400, 3, 64, [mask], aspect=W / H, min_valid=min_valid)
+        u_scale, u_x, u_y, sats = args[0][:, 0], args[1][:, 0], args[2][:, 0], args[5]
+        w = np.exp(np.log(0.3) + np.log(3.0) * u_scale) * W
+        h = w * H / W
+        u1, v1 = -0.5 + u_x * (W - w), -0.5 + u_y * (H - h)
+        cand = np.stack([u1, v1, u1 + w, v1 + h], -1)
+        passes = kb.box_valid_fraction_reference(sats[0], cand) >= min_valid
+        assert passes.any(axis=1).all()
+        first = cand[np.arange(len(cand)), np.argmax(passes, axis=1)]
+        boxes = choose(*args, **kw)[0]
+        np.testing.assert_allclose(boxes[:, 0], first, rtol=0, atol=1e-9)
+        if min_valid == 0.5:  # every first candidate passes: the chosen sizes are the drawn ones
+            assert passes[:, 0].all()
+            assert np.median((boxes[:, 0, 2] - boxes[:, 0, 0]) / W) == pytest.approx(np.sqrt(0.3 * 0.9), rel=0.1)
+        else:
+            assert not passes[:, 0].all()  # some first candidate fails: the fallback is exercised
+
+
 def test_box_conventions(rng):
     H, W, aspect = 48, 64, 1.5
     args, kw = _inputs(rng, 6, 8, 32, [np.ones((H, W), bool)], aspect=aspect, box_scale=(0.2, 1.0))

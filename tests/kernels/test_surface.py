@@ -304,6 +304,48 @@ def test_count_index_maps(device):
     np.testing.assert_array_equal(kernels.count_per_view(source, device=device), [3, 1])
 
 
+def _roll(angle_deg, H, W, zoom=1.0, tilt=0.0):
+    """Homography of a roll (and zoom, tilt) about the image centre: pixel -> reference pixel."""
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    T = np.array([[1, 0, (W - 1) / 2], [0, 1, (H - 1) / 2], [0, 0, 1]])
+    R = np.array([[c * zoom, -s * zoom, 0], [s * zoom, c * zoom, 0], [tilt, 0, 1]])
+    return T @ R @ np.linalg.inv(T)
+
+
+def test_count_within_matches_its_twin(device, rng, tum_frame):
+    import warp as wp
+
+    H, W = 48, 64
+    index = np.where(rng.random((5, H, W)) < 0.7, rng.integers(0, 1000, (5, H, W)), -1).astype(np.int32)
+    to_ref = np.stack([np.eye(3), _roll(20, H, W), _roll(-35, H, W, 0.8), _roll(5, H, W, 1.1, 1e-3),
+                       np.full((3, 3), np.nan)])
+    want = ref.count_within(index, to_ref)
+    got = kernels.count_within(index, to_ref, device=device)
+    # Float64 on both sides; a pixel whose reference position lies within rounding of a border may
+    # still count differently (fused multiply-adds on one side), so allow those pixels only.
+    y, x = np.mgrid[0:H, 0:W]
+    h = to_ref[:4] @ np.stack([x.ravel(), y.ravel(), np.ones(H * W)])
+    with np.errstate(all="ignore"):
+        px, py = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
+    near = ((np.abs(px + 0.5) < 1e-9) | (np.abs(px - W + 0.5) < 1e-9) | (np.abs(py + 0.5) < 1e-9)
+            | (np.abs(py - H + 0.5) < 1e-9)).sum(axis=1)
+    assert (np.abs(got[:4] - want[:4]) <= near[:, None]).all()
+    np.testing.assert_array_equal(got[:, 2], (index >= 0).sum(axis=(1, 2)))
+    assert got[0, 1] == H * W and got[0, 0] == got[0, 2]  # identity: the whole view
+    assert 0 < got[2, 1] < H * W  # the roll moves corners out
+    np.testing.assert_array_equal(got[4, :2], [0, 0])  # a non-finite homography counts nothing inside
+    # Real: the Kinect frame's valid mask as the map, rolled 25 degrees.
+    valid = np.where(tum_frame["depth"] > 0, 0, -1).astype(np.int32)[None]
+    Hr, Wr = valid.shape[1:]
+    M = _roll(25, Hr, Wr, 0.9)[None]
+    got = kernels.count_within(wp.array(valid, dtype=wp.int32, device=device), M, device=device).numpy()
+    want = ref.count_within(valid, M)
+    assert np.abs(got - want).max() <= 2 and got[0, 1] < Hr * Wr
+    assert kernels.count_within(np.zeros((0, 4, 4), np.int32), np.zeros((0, 3, 3)), device=device).shape == (0, 3)
+    with pytest.raises(ValueError, match="to_ref"):
+        kernels.count_within(index, to_ref[:3], device=device)
+
+
 def test_scatter_views(device, rng):
     import warp as wp
 

@@ -162,3 +162,31 @@ def test_meta_describes_applied_augmentation():
                  "perspective_axis": [0.0, 1.0, 0.0], "perspective_deg": 3.0}
     a.affine[1] = False
     assert a.meta(1) is None
+
+
+@pytest.mark.parametrize("focal", [150.0, 817.0, 3000.0])
+@pytest.mark.parametrize("hw", [(224, 224), (160, 288)])
+def test_perspective_moves_corners_as_far_as_its_distortion(focal, hw, rng):
+    """torchvision's RandomPerspective(d) moves each corner at most d * W/2 in x and d * H/2 in y
+    (paper appendix: d = 0.1). The tilt is solved for that bound, measured here on the realised
+    warp: the first-order tilt moved corners 1.4-2.7x as far, and further the longer the focal."""
+    H, W = hw
+    V = 400
+    keys = prng.view_keys(prng.clip_keys(np.arange(V)), 1)[:, 0]
+    params = ClipParams(resolution=hw, affine_prob=0.5, perspective_prob=1.0, perspective_distortion=0.1)
+    K = np.tile(np.array([[focal, 0, (W - 1) / 2 + 7], [0, focal * 1.05, (H - 1) / 2 - 5], [0, 0, 1]]), (V, 1, 1))
+    aug = augment2d.sample(keys, params, K)
+    before = Aug2D(**{**vars(aug), "perspective": np.zeros(V, bool), "persp_deg": np.zeros(V)})
+    K0, P0 = augment2d.apply(K, np.tile(np.eye(4), (V, 1, 1)), before, hw)
+    K1, P1 = augment2d.apply(K, np.tile(np.eye(4), (V, 1, 1)), aug, hw)
+    # Output pixel -> the same view before its perspective stage.
+    Hm = K0 @ np.swapaxes(P0[:, :3, :3], 1, 2) @ P1[:, :3, :3] @ np.linalg.inv(K1)
+    corners = np.array([[-0.5, W - 0.5, -0.5, W - 0.5], [-0.5, -0.5, H - 0.5, H - 0.5], [1.0] * 4])
+    h = Hm @ corners
+    dx = np.abs(h[:, 0] / h[:, 2] - corners[0]) / (W / 2)
+    dy = np.abs(h[:, 1] / h[:, 2] - corners[1]) / (H / 2)
+    realised = np.maximum(dx, dy).max(axis=1)
+    u = prng.uniform(keys, prng.PERSP, 2)[:, 1]
+    # The tilt is interpolated on a grid of 64 tilts: a few hundredths of a pixel.
+    np.testing.assert_allclose(realised, 0.1 * u, rtol=0, atol=0.05 / (min(H, W) / 2))
+    assert realised.max() <= 0.1 + 1e-3

@@ -42,6 +42,16 @@ def test_overlap_matrix_matches_twin_and_reduced_resolution(aug, orbit):
     assert ClipParams().overlap_stride is None  # auto: 4 at 640x480, 1 at this test's 90x120
 
 
+def test_overlap_matrix_defaults_to_the_depth_test_of_clips(aug, orbit):
+    # Eq. 9 counts a point only where the depths agree; the default is ClipParams' tau, so the
+    # matrix handed out is the one Clips-to-Clips chooses keyframes from (the default was None:
+    # frustum inclusion only, up to 0.27 apart on a sample loop and other keyframes).
+    tau = ClipParams().overlap_depth_threshold
+    np.testing.assert_array_equal(aug.overlap_matrix(orbit), aug.overlap_matrix(orbit, tau))
+    d, K, P = _stack(orbit)
+    np.testing.assert_allclose(aug.overlap_matrix(orbit, None), ref.overlap_matrix(d, K, P, None), atol=2e-3)
+
+
 def test_keyframes_on_loop_and_cut(aug):
     loop = sample_frames(8, 60, 80, kind="loop")
     O = aug.overlap_matrix(loop, 0.1, stride=2)
@@ -126,6 +136,25 @@ def test_fewer_views_than_keyframes(aug):
     assert len(clip.views) == 2
     assert len(clip.meta["keyframes"]) <= 2
     assert len(clip.meta["keyframes_selected"]) >= len(clip.meta["keyframes"])
+
+
+def test_fewer_views_than_keyframes_keep_consecutive_keyframes(aug):
+    # A run of consecutive keyframes of the order: each next one overlaps the one before (the
+    # order's links stay above eta). Evenly spaced keyframes of a 16-frame loop for 2 views
+    # overlapped 0.05 and the views shared no point.
+    frames = sample_frames(16, 96, 128, kind="loop", seed=0)
+    windows = set()
+    for seed in range(6):
+        c = aug.clips_to_clips(frames, ClipParams(num_views=2, resolution=(32, 32)), seed=seed)
+        O = np.array(c.meta["overlap_matrix"])
+        sym = np.maximum(O, O.T)
+        chain, keys = c.meta["keyframes_selected"], c.meta["keyframes"]
+        assert len(chain) > 2 and len(keys) == 2
+        i = chain.index(keys[0])
+        assert chain[i:i + 2] == keys
+        assert sym[keys[0], keys[1]] > c.meta["params"]["eta"]
+        windows.add(i)
+    assert len(windows) > 1  # seeded per clip: clips cover different parts of the chain
 
 
 def test_dust3r_views_collate(aug, orbit):

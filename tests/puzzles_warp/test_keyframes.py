@@ -253,17 +253,17 @@ def test_split_views(num_views, num_keys, rng):
 @pytest.mark.parametrize("num_views", [1, 2, 3, 5, 8])
 def test_subsample_keys(length, num_views):
     keys = [10 * k + 3 for k in range(length)]
-    out = subsample_keys(keys, num_views)
-    assert len(out) == min(length, num_views)
-    assert out[0] == keys[0]
-    if num_views > 1:
-        assert out[-1] == keys[-1]
-    pos = [keys.index(k) for k in out]
-    assert pos == sorted(set(pos))  # distinct, in order
-    if length > num_views > 1:
-        # Evenly spaced: gaps differ by at most one position.
-        gaps = np.diff(pos)
-        assert gaps.max() - gaps.min() <= 1
+    starts = set()
+    for u in (0.0, 0.3, 0.5, 0.999999):
+        out = subsample_keys(keys, num_views, u)
+        assert len(out) == min(length, num_views)
+        pos = [keys.index(k) for k in out]
+        # A run of consecutive keyframes of the order (consecutive ones overlap; every n-th need not).
+        assert pos == list(range(pos[0], pos[0] + len(out)))
+        starts.add(pos[0])
+    assert subsample_keys(keys, num_views) == keys[:num_views]
+    # The draw moves the run over the whole chain: first and last runs both reachable.
+    assert min(starts) == 0 and max(starts) == max(0, length - num_views)
 
 
 def test_never_empty_and_thresholds_checked():

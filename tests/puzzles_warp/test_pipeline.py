@@ -150,6 +150,38 @@ def test_rotated_views_drop_rotation_when_holes_exceed(check_clip, aug, room):
     check_clip(clip, [room])
 
 
+def test_the_hole_limit_counts_the_views_own_pixels_not_what_the_augmentation_brings_in(aug, tum_frame):
+    """A roll or shift brings in pixels from outside the view, rendered like the rest (about half of
+    them empty on the real frame). The limit is tested where a view maps into itself before its 2D
+    augmentation: subtracting the share brought in, as if all of it were empty, kept rotated views
+    with 51-57 % holes of their own (limit 0.35)."""
+    from puzzles_warp.camera import homography
+
+    frame = Frame(rgb=tum_frame["rgb"], depth=tum_frame["depth"], K=tum_frame["K"])
+    params = ClipParams(num_views=8, resolution=(48, 64), affine_prob=1.0)
+    batch = aug._image_batch([frame] * 24, params, list(range(24)))
+    P = batch._plan
+    clips = batch.clips()
+    H, W = params.resolution
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    grid = np.stack([x.ravel(), y.ravel(), np.ones(H * W)])
+    kept = 0
+    for i in np.flatnonzero(P.splat & P.rotated):
+        view = clips[P.clip_of[i]].views[P.m_of[i]]
+        # The map to the un-augmented camera, derived here from the plan's cameras.
+        Hm = homography(P.K_base[i], P.pose_rot[i, :3, :3], P.K_final[i].astype(np.float64),
+                        P.pose_final[i, :3, :3].astype(np.float64))
+        h = Hm @ grid
+        u, v = h[0] / h[2], h[1] / h[2]
+        inside = (h[2] > 0) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+        empty = ((view.depth == 0) & (view.rgb == 255).all(-1)).ravel()  # holes are white, no depth
+        own = empty[inside].mean()
+        assert view.meta["motion_hole_fraction"] == pytest.approx(own, abs=0.02)
+        assert own <= params.max_hole_fraction + 0.02
+        kept += 1
+    assert kept > 20 and (P.aug_outside[P.splat & P.rotated] > 0.05).sum() > 5  # the case is exercised
+
+
 def test_posed_source_frame(check_clip, aug):
     frames = sample_frames(3, 60, 80, kind="orbit")
     params = ClipParams(num_views=4, resolution=(32, 40), rotation_prob=0.8)

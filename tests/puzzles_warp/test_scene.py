@@ -59,3 +59,22 @@ def test_far_scenes_render_as_well_as_near_ones(frames, offset):
             if b.meta["rotation"] is not None:
                 np.testing.assert_allclose(np.array(b.meta["rotation"]["centroid"]) - move,
                                            a.meta["rotation"]["centroid"], atol=0.07)
+
+
+def test_image_to_clips_of_far_apart_frames_do_not_depend_on_their_batch(frames):
+    # Unrelated frames of one Image-to-Clips batch each keep the origin they have alone: with one
+    # origin for the batch, a frame 100 m from another rendered other pixels (157 here).
+    aug = Augmentor("cpu")
+    group = [_moved([frames[0]], np.array(t))[0] for t in ([10.0, 0, 0], [1000.0, 0, 0], [-3.0e4, 0, 50.0])]
+    sc = Scene(group, "cpu", own_origins=True)
+    assert sc.origin is None and len({tuple(o) for o in sc.frame_origin}) == 3
+    np.testing.assert_array_equal(sc.to_world(sc.pose, np.arange(3)), np.stack([f.pose for f in group]))
+    with pytest.raises(ValueError, match="own origins"):
+        sc.to_world(sc.pose)
+    together = aug.image_to_clips(group, PARAMS, seeds=[4, 5, 6])
+    for f, seed, clip in zip(group, (4, 5, 6), together):
+        alone = aug.image_to_clip(f, PARAMS, seed=seed)
+        for a, b in zip(alone.views, clip.views):
+            for name in ("rgb", "depth", "valid", "K", "camera_pose"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+            assert a.meta == b.meta
