@@ -31,6 +31,7 @@ import safetensors.numpy as stn
 from safetensors import SafetensorError
 
 from .errors import InputError
+from .params import MAX_VIEW_PIXELS
 from .types import Clip, Frame, View, check_frames
 
 CLIP_MEDIA_TYPE = "application/vnd.puzzles-warp.clip+safetensors"
@@ -130,8 +131,17 @@ def _clip_tensors(clip: Clip, depth_dtype: str, include_valid: bool, include_pts
     return tensors, metadata
 
 
-def decode_clip(data: bytes) -> Clip:
-    """Parse a clip body back into a :class:`Clip` (depth as float32, valid = depth > 0 unless sent)."""
+def decode_clip(data: bytes, *, max_pixels: int = MAX_VIEW_PIXELS) -> Clip:
+    """Parse a clip body back into a :class:`Clip` (depth as float32, valid = depth > 0 unless sent).
+
+    Args:
+        data: the body.
+        max_pixels: largest H * W accepted per view (default: the largest view a clip can have).
+
+    Raises:
+        InputError: a body that is not a clip, or one of no view, of an empty view, or of views
+            over ``max_pixels``.
+    """
     tensors, meta = _load(data, "clip")
     for name in ("rgb", "depth", "K", "camera_pose"):
         if name not in tensors:
@@ -140,6 +150,11 @@ def decode_clip(data: bytes) -> Clip:
     if depth.ndim != 3 or depth.dtype not in (np.float32, np.float16):
         raise InputError(f"depth must be float32 or float16 [M, H, W], got {depth.dtype} {list(depth.shape)}", "depth")
     M, H, W = depth.shape
+    # Tensors of zero bytes may declare any other dimension: [1, 2**40, 0] costs nothing here, but
+    # whatever then builds per-row or per-view arrays (pixel grids, view lists) would pay for it.
+    if M < 1 or H < 1 or W < 1 or H * W > max_pixels:
+        raise InputError(f"depth {list(depth.shape)}: a clip needs at least one view of 1 to {max_pixels} pixels",
+                         "depth")
     expected = {"rgb": ((M, H, W, 3), (np.uint8,)), "K": ((M, 3, 3), (np.float32, np.float64)),
                 "camera_pose": ((M, 4, 4), (np.float32, np.float64)), "valid": ((M, H, W), (np.bool_, np.uint8)),
                 "pts3d": ((M, H, W, 3), (np.float32,))}

@@ -36,15 +36,16 @@ except ImportError as e:  # pragma: no cover - exercised in a subprocess without
         "install the torch build for your machine (e.g. `pip install torch`, or `pip install 'puzzles-warp[torch]'`)."
     ) from e
 
-from .client import Client, NotFound
+from .client import Client, NotFound, content_id
 from .params import ClipParams
 from .rng import SEED_MAX, stream_seed
 from .types import Frame
 
 INFINITE_EPOCH_STRIDE = 1 << 40
 REUPLOAD_ATTEMPTS = 5
-"""Uploads of an evicted frame scene for one clip before giving up: each is followed by that
-clip's request, but scenes that evict each other from a too-small cache can still win the race."""
+"""Uploads of an unknown (or evicted) frame scene for one clip before giving up: each is followed
+by that clip's request, but scenes that evict each other from a too-small cache can still win the
+race."""
 
 
 class ClipDataset(IterableDataset):
@@ -52,9 +53,9 @@ class ClipDataset(IterableDataset):
 
     Args:
         url: the service's base URL.
-        scenes: scene ids (already uploaded), or frame lists (or single frames) that each worker
-            uploads when the server does not know them; evicted scenes given as frames are
-            re-uploaded transparently.
+        scenes: scene ids (already uploaded), or frame lists (or single frames), whose ids are
+            computed here, once; a worker uploads such a scene when the server answers that it
+            does not know it (never uploaded, or evicted), and asks for the clip again.
         params: clip parameters for every clip.
         seed: base seed of the dataset (different bases give unrelated streams).
         clips_per_epoch: clips per epoch over all ranks, or ``None`` for an endless stream.
@@ -64,8 +65,8 @@ class ClipDataset(IterableDataset):
         dataset_name: the ``dataset`` string of the views.
         client_kwargs: extra :class:`~puzzles_warp.client.Client` arguments (timeout, retries,
             retry_for_s).
-        rank, world_size: this process's shard of every epoch; default: ``torch.distributed``'s
-            rank and world size when it is initialised, else 0 and 1.
+        rank, world_size: this process's shard of every epoch, both or neither; default:
+            ``torch.distributed``'s rank and world size when it is initialised, else 0 and 1.
 
     Yields:
         ``clip.to_dust3r_views()``: a list of ``num_views`` dicts (``img``, ``depthmap``,
@@ -104,9 +105,12 @@ class ClipDataset(IterableDataset):
         seed = _integer(seed, "seed")
         if not 0 <= seed <= SEED_MAX:
             raise ValueError(f"seed must be an integer in [0, {SEED_MAX}]")
-        if rank is None and world_size is None:
+        if (rank is None) != (world_size is None):
+            # One alone would make every process the same shard (rank 0 of N, say): all alike.
+            raise ValueError("give rank and world_size together, or neither (torch.distributed's then)")
+        if rank is None:
             rank, world_size = _distributed()
-        rank, world_size = _integer(rank or 0, "rank"), _integer(1 if world_size is None else world_size, "world_size")
+        rank, world_size = _integer(rank, "rank"), _integer(world_size, "world_size")
         if not 0 <= rank < world_size:
             raise ValueError(f"need 0 <= rank < world_size, got rank {rank} of {world_size}")
         self.url = url
@@ -119,6 +123,9 @@ class ClipDataset(IterableDataset):
         self.dataset_name = dataset_name
         self.client_kwargs = dict(client_kwargs or {})
         self.rank, self.world_size = rank, world_size
+        # Content ids once, here: a worker (of every epoch, unless persistent) gets them with the
+        # dataset instead of encoding, decoding and hashing every scene before its first clip.
+        self._ids = [s if isinstance(s, str) else content_id(s) for s in self._scenes]
         # Shared memory (no lock: one writer, and workers read it once per iteration), so that
         # DataLoader workers started once still follow set_epoch.
         self._epoch = multiprocessing.RawValue("q", 0)
@@ -177,7 +184,9 @@ class ClipDataset(IterableDataset):
         pending: collections.deque[Future] = collections.deque()
         reupload = threading.Lock()
         try:
-            ids = [s if isinstance(s, str) else client.ensure_scene(s) for s in self._scenes]
+            # No upload up front: a scene the server does not know answers its first clip 404,
+            # which uploads it (_fetch).
+            ids = list(self._ids)
             todo = self.indices(worker, num_workers)
 
             def fill() -> None:
@@ -217,11 +226,11 @@ class ClipDataset(IterableDataset):
 
     def _reupload_and_fetch(self, client: Client, ids: list[str], k: int, seed: int, source: list[Frame],
                             reupload: threading.Lock):
-        """The clip of a frame scene the server lost (evicted from a server without a store, or
-        deleted): upload it again (same content, same id) and ask again. Within this process the
-        upload and its clip request go together under one lock, so that this worker's other
-        threads cannot evict the scene in between; other processes still can, hence the
-        attempts, with a jittered pause between them."""
+        """The clip of a frame scene the server does not know (not uploaded yet, evicted from a
+        server without a store, or deleted): upload it (same content, same id) and ask again.
+        Within this process the upload and its clip request go together under one lock, so that
+        this worker's other threads cannot evict the scene in between; other processes still can,
+        hence the attempts, with a jittered pause between them."""
         jitter = random.Random()
         for attempt in range(REUPLOAD_ATTEMPTS):
             with reupload:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import email.utils
+import gzip
 import json
+import pickle
+import socket
 import threading
 import time
 
@@ -230,6 +233,193 @@ def test_params_on_the_wire():
     assert seen[0]["params"] == ClipParams(num_views=3).model_dump(mode="json")
     assert seen[1]["params"] == {"num_views": 3} and seen[2]["params"] is None
     assert all(s["depth_dtype"] == "float16" and s["include_pts3d"] and not s["include_valid"] for s in seen)
+
+
+SMALL = {"num_views": 1, "resolution": [16, 16]}
+"""The shape of :func:`_clip_body`'s clip."""
+
+
+def _clip_reply(body: bytes, **headers: str) -> httpx.Response:
+    return httpx.Response(200, content=body, headers={"content-type": codec.CLIP_MEDIA_TYPE, **headers})
+
+
+def test_a_clip_of_other_views_or_resolution_is_a_bad_response(sleeps):
+    body = _clip_body()
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: _clip_reply(body))) as c:
+        assert len(c.clip("a" * 32, 3, SMALL)) == 1
+        assert len(c.clip("a" * 32, 3, ClipParams(**SMALL))) == 1
+        for asked in ({"num_views": 2, "resolution": [16, 16]}, {"num_views": 1, "resolution": [16, 8]}, None):
+            with pytest.raises(BadResponse, match="asked for") as e:
+                c.clip("a" * 32, 3, asked)
+            assert e.value.code == "bad_response"
+    # A view of no area but 2**27 rows, in 500-odd bytes: refused before anything builds its rows.
+    hostile = bytes(codec.write_safetensors(
+        {"rgb": np.zeros((1, 2 ** 27, 0, 3), np.uint8), "depth": np.zeros((1, 2 ** 27, 0), np.float32),
+         "K": np.eye(3, dtype=np.float32)[None], "camera_pose": np.eye(4, dtype=np.float32)[None]},
+        {"format": "puzzles-warp.clip"}))
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: _clip_reply(hostile))) as c:
+        with pytest.raises(BadResponse, match="does not decode"):
+            c.clip("a" * 32, 0, {"num_views": 1, "resolution": [8, 8]})
+
+
+def test_answers_are_read_within_a_size_limit_and_never_decompressed(sleeps):
+    body = _clip_body()
+    seen = []
+    # A valid clip, gzipped: httpx would expand it unasked (and a 0.5 MB bomb into 512 MB).
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
+            lambda r: seen.append(r) or _clip_reply(gzip.compress(body), **{"content-encoding": "gzip"}))) as c:
+        with pytest.raises(BadResponse, match="Content-Encoding"):
+            c.clip("a" * 32, 3, SMALL)
+    assert seen[0].headers["accept-encoding"] == "identity"
+    # An endless body is read only up to what a clip of 1 view of 16x16 can need (its header's
+    # allowance included), however long the server goes on.
+    sent = []
+
+    def endless():
+        chunk = bytes(1 << 20)
+        for _ in range(64):
+            sent.append(len(chunk))
+            yield chunk
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: _clip_reply(endless()))) as c:
+        with pytest.raises(BadResponse, match="bytes, more than") as e:
+            c.clip("a" * 32, 3, SMALL)
+    limit = client_mod._clip_bytes((1, 16, 16), "float32", False, False)
+    assert e.value.status == 200 and limit < sum(sent) <= limit + (1 << 20)
+    # A Content-Length beyond the limit is refused before any of the body is read.
+    sent.clear()
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
+            lambda r: _clip_reply(endless(), **{"content-length": str(64 << 20)}))) as c:
+        with pytest.raises(BadResponse, match="announced"):
+            c.clip("a" * 32, 3, SMALL)
+    assert sent == []
+    # The options that grow the body grow the limit.
+    sizes = [client_mod._clip_bytes((4, 64, 64), *opts) for opts in
+             (("float16", False, False), ("float32", False, False), ("float32", True, False), ("float32", True, True))]
+    assert sizes == sorted(sizes) and len(set(sizes)) == 4
+
+
+def test_service_errors_pickle_with_their_type_and_fields():
+    for err in (ServiceError(422, "invalid_value", "num_views: too small", "params.num_views"),
+                NotFound(404, "scene_not_found", "unknown scene", "scene_id"), Unavailable(503, "draining", "bye"),
+                BadResponse(200, "bad_response", "not a clip")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err)
+        assert (back.status, back.code, back.message, back.field) == (err.status, err.code, err.message, err.field)
+    # torch's DataLoader re-raises a worker's exception as type(text), the text ending with the
+    # worker's traceback: the fields come back from its last line.
+    try:
+        raise NotFound(404, "scene_not_found", "unknown scene", "scene_id")
+    except NotFound:
+        import traceback
+
+        text = "Caught NotFound in DataLoader worker process 0.\nOriginal " + traceback.format_exc()
+    again = NotFound(text)
+    assert (again.status, again.code, again.message, again.field) == (
+        404, "scene_not_found", "unknown scene", "scene_id")
+    assert str(again) == text
+
+
+def _trickling_server(head: bytes, body: bytes, pieces: int, every_s: float) -> int:
+    """A one-connection server answering ``head`` at once, then ``body`` in ``pieces``, one every
+    ``every_s`` seconds (each piece well within a read timeout); returns its port."""
+    lsock = socket.create_server(("127.0.0.1", 0))
+
+    def serve():
+        conn, _ = lsock.accept()
+        with conn, lsock:
+            conn.recv(65536)
+            conn.sendall(head)
+            step = -(-len(body) // pieces)
+            for i in range(0, len(body), step):
+                time.sleep(every_s)
+                try:
+                    conn.sendall(body[i:i + step])
+                except OSError:  # the client gave up
+                    return
+
+    threading.Thread(target=serve, daemon=True).start()
+    return lsock.getsockname()[1]
+
+
+def test_an_attempt_ends_at_its_timeout_however_slowly_the_answer_trickles():
+    body = _clip_body()
+    head = (f"HTTP/1.1 200 OK\r\nContent-Type: {codec.CLIP_MEDIA_TYPE}\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    port = _trickling_server(head, body, pieces=16, every_s=0.2)  # 3.2 s in all, 0.2 s a read
+    with Client(f"http://127.0.0.1:{port}", timeout=0.5, retries=0) as c:
+        t0 = time.monotonic()
+        with pytest.raises(httpx.ReadTimeout):
+            c.clip("a" * 32, 3, SMALL)
+        assert time.monotonic() - t0 < 1.5
+
+
+def test_a_retried_delete_that_finds_the_scene_gone_succeeds(sleeps):
+    calls = []
+
+    def lost_answer(request):
+        # The first attempt deletes the scene, and its answer is lost on the way back.
+        calls.append(request.method)
+        if len(calls) == 1:
+            raise httpx.ReadError("connection reset", request=request)
+        return _err(404, "scene_not_found", field="scene_id")
+
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lost_answer)) as c:
+        assert c.delete_scene("a" * 32) is None
+    assert calls == ["DELETE", "DELETE"]
+    # Without a lost attempt, a 404 is an unknown scene; and only DELETE is so lenient.
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: _err(404, "scene_not_found"))) as c:
+        with pytest.raises(NotFound):
+            c.delete_scene("a" * 32)
+    calls.clear()
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lost_answer)) as c:
+        with pytest.raises(NotFound):
+            c.scene("a" * 32)
+
+
+def test_url_credentials_stay_out_of_messages(sleeps):
+    url = "http://trainer:s3cret-pass@127.0.0.1:1"
+    page = httpx.Response(200, content=b"<html>proxy</html>", headers={"content-type": "text/html"})
+    with Client(url, transport=httpx.MockTransport(lambda r: page)) as c:
+        with pytest.raises(BadResponse) as e:
+            c.clip("a" * 32, 0, SMALL)
+    assert "s3cret" not in str(e.value) and "trainer" not in str(e.value) and "127.0.0.1" in str(e.value)
+    with Client(url, transport=httpx.MockTransport(lambda r: _clip_reply(b"\0" * 64))) as c:
+        with pytest.raises(BadResponse) as e:
+            c.clip("a" * 32, 0, SMALL)
+    assert "does not decode" in str(e.value) and "s3cret" not in str(e.value)
+    with Client(url, transport=httpx.MockTransport(lambda r: _err(503, "starting"))) as c:
+        with pytest.raises(TimeoutError) as e:
+            c.wait_ready(0.05)
+    assert "s3cret" not in str(e.value)
+
+
+def test_the_constructor_refuses_numbers_that_cannot_work():
+    for bad in (dict(retries=-1), dict(retries=1.5), dict(retries=True), dict(timeout=0), dict(timeout=-1),
+                dict(timeout=float("nan")), dict(retry_for_s=-1), dict(backoff_s=float("inf")),
+                dict(max_backoff_s="soon")):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            Client("http://127.0.0.1:1", **bad)
+    calls = []
+
+    def refuse(request):
+        calls.append(1)
+        raise httpx.ConnectError("refused", request=request)
+
+    # retries=0: one attempt, then the error itself.
+    with Client("http://127.0.0.1:1", retries=0, transport=httpx.MockTransport(refuse)) as c:
+        with pytest.raises(httpx.ConnectError):
+            c.healthz()
+    assert calls == [1]
+
+
+def test_wait_ready_keeps_to_its_timeout_against_a_server_that_never_answers():
+    with socket.create_server(("127.0.0.1", 0), backlog=16) as lsock:  # never accepts: no answer ever
+        with Client(f"http://127.0.0.1:{lsock.getsockname()[1]}", timeout=5.0) as c:
+            t0 = time.monotonic()
+            with pytest.raises(TimeoutError):
+                c.wait_ready(timeout=0.5)
+            assert time.monotonic() - t0 < 1.5
 
 
 # --- against a real server -----------------------------------------------------------------

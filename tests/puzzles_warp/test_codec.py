@@ -458,3 +458,29 @@ def test_decode_clip_checks_shapes_and_metadata():
             codec.decode_clip(stn.save(tensors, metadata=md))
         assert e.value.field == field, (field, e.value)
     assert len(codec.decode_clip(stn.save(t, metadata=meta))) == 2
+
+
+
+
+def _empty_views_body(m: int, h: int, w: int) -> bytes:
+    """A clip body of ``m`` views of ``h x w`` pixels, where h or w is 0: no pixel data at all."""
+    tensors = {"rgb": np.zeros((m, h, w, 3), np.uint8), "depth": np.zeros((m, h, w), np.float32),
+               "K": np.tile(np.eye(3, dtype=np.float32), (m, 1, 1)),
+               "camera_pose": np.tile(np.eye(4, dtype=np.float32), (m, 1, 1))}
+    return bytes(codec.write_safetensors(tensors, {"format": "puzzles-warp.clip", "views": "[{}]"}))
+
+def test_decode_clip_refuses_views_without_pixels_or_beyond_the_limit(rng):
+    """Zero-byte tensors satisfy safetensors whatever their other dimensions: a ~500-byte body
+    declaring views of 2**27 x 0 pixels would send whoever builds per-row arrays of them
+    (``to_dust3r_views``' pixel grids) into gigabytes, and 2**40 rows into a MemoryError."""
+    for m, h, w in ((1, 2 ** 27, 0), (1, 0, 2 ** 40), (0, 8, 8)):
+        data = _empty_views_body(m, h, w)
+        assert len(data) < 1000
+        with pytest.raises(InputError) as e:
+            decode_clip(data)
+        assert e.value.field == "depth", (m, h, w, e.value)
+    data = encode_clip(make_clip(rng))
+    assert len(decode_clip(data, max_pixels=H * W)) == 3
+    with pytest.raises(InputError) as e:
+        decode_clip(data, max_pixels=H * W - 1)
+    assert e.value.field == "depth" and str(H * W - 1) in e.value.message

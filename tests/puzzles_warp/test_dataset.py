@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import http.server
 import itertools
+import json
 import pickle
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from puzzles_warp.client import Client, NotFound  # noqa: E402
 from puzzles_warp.dataset import ClipDataset  # noqa: E402
 from puzzles_warp.rng import stream_seed  # noqa: E402
 from puzzles_warp.samples import sample_frames  # noqa: E402
+from puzzles_warp.types import Clip, View  # noqa: E402
 from puzzles_warp.server.process import ServerProcess  # noqa: E402
 
 PARAMS = {"num_views": 3, "resolution": [48, 48]}
@@ -233,11 +235,13 @@ class _HangingServer(http.server.ThreadingHTTPServer):
 
 
 def test_a_loop_that_ends_early_does_not_wait_for_requests_in_flight():
-    body = codec.encode_clip(Augmentor("cpu").image_to_clip(sample_frames(1, 24, 32)[0], {"num_views": 1, "resolution": (8, 8)}, 0))
+    small = {"num_views": 1, "resolution": (8, 8)}
+    body = codec.encode_clip(Augmentor("cpu").image_to_clip(sample_frames(1, 24, 32)[0], small, 0))
     srv = _HangingServer(body, hold_s=10.0)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     try:
-        ds = ClipDataset(f"http://127.0.0.1:{srv.server_address[1]}", ["a" * 32], clips_per_epoch=None, prefetch=3)
+        ds = ClipDataset(f"http://127.0.0.1:{srv.server_address[1]}", ["a" * 32], small, clips_per_epoch=None,
+                         prefetch=3)
         it = iter(ds)
         assert len(next(it)) == 1
         t0 = time.monotonic()
@@ -278,3 +282,112 @@ def test_a_cache_that_never_keeps_the_scene_gives_a_clear_error():
     with pytest.raises(NotFound, match="--store"):
         ds._fetch(Thrashing(), ["b" * 32], 0, 0, threading.Lock())
     assert Thrashing.uploads == dataset_mod.REUPLOAD_ATTEMPTS
+
+
+_server_scene_id = codec.scene_id
+"""The fake service's hash (tests count the client's calls of ``codec.scene_id``)."""
+
+
+class _FakeService(http.server.ThreadingHTTPServer):
+    """A service without Warp: it keeps uploaded scene ids (hashing bodies as the server does)
+    and answers each clip request for a known scene with a clip of the shape asked for (flat
+    depth, seed in its metadata), and 404 for any other; ``requests`` lists (method, path)."""
+
+    daemon_threads = True
+
+    def __init__(self, known=()):
+        self.known, self.requests, self.lock = set(known), [], threading.Lock()
+        server = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def _answer(self, status: int, body: bytes, ctype: str = "application/json") -> None:
+                self.send_response(status)
+                self.send_header("Content-Type", ctype)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+            def _unknown(self) -> None:
+                self._answer(404, b'{"error":{"code":"scene_not_found","message":"unknown scene","field":"scene_id"}}')
+
+            def do_GET(self):
+                with server.lock:
+                    server.requests.append(("GET", self.path))
+                sid = self.path.rsplit("/", 1)[-1]
+                if sid not in server.known:
+                    return self._unknown()
+                self._answer(200, json.dumps({"id": sid}).encode())
+
+            def do_POST(self):
+                raw = self.rfile.read(int(self.headers.get("content-length", 0)))
+                with server.lock:
+                    server.requests.append(("POST", self.path))
+                if self.path == "/v1/scenes":
+                    sid = _server_scene_id(codec.decode_frames(raw))
+                    server.known.add(sid)
+                    return self._answer(201, json.dumps({"id": sid}).encode())
+                if self.path.split("/")[3] not in server.known:
+                    return self._unknown()
+                req = json.loads(raw)
+                m, (h, w) = req["params"]["num_views"], req["params"]["resolution"]
+                depth, K = np.ones((h, w), np.float32), np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32)
+                views = [View(rgb=np.zeros((h, w, 3), np.uint8), depth=depth, valid=depth > 0, K=K,
+                              camera_pose=np.eye(4, dtype=np.float32), meta={}) for _ in range(m)]
+                body = codec.encode_clip(Clip(views=views, meta={"seed": req["seed"]}))
+                self._answer(200, body, codec.CLIP_MEDIA_TYPE)
+
+            def log_message(self, *args):
+                pass
+
+        super().__init__(("127.0.0.1", 0), Handler)
+        threading.Thread(target=self.serve_forever, daemon=True).start()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.server_address[1]}"
+
+    def close(self) -> None:
+        self.shutdown()
+        self.server_close()
+
+
+def test_frame_scenes_are_hashed_once_and_uploaded_when_the_server_answers_404(monkeypatch):
+    hashed = []
+    scene_id = codec.scene_id
+    monkeypatch.setattr(codec, "scene_id", lambda frames: hashed.append(1) or scene_id(frames))
+    scenes = [sample_frames(1, 24, 32, seed=1), sample_frames(2, 24, 32, seed=2)]
+    srv = _FakeService()
+    try:
+        ds = ClipDataset(srv.url, scenes, PARAMS, clips_per_epoch=4, prefetch=1)
+        for epoch in range(3):
+            ds.set_epoch(epoch)
+            assert sorted(_seeds(ds)) == sorted(ds.seed_for(i, epoch) for i in range(4))
+    finally:
+        srv.close()
+    # Hashed when the dataset was made, not again in each epoch's iterator; no scene was looked up
+    # before its clips: each was uploaded once, when its first clip answered 404.
+    assert len(hashed) == 2
+    assert not [r for r in srv.requests if r[0] == "GET"]
+    assert srv.requests.count(("POST", "/v1/scenes")) == 2 and srv.known == set(ds._ids)
+
+
+def test_a_service_error_in_a_dataloader_worker_reaches_the_loop_as_itself():
+    srv = _FakeService()  # knows no scene: every clip is 404
+    try:
+        ds = ClipDataset(srv.url, ["a" * 32], PARAMS, clips_per_epoch=2, prefetch=1)
+        with pytest.raises(NotFound) as e:
+            list(DataLoader(ds, batch_size=None, num_workers=1))
+    finally:
+        srv.close()
+    assert (e.value.status, e.value.code, e.value.field) == (404, "scene_not_found", "scene_id")
+    assert "DataLoader worker process 0" in str(e.value)
+
+
+def test_rank_and_world_size_come_together():
+    # One alone made every process the same shard: rank 0 of world_size.
+    for one in (dict(world_size=4), dict(rank=1)):
+        with pytest.raises(ValueError, match="together"):
+            ClipDataset("http://127.0.0.1:1", ["a" * 32], clips_per_epoch=8, **one)
+    assert ClipDataset("http://127.0.0.1:1", ["a" * 32], rank=3, world_size=4).rank == 3
