@@ -19,7 +19,7 @@ from puzzles_warp.types import MAX_SIDE, Frame
 
 from . import heap
 from .encoding import encode_on_worker
-from .errors import ApiError, install_handlers
+from .errors import ApiError, Draining, StoreUnavailable, error_response, install_handlers
 from .executor import Executor, ThreadExecutor
 from .multi import MultiExecutor, parse_fail_worker
 from .metrics import Metrics, MetricsMiddleware
@@ -79,7 +79,11 @@ class Service:
             return None
         # Stored scenes passed the limits when they were uploaded; a restart with smaller limits
         # must not turn them into "corrupt" files, so only the frame type's own bounds apply here.
-        return self.store.load(scene_id, max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+        try:
+            return self.store.load(scene_id, max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+        except OSError as e:  # (the file is there: not a 404, and not the client's fault)
+            log.error("could not read stored scene %s: %s", scene_id, e)
+            raise StoreUnavailable(e, self.settings.retry_after_s) from None
 
     async def stored_frames(self, scene_id: str) -> list[Frame] | None:
         """Frames of a stored scene, read once in a worker thread however many requests want them."""
@@ -156,9 +160,11 @@ def _auth_dependency(settings: Settings):
     return require_token
 
 
-def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | None] | None = None) -> Executor:
+def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | None] | None = None,
+                   is_stored: Callable[[str], bool] | None = None) -> Executor:
     """The executor the settings describe: one :class:`ThreadExecutor` for one device, a
-    :class:`MultiExecutor` (one worker per device, per-device metrics) for several.
+    :class:`MultiExecutor` (one worker per device, per-device metrics) for several. ``loader`` and
+    ``is_stored`` are the store's (see :class:`ThreadExecutor`).
 
     Raises:
         ValueError: ``fail_worker`` with fewer than two devices, or naming a worker that is not there.
@@ -166,7 +172,8 @@ def build_executor(settings: Settings, loader: Callable[[str], list[Frame] | Non
     devices = settings.resolved_devices()
     multiprocess = multiprocess_metrics(settings)
     metrics = Metrics(multiprocess=multiprocess) if len(devices) == 1 else Metrics(devices, multiprocess=multiprocess)
-    common = dict(loader=loader, finish_clip=encode_on_worker(metrics.encode), queue_size=settings.queue_size,
+    common = dict(loader=loader, is_stored=is_stored, finish_clip=encode_on_worker(metrics.encode),
+                  queue_size=settings.queue_size,
                   max_batch=settings.max_batch, max_batch_pixels=settings.max_batch_pixels,
                   batch_window_s=settings.batch_window_ms / 1000.0, cache_bytes=settings.cache_bytes,
                   retry_after_s=settings.retry_after_s, warm=settings.warmup, delay_s=settings.worker_delay_ms / 1000.0,
@@ -214,6 +221,46 @@ class WorkerPidMiddleware:
         await self.app(scope, receive, send_with_pid)
 
 
+class DrainCutoffMiddleware:
+    """Answers 503 ``draining`` to a request still running when the drain's time is up.
+
+    Once ``--drain-timeout-s`` has passed after SIGTERM, uvicorn cancels the requests it is still
+    handling (a clip in a worker's batch, the clips queued behind it, a body still arriving) and
+    answers each that has sent nothing yet with its plain-text 500, which no client retries. Here
+    that cancellation ends in the service's JSON 503 ``draining`` with Retry-After instead, so the
+    client retries against a fresh instance. uvicorn awaits those requests no more, so the answer
+    delays nothing; a cancelled job is skipped by the worker, or its result dropped.
+    """
+
+    def __init__(self, app, executor: Executor, retry_after_s: int):
+        self.app = app
+        self.executor = executor
+        self.retry_after_s = retry_after_s
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_watched(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_watched)
+        except asyncio.CancelledError:
+            if started or not self.executor.draining:
+                raise
+            task = asyncio.current_task()
+            if task is not None:
+                task.uncancel()  # the cancellation is handled: the answer must not be cut off too
+            e = Draining(self.retry_after_s)
+            await error_response(e.status, e.code, e.message, e.field, e.headers)(scope, receive, send)
+
+
 def create_app(settings: Settings | None = None, *, executor: Executor | None = None,
                freeze_heap: bool = False) -> FastAPI:
     """Build the app.
@@ -233,7 +280,8 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     store = SceneStore(settings.store, clean=not settings.supervised) if settings.store is not None else None
     service_box: list[Service] = []
     if executor is None:
-        executor = build_executor(settings, lambda sid: service_box[0].load_stored(sid))
+        executor = build_executor(settings, lambda sid: service_box[0].load_stored(sid),
+                                  None if store is None else store.exists)
     metrics = getattr(executor, "metrics", None) or Metrics()
     service = Service(settings=settings, executor=executor, metrics=metrics, store=store)
     service_box.append(service)
@@ -269,6 +317,8 @@ def create_app(settings: Settings | None = None, *, executor: Executor | None = 
     )
     app.state.service = service
     install_handlers(app)
+    # (inside the metrics: the 503 it answers is counted as such)
+    app.add_middleware(DrainCutoffMiddleware, executor=executor, retry_after_s=settings.retry_after_s)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     if settings.supervised:
         app.add_middleware(WorkerPidMiddleware)

@@ -3,10 +3,10 @@
 Status codes: 400 malformed (not JSON, not safetensors, undecodable image, bad scene id), 401
 missing or wrong token, 404 unknown scene or route, 405 method, 406 unsupported Accept, 408 a body
 that stopped arriving, 413 body over the limit, 415 wrong content type, 422 invalid values, 429
-queue full, 503 draining or not ready (both with Retry-After), 504 deadline passed while queued,
-500 only for server faults. (Requests that are not HTTP, headers that do not arrive in time and
-connections over the cap are answered in the same shape before the app, by
-:mod:`puzzles_warp.server.connections`.)
+queue full, 503 draining, not ready or the scene store unavailable (all with Retry-After), 504
+deadline passed while queued, 507 the scene store is full, 500 only for server faults.
+(Requests that are not HTTP, headers that do not arrive in time and connections over the cap are
+answered in the same shape before the app, by :mod:`puzzles_warp.server.connections`.)
 """
 
 from __future__ import annotations
@@ -74,6 +74,18 @@ class Draining(ApiError):
     def __init__(self, retry_after: int):
         super().__init__(503, "the server is shutting down; retry against a fresh instance", code="draining",
                          headers={"Retry-After": str(retry_after)})
+
+
+class StoreUnavailable(ApiError):
+    """The scene store could not be read or changed (a read-only, unreadable or failing disk).
+
+    Nothing was changed: a DELETE that cannot remove the file keeps the resident copy too. The
+    store may come back (a remount, a repaired disk), so the client is told to retry.
+    """
+
+    def __init__(self, e: OSError, retry_after: int):
+        super().__init__(503, f"the scene store is unavailable ({e.strerror or e}); retry", None,
+                         code="store_unavailable", headers={"Retry-After": str(retry_after)})
 
 
 class DeadlineExceeded(ApiError):

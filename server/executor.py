@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
+import itertools
 import logging
 import threading
 import time
@@ -51,9 +52,13 @@ class ClipJob:
         deadline: ``time.monotonic()`` after which the job is answered 504 instead of computed.
         frames: the scene's frames when the worker may have to prepare it (one-shot requests, scenes
             reloaded from the store); ``None`` for a scene expected to be resident.
-        cache: keep a scene prepared for this job in the resident cache (False for one-shot).
+        cache: keep a scene prepared for this job in the resident cache (False for one-shot, and
+            once the scene is deleted while the job waits: :meth:`ThreadExecutor.drop_scene`).
         encoding: the body the client asked for; an executor that encodes clips itself
             (:class:`~puzzles_warp.server.pool.PoolExecutor`) answers with that body.
+        stored: ``frames`` are those of a stored scene (read from the store, or another worker's
+            copy of one): a copy prepared from them stays resident only if the file is still there
+            once it is cached, since a DELETE may have removed it after they were read.
     """
 
     scene_id: str
@@ -63,6 +68,7 @@ class ClipJob:
     frames: list[Frame] | None = None
     cache: bool = True
     encoding: ClipEncoding | None = None
+    stored: bool = False
     key: tuple = field(init=False)
 
     def __post_init__(self) -> None:
@@ -350,6 +356,11 @@ class ThreadExecutor(Executor):
         still_stored: ``still_stored(scene_id) -> bool``, asked before a resident scene serves a job
             without frames: False drops the copy and the job proceeds as for a scene not resident
             (several processes share a store, and another one answered a DELETE). None: never asked.
+        is_stored: ``is_stored(scene_id) -> bool``, asked only once a scene prepared from stored
+            frames (the loader's, or those of a job marked ``stored``) is in the resident cache:
+            False drops it again. A DELETE removes the file before it drops the resident copies, so
+            either its drop finds this copy or this check finds the file gone: a clip accepted
+            before a DELETE does not bring its scene back. None: never asked.
         finish_clip: ``finish_clip(job, result) -> result``, run on the worker thread for each clip
             before it is answered (a pipeline worker process encodes the body there: on the one
             thread, encoding does not contend with the next batch's planning for the GIL). Its
@@ -367,11 +378,13 @@ class ThreadExecutor(Executor):
                  on_fault: Callable[[ThreadExecutor, list[_Pending], str], None] | None = None,
                  fault_at_batch: int | None = None, pinned_idle_bytes: int = 512 << 20,
                  still_stored: Callable[[str], bool] | None = None,
+                 is_stored: Callable[[str], bool] | None = None,
                  finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None,
                  drop_result: Callable[[ClipResult], None] | None = None):
         self._device_arg = device
         self._drop_result = drop_result
         self._still_stored = still_stored
+        self._is_stored = is_stored
         self._finish_clip = finish_clip
         self._pinned_idle_bytes = int(pinned_idle_bytes)
         self.metrics = metrics or Metrics()
@@ -390,6 +403,8 @@ class ThreadExecutor(Executor):
 
         self._cond = threading.Condition()
         self._queue: collections.deque[_Pending] = collections.deque()
+        self._batch: list[_Pending] = []
+        """The batch being run (read under the lock by :meth:`drop_scene`)."""
         self._in_flight = 0
         self._cache: collections.OrderedDict[str, Scene] = collections.OrderedDict()
         self._cache_used = 0
@@ -555,6 +570,12 @@ class ThreadExecutor(Executor):
 
     def drop_scene(self, scene_id: str) -> bool:
         with self._cond:
+            # Clip jobs of the scene already queued or running here keep no copy they prepare (from
+            # frames read from the store, or a replica's): a DELETE is not undone by a clip accepted
+            # before it. (_insert reads the flag under this lock.)
+            for it in itertools.chain(self._queue, self._batch):
+                if isinstance(it.job, ClipJob) and it.job.scene_id == scene_id:
+                    it.job.cache = False
             s = self._cache.pop(scene_id, None)
             if s is None:
                 return False
@@ -564,10 +585,14 @@ class ThreadExecutor(Executor):
             self._cond.notify()
         return True
 
-    def _insert(self, scene_id: str, scene: Scene) -> bool:
+    def _insert(self, scene_id: str, scene: Scene, jobs: list[ClipJob] | None = None) -> bool:
+        """Keep the scene resident (an upload's; or one prepared for ``jobs``, if one of them still
+        asks for that); False when it is not kept."""
         if scene.nbytes > self.cache_bytes:
             return False
         with self._cond:
+            if jobs is not None and not any(j.cache for j in jobs):
+                return False
             if scene_id in self._cache:
                 self._cache.move_to_end(scene_id)
                 return True
@@ -578,7 +603,10 @@ class ThreadExecutor(Executor):
                 self._cache_used -= old.nbytes
         return True
 
-    def _scene(self, scene_id: str, frames: list[Frame] | None, cache: bool) -> Scene:
+    def _scene(self, scene_id: str, frames: list[Frame] | None, jobs: list[ClipJob] | None = None) -> Scene:
+        """The resident scene, or the scene prepared now from ``frames`` (else the loader's). A scene
+        prepared for the clip jobs ``jobs`` is kept resident as they ask (:meth:`_insert`); one for
+        a scene upload (``jobs`` None) is not: the upload inserts it itself."""
         with self._cond:
             s = self._cache.get(scene_id)
             if s is not None:
@@ -589,8 +617,10 @@ class ThreadExecutor(Executor):
             s = None
         if s is not None:
             return s
+        stored = any(j.stored for j in jobs or ())
         if frames is None and self._loader is not None:
             frames = self._loader(scene_id)
+            stored = True
         if frames is None:
             raise SceneNotFound(scene_id)
         t0 = time.perf_counter()
@@ -602,8 +632,11 @@ class ThreadExecutor(Executor):
             self._check_device()
             raise
         self.metrics.prepare.observe(time.perf_counter() - t0)
-        if cache:
-            self._insert(scene_id, scene)
+        if jobs is not None and self._insert(scene_id, scene, jobs) and stored and self._is_stored is not None \
+                and not self._is_stored(scene_id):
+            # Deleted since its frames were read (insert, then check: see is_stored).
+            log.info("scene %s was deleted while it was prepared; it is not kept resident", scene_id)
+            self.drop_scene(scene_id)
         return scene
 
     # --- device health ------------------------------------------------------------------------
@@ -706,6 +739,7 @@ class ThreadExecutor(Executor):
                         self._mark_step(0.0)
                         with self._cond:
                             self._in_flight = 0
+                            self._batch = []
                             for it in batch:
                                 it.running = False
                     batch = []
@@ -734,6 +768,7 @@ class ThreadExecutor(Executor):
                     return None
                 return []
             batch: list[_Pending] = []
+            self._batch = batch
             pixels = self._fill(batch, 0)
             if idle and self.batch_window_s > 0 and not self._stopping:
                 end = time.monotonic() + self.batch_window_s
@@ -792,7 +827,7 @@ class ThreadExecutor(Executor):
         self._mark_step(time.monotonic())
         job = it.job
         try:
-            scene = self._scene(job.scene_id, job.frames, cache=False)
+            scene = self._scene(job.scene_id, job.frames)
             if not self._insert(job.scene_id, scene):
                 raise ApiError(422, f"the scene needs {scene.nbytes} device bytes, more than the whole scene cache "
                                     f"({self.cache_bytes} bytes, setting cache_bytes)", "frames", code="scene_too_large")
@@ -819,9 +854,9 @@ class ThreadExecutor(Executor):
         job0: ClipJob = items[0].job
         frames = next((it.job.frames for it in items if it.job.frames is not None), None)
         try:
-            scene = self._scene(job0.scene_id, frames, cache=any(it.job.cache for it in items))
-        except ApiError as e:
-            self.metrics.jobs.labels("missing").inc(len(items))
+            scene = self._scene(job0.scene_id, frames, [it.job for it in items])
+        except ApiError as e:  # (unknown scene, or a store that cannot be read)
+            self.metrics.jobs.labels("missing" if e.status == 404 else "error").inc(len(items))
             for it in items:
                 self._fail(it, e)
             return

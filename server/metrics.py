@@ -70,7 +70,7 @@ class Metrics:
         self.batch_size = Histogram("puzzles_warp_batch_size", "Clips per pipeline call",
                                     dev, buckets=_BATCH_BUCKETS, registry=r)
         self.jobs = Counter("puzzles_warp_jobs",
-                            "Jobs by outcome (ok, expired, cancelled, invalid, error, missing, rerouted)",
+                            "Jobs by outcome (ok, expired, cancelled, invalid, error, missing, rerouted, lost)",
                             ["outcome", *dev], registry=r)
         # The multiprocess modes only matter with several HTTP workers (one process ignores them).
         self.queue_depth = Gauge("puzzles_warp_queue_depth", "Jobs waiting for the worker", dev, registry=r,

@@ -62,6 +62,9 @@ class MultiExecutor(Executor):
         devices: Warp device names, one worker each (the same device may appear several times).
         metrics: built with ``Metrics(devices=...)`` for these devices (default: made here).
         loader: ``loader(scene_id) -> frames | None`` for scenes no worker holds (the disk store).
+        is_stored: the store's ``exists``, for each worker (see :class:`ThreadExecutor`): a copy
+            prepared from stored frames, or from another worker's copy, stays only while the file is
+            there (a DELETE while a replica is prepared does not bring the scene back).
         replicate_load: load difference that makes a clip go to a worker without its scene (see the
             module docstring); 0 disables replication.
         fault_at_batch: testing aid, ``{worker index: batch number}``: that worker's device fails on
@@ -76,7 +79,8 @@ class MultiExecutor(Executor):
     """
 
     def __init__(self, devices: Sequence[str], *, metrics: Metrics | None = None,
-                 loader: Callable[[str], list[Frame] | None] | None = None, queue_size: int = 1024,
+                 loader: Callable[[str], list[Frame] | None] | None = None,
+                 is_stored: Callable[[str], bool] | None = None, queue_size: int = 1024,
                  max_batch: int = 64, batch_window_s: float = 0.002, cache_bytes: int = 8 << 30,
                  retry_after_s: int = 1, delay_s: float = 0.0, replicate_load: int = 4, pinned_idle_bytes: int = 512 << 20,
                  fault_at_batch: dict[int, int] | None = None, finish_clip: Callable | None = None,
@@ -98,7 +102,8 @@ class MultiExecutor(Executor):
         # Host frames and summaries of scenes whose worker failed, until a healthy worker holds them.
         self._orphans: dict[str, tuple[list[Frame], SceneInfo]] = {}
         self._workers = [
-            ThreadExecutor(d, metrics=self.metrics.for_worker(i), loader=loader, queue_size=queue_size,
+            ThreadExecutor(d, metrics=self.metrics.for_worker(i), loader=loader, is_stored=is_stored,
+                           queue_size=queue_size,
                            max_batch=max_batch, max_batch_pixels=max_batch_pixels, batch_window_s=batch_window_s,
                            cache_bytes=cache_bytes,
                            retry_after_s=retry_after_s, warm=True, delay_s=delay_s, index=i,
@@ -223,19 +228,28 @@ class MultiExecutor(Executor):
 
     def _attach_frames(self, job: ClipJob | PrepareJob, target: ThreadExecutor) -> None:
         """Give a job headed for a worker without its scene the scene's host frames, when another
-        worker (healthy, or failed: its orphans) has them; otherwise the target's loader is asked."""
+        worker (healthy, or failed: its orphans) has them; otherwise the target's loader is asked.
+
+        Those are the frames of a known scene, so of a stored one when there is a store: the copy
+        made from them is checked against the store like one loaded from it (``ClipJob.stored``).
+        Without a store, a DELETE that comes while the job waits revokes its caching instead
+        (:meth:`ThreadExecutor.drop_scene`)."""
         if job.frames is not None or target.has_scene(job.scene_id):
             return
+        frames = None
         for w in self._workers:
             if w is not target:
                 frames = w.host_frames(job.scene_id)
                 if frames is not None:
-                    job.frames = frames
-                    return
-        with self._lock:
-            orphan = self._orphans.get(job.scene_id)
-        if orphan is not None:
-            job.frames = orphan[0]
+                    break
+        if frames is None:
+            with self._lock:
+                orphan = self._orphans.get(job.scene_id)
+            frames = None if orphan is None else orphan[0]
+        if frames is not None:
+            job.frames = frames
+            if isinstance(job, ClipJob):  # (an upload's PrepareJob always has its frames)
+                job.stored = True
 
     def _on_fault(self, worker: ThreadExecutor, pending: list[_Pending], reason: str) -> None:
         """Called on the failed worker's thread: keep its scenes' frames, route its jobs again."""

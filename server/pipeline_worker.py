@@ -31,7 +31,7 @@ from puzzles_warp.types import MAX_SIDE
 from . import heap
 from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
-from .errors import ApiError, SceneNotFound, from_input_error
+from .errors import ApiError, SceneNotFound, StoreUnavailable, from_input_error
 from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, labels_workers, no_room,
                    pack, read_doc, take_file, unlink_quietly, write_file)
 from .settings import Settings
@@ -102,6 +102,7 @@ class PipelineWorker:
             self.metrics = recorder = Metrics(multiprocess=multiprocess_metrics(settings))
         self.executor = ThreadExecutor(
             devices[index % len(devices)], metrics=recorder, loader=self._load, still_stored=self.store.exists,
+            is_stored=self.store.exists,
             queue_size=settings.queue_size, max_batch=settings.max_batch, max_batch_pixels=settings.max_batch_pixels,
             batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
@@ -132,7 +133,11 @@ class PipelineWorker:
 
     def _load(self, scene_id: str):
         # Stored scenes passed the limits at upload (see Service.load_stored).
-        return self.store.load(scene_id, max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+        try:
+            return self.store.load(scene_id, max_frames=1 << 20, max_pixels=MAX_SIDE * MAX_SIDE)
+        except OSError as e:
+            log.error("pipeline worker %d: could not read stored scene %s: %s", self.index, scene_id, e)
+            raise StoreUnavailable(e, self.settings.retry_after_s) from None
 
     async def serve(self) -> int:
         loop = asyncio.get_running_loop()

@@ -25,9 +25,10 @@ each owning one device's Warp pipeline, and the N HTTP processes only parse, rou
   exchange directory instead, which the HTTP process reads back in a thread and unlinks. Frames of
   a one-shot request travel the other way as a file too.
 * **Scenes** are shared through the store, as between HTTP processes: an upload is written to the
-  store first, then prepared by one worker (so that a scene that cannot be prepared is refused and
-  removed); any worker loads a scene from the store on its first job for it, and drops its resident
-  copy when the file is gone (a DELETE).
+  store first, then prepared by one worker (so that a scene whose frames the pipeline refuses is
+  refused and removed; one whose preparation failed for a passing reason stays stored); any worker
+  loads a scene from the store on its first job for it, and drops its resident copy when the file
+  is gone (a DELETE).
 * **Readiness.** Each worker publishes its state (starting, ready, failed) in a shared array; an
   HTTP process is ready while it has a link to at least one ready worker, and ``/readyz`` lists the
   workers.
@@ -402,6 +403,7 @@ class PoolExecutor(Executor):
                     except BufferError:  # a thread still copies a body out (at shutdown): the map
                         pass             # closes when that copy's view is collected
                     link.arena = None
+            self._count_lost(link)
             self._fail_all(link, ApiError(503, f"pipeline worker {link.index} went away; retry", None,
                                           code="unavailable", headers={"Retry-After": str(self.retry_after_s)}))
             await asyncio.sleep(RECONNECT_S)
@@ -416,6 +418,17 @@ class PoolExecutor(Executor):
             return
         if not fut.done():
             fut.set_result(doc)
+
+    def _count_lost(self, link: _Link) -> None:
+        """``puzzles_warp_jobs_total{outcome="lost"}``: the jobs of a link that broke (its worker died
+        with them, and cannot count them itself); each is answered 503 here."""
+        lost = sum(not fut.done() for fut in link.pending.values())
+        if self.metrics is None or not lost or self._closing:
+            return
+        if self.metrics.per_device:
+            self.metrics.jobs.labels("lost", str(link.index), self.handles.device(link.index)).inc(lost)
+        else:
+            self.metrics.jobs.labels("lost").inc(lost)
 
     def _fail_all(self, link: _Link, error: ApiError) -> None:
         pending, link.pending = link.pending, {}
@@ -531,13 +544,12 @@ class PoolExecutor(Executor):
         doc: dict[str, Any] = {"id": job_id, "scene": job.scene_id, "deadline": job.deadline, "enqueued": time.monotonic()}
         created = False
         frames_path = None
-        ok = False
+        refused = False
         try:
             if isinstance(job, PrepareJob):
                 # Stored first: the worker loads it from the store, as every worker will.
                 if not self.store.exists(job.scene_id):
-                    await asyncio.to_thread(self._save, job.scene_id, job.frames)
-                    created = True
+                    created = await asyncio.to_thread(self._save, job.scene_id, job.frames)
                 doc["op"] = "prepare"
             else:
                 doc.update(op="clip", params=job.key[1], seed=job.seed, cache=job.cache,
@@ -575,14 +587,18 @@ class PoolExecutor(Executor):
             finally:
                 link.pending.pop(job_id, None)
             if not answer.get("ok"):
-                raise error_of(answer)
-            ok = True
+                error = error_of(answer)
+                refused = error.status == 422
+                raise error
         finally:
             if frames_path is not None:
                 unlink_quietly(frames_path)  # read and removed by the worker, or left by a failure
-            if created and not ok:
-                # Refused (or abandoned): an upload that cannot be prepared is not kept.
-                await asyncio.shield(asyncio.to_thread(self.store.delete, job.scene_id))
+            if created and refused:
+                # An upload whose frames the pipeline refuses is not kept. One whose preparation
+                # failed for a passing reason (queued past its deadline, a lost worker, a cancelled
+                # request) stays: other HTTP processes may have answered 200 for it on seeing the
+                # file, and any worker prepares it on its first clip.
+                await asyncio.shield(asyncio.to_thread(self._unsave, job.scene_id))
         if isinstance(job, PrepareJob):
             info = SceneInfo(scene_id=job.scene_id, num_frames=int(answer["num_frames"]), height=int(answer["height"]),
                              width=int(answer["width"]), device_bytes=int(answer["device_bytes"]))
@@ -594,11 +610,18 @@ class PoolExecutor(Executor):
                           batch_size=int(answer["batch"]), device=str(answer.get("device", "")),
                           worker=link.index, body=answer["body"], encode_s=float(answer["encode_s"]))
 
-    def _save(self, scene_id: str, frames) -> None:
+    def _save(self, scene_id: str, frames) -> bool:
+        """Store an upload (True when this wrote its file; 507 when it cannot be written)."""
         try:
-            self.store.save(scene_id, frames)
+            return self.store.ensure(scene_id, frames)
         except OSError as e:
             log.error("could not store scene %s: %s", scene_id, e)
             raise ApiError(507, f"could not store the scene: {e.strerror or e}", None, code="insufficient_storage") from None
+
+    def _unsave(self, scene_id: str) -> None:
+        try:
+            self.store.delete(scene_id)
+        except OSError as e:  # (the refusal is the answer; the file stays behind)
+            log.error("could not remove refused scene %s from the store: %s", scene_id, e)
 
 

@@ -4,7 +4,9 @@ Every :class:`~puzzles_warp.server.settings.Settings` field is a command-line op
 (``max_body_bytes`` -> ``--max-body-bytes``) and an environment variable
 (``PUZZLES_WARP_MAX_BODY_BYTES``); the command line wins. SIGTERM (or Ctrl+C) drains: new requests
 get 503 with Retry-After, /readyz turns 503, requests in flight complete (up to
-``drain_timeout_s``), then every worker finishes its queue and the process exits.
+``drain_timeout_s``; those still running then are answered 503 ``draining`` too, by
+:class:`~puzzles_warp.server.app.DrainCutoffMiddleware`), then every worker finishes its queue and
+the process exits.
 
 With ``--http-workers N`` (N > 1) this process becomes the supervisor of N such servers
 (:mod:`puzzles_warp.server.supervisor`); with 1 (the default) it is the server itself.

@@ -72,11 +72,12 @@ class SceneStore:
     def ids(self) -> list[str]:
         return sorted(p.name[: -len(_SUFFIX)] for p in self.root.glob("*" + _SUFFIX) if is_scene_id(p.name[: -len(_SUFFIX)]))
 
-    def save(self, scene_id: str, frames: list[Frame]) -> None:
+    def save(self, scene_id: str, frames: list[Frame], *, encoded: bytes | None = None) -> None:
         """Write the frames (float32 depth) to a temporary file, fsync, then rename over the target:
-        readers see either no file or the complete one."""
+        readers see either no file or the complete one (``encoded``: the frames' encoding, when the
+        caller made it already)."""
         target = self.path(scene_id)
-        data = codec.encode_frames(frames)
+        data = codec.encode_frames(frames) if encoded is None else encoded
         fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX, dir=self.root)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -99,8 +100,38 @@ class SceneStore:
         except OSError:
             pass
 
+    def ensure(self, scene_id: str, frames: list[Frame]) -> bool:
+        """Store the frames unless their file holds them already; True when it wrote.
+
+        A file that does not hold them (truncated or corrupted on the disk, or unreadable) is
+        replaced, so that uploading the scene again repairs it: a corrupt file is only found when
+        it is loaded, which may be after a restart. The check reads the file once and compares it
+        with the upload's encoding, which is cheap beside the upload's own decoding.
+
+        Raises:
+            OSError: the file could not be written (ENOSPC, EROFS, ...).
+        """
+        data = codec.encode_frames(frames)
+        try:
+            held = self.path(scene_id).read_bytes()
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            log.warning("stored scene %s could not be read (%s); writing it again", scene_id, e)
+        else:
+            if _same_frames_file(held, data):
+                return False
+            log.warning("stored scene %s does not hold its frames (%d bytes, %d expected); writing it again",
+                        scene_id, len(held), len(data))
+        self.save(scene_id, frames, encoded=data)
+        return True
+
     def load(self, scene_id: str, *, max_frames: int, max_pixels: int) -> list[Frame] | None:
-        """The scene's frames, or ``None`` if it is not stored (or its file is corrupt)."""
+        """The scene's frames, or ``None`` if it is not stored (or its file is corrupt).
+
+        Raises:
+            OSError: the file is there but could not be read (EACCES, EIO, ...).
+        """
         path = self.path(scene_id)
         try:
             data = path.read_bytes()
@@ -131,6 +162,11 @@ class SceneStore:
         return {"num_frames": int(num_frames), "height": int(height), "width": int(width)}
 
     def delete(self, scene_id: str) -> bool:
+        """Remove the scene's file; False when there was none.
+
+        Raises:
+            OSError: it could not be removed (EROFS, EACCES, ...); the file is still there.
+        """
         try:
             self.path(scene_id).unlink()
             return True
@@ -143,6 +179,23 @@ class SceneStore:
             os.replace(path, path.with_suffix(".corrupt"))
         except OSError:
             pass
+
+
+def _same_frames_file(held: bytes, data: bytes) -> bool:
+    """Whether two safetensors files hold the same tensors and metadata: equal bytes after equal
+    headers. The headers are compared as JSON, since safetensors writes its metadata map in hash
+    order (two processes may write one scene's header with its keys in another order)."""
+    if held == data:
+        return True
+    if len(held) != len(data) or held[:8] != data[:8]:
+        return False
+    (n,) = struct.unpack("<Q", data[:8])
+    if held[8 + n:] != data[8 + n:]:
+        return False
+    try:
+        return json.loads(held[8:8 + n]) == json.loads(data[8:8 + n])
+    except ValueError:
+        return False
 
 
 def _stored_scene_id(data: bytes) -> str:

@@ -203,7 +203,8 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
             raise SceneNotFound(scene_id)
     enc = encoding_of(req, kind)
     result = await unless_disconnected(request, service.executor.submit(
-        ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True, encoding=enc)))
+        ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True, encoding=enc,
+                stored=frames is not None)))
     return await respond(service, scene_id, result, enc)
 
 

@@ -14,7 +14,7 @@ from puzzles_warp.errors import InputError
 from puzzles_warp.types import Frame, check_frames
 
 from ..app import Service, check_scene_id, get_service
-from ..errors import ApiError, Draining, from_input_error
+from ..errors import ApiError, Draining, StoreUnavailable, from_input_error
 from ..executor import PrepareJob
 from ..settings import Settings
 from ..uploads import FRAMES_TYPES, frames_from_parts, frames_from_safetensors, parse_multipart, read_body, require_media_type
@@ -29,8 +29,12 @@ ERROR_RESPONSES = {
     415: {"description": "unsupported Content-Type"},
     422: {"description": "invalid values (shapes, dtypes, non-finite or non-rigid cameras, limits)"},
     429: {"description": "queue full (Retry-After)"},
-    503: {"description": "draining (Retry-After)"},
+    503: {"description": "draining, or the scene store unavailable (Retry-After)"},
 }
+
+_PASSING = frozenset({429, 503, 504})
+"""Statuses of a scene preparation that failed for a passing reason (a full queue, a lost worker,
+draining, queued past its deadline), not because of the frames."""
 
 _UPLOAD_BODY = {
     "requestBody": {
@@ -88,7 +92,8 @@ def decode_upload(body: bytes, media_type: str, content_type: str, settings: Set
 @router.post("", status_code=201, summary="Upload frames once; answers the scene's content-addressed id",
              openapi_extra=_UPLOAD_BODY,
              responses={200: {"description": "the scene already existed (same frames, same id)"},
-                        201: {"description": "the scene was created"}, **ERROR_RESPONSES})
+                        201: {"description": "the scene was created"},
+                        507: {"description": "the store could not hold the scene (it is not kept)"}, **ERROR_RESPONSES})
 async def upload_scene(request: Request, service: Service = Depends(get_service)) -> JSONResponse:
     """201 when this upload created the scene, 200 when it already existed (resident or stored):
     the same frames always give the same id and the same body. The answer is sent once the scene is
@@ -107,15 +112,31 @@ async def upload_scene(request: Request, service: Service = Depends(get_service)
         # same new scene at the same moment may both answer 201.)
         async with lock:
             existed = await run_in_threadpool(service.summary, sid) is not None
+            prepared = False
             if not service.executor.has_scene(sid):
                 if service.shared:
                     # Resident before it is stored: holds() must not take it for deleted meanwhile.
                     service.unsaved.add(sid)
-                await service.executor.submit(PrepareJob(sid, frames, time.monotonic() + settings.request_timeout_s))
-            if service.store is not None and not service.store.exists(sid):
                 try:
-                    await run_in_threadpool(service.store.save, sid, frames)
+                    await service.executor.submit(PrepareJob(sid, frames, time.monotonic() + settings.request_timeout_s))
+                    prepared = True
+                except ApiError as e:
+                    # A stored scene exists whether or not a worker holds it (its first clip prepares
+                    # it). With pipeline workers this upload stored it before its preparation, and
+                    # another HTTP process may have answered 200 on seeing the file meanwhile.
+                    if e.status not in _PASSING or service.store is None \
+                            or not await run_in_threadpool(service.store.exists, sid):
+                        raise
+                    log.warning("scene %s is stored, but preparing it failed (%s: %s); its first clip prepares it",
+                                sid, e.code, e.message)
+            if service.store is not None:
+                try:
+                    # Also when the file is there: a truncated or corrupt one is written again.
+                    await run_in_threadpool(service.store.ensure, sid, frames)
                 except OSError as e:
+                    if prepared:
+                        # Not kept in memory either: the upload failed, so the scene must not be served.
+                        service.executor.drop_scene(sid)
                     log.error("could not store scene %s: %s", sid, e)
                     raise ApiError(507, f"could not store the scene: {e.strerror or e}", None,
                                    code="insufficient_storage") from None
@@ -149,8 +170,17 @@ async def delete_scene(scene_id: str, service: Service = Depends(get_service)) -
     the answering process is dropped; every other process drops its resident copy on its next access
     to the scene (it finds the file gone), so each answers 404 from the moment this answers 204."""
     check_scene_id(scene_id)
+    deleted = False
+    if service.store is not None:
+        try:
+            deleted = await run_in_threadpool(service.store.delete, scene_id)
+        except OSError as e:  # (a read-only or failing store): nothing changed, the resident copy stays
+            log.error("could not delete stored scene %s: %s", scene_id, e)
+            raise StoreUnavailable(e, service.settings.retry_after_s) from None
+    # The file first, then the resident copies: a clip job that prepares the scene meanwhile from
+    # frames read before the file went is dropped here, or finds the file gone once it has cached
+    # the scene (ThreadExecutor, is_stored), so the scene does not come back after the 204.
     dropped = service.executor.drop_scene(scene_id)
-    deleted = service.store is not None and await run_in_threadpool(service.store.delete, scene_id)
     # A copy resident here without its file was deleted already, by another process.
     known = deleted or (dropped and not service.stale(scene_id, deleted))
     if not known:

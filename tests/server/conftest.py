@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
+import time
 
 import httpx
 import numpy as np
@@ -215,6 +217,40 @@ def run_executor(ex, coro_fn):
     return asyncio.run(main())
 
 
+@contextlib.contextmanager
+def app_server(settings):
+    """The app of ``settings`` on a real uvicorn in a thread of this process, on a free loopback port,
+    for tests that patch the server's internals (a store that fails): yields (url, the app's Service).
+    """
+    import threading
+
+    import uvicorn
+
+    from puzzles_warp.server import create_app
+    from puzzles_warp.server.process import free_port
+
+    app = create_app(settings)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, lifespan="on", log_level="warning"))
+    thread = threading.Thread(target=server.run, name="test-uvicorn", daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < end and thread.is_alive(), "the in-process server did not become ready"
+            time.sleep(0.05)
+        yield url, app.state.service
+    finally:
+        server.should_exit = True
+        thread.join(60)
+
+
 @pytest.fixture(scope="session")
 def h():
     """The helpers above, for test modules (conftest is not importable under --import-mode=importlib)."""
@@ -224,4 +260,4 @@ def h():
                                  clip_request=clip_request, assert_error=assert_error, request_counts=request_counts, server_errors=server_errors, faults=faults,
                                  metric=metric, views_consistent=views_consistent,
                                  same_clip=same_clip, read_response=read_response, run_executor=run_executor,
-                                 clips_in_threads=clips_in_threads, stuck_server=stuck_server)
+                                 clips_in_threads=clips_in_threads, stuck_server=stuck_server, app_server=app_server)

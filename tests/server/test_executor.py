@@ -220,6 +220,37 @@ def test_lru_is_byte_bounded_and_reloads_through_the_loader(scenes, h):
     assert h.run_executor(ex, go).clip.meta["seed"] == 0
 
 
+def test_a_scene_prepared_from_stored_frames_is_kept_only_while_its_file_is_there(scenes, h):
+    # The store is asked once such a copy is cached (a DELETE may have removed the file since the
+    # frames were read), and only then: a clip of a resident scene, or of frames not from the
+    # store, makes no stat.
+    a, b = "a" * 32, "b" * 32
+    files, asked = {a}, []
+
+    def is_stored(sid):
+        asked.append(sid)
+        return sid in files
+
+    ex = ThreadExecutor("cpu", warm=False, batch_window_s=0.0, is_stored=is_stored,
+                        loader=lambda sid: scenes[sid] if sid in files else None)
+
+    async def go():
+        kept = await ex.submit(ClipJob(a, P2, 0, _far(), frames=scenes[a], stored=True))
+        gone = await ex.submit(ClipJob(b, P2, 0, _far(), frames=scenes[b], stored=True))
+        a_then, b_then = ex.has_scene(a), ex.has_scene(b)
+        await ex.submit(ClipJob(a, P2, 1, _far()))  # resident: no stat
+        ex.drop_scene(a)
+        await ex.submit(ClipJob(a, P2, 2, _far()))  # through the loader: a stat
+        await ex.submit(ClipJob(b, P2, 1, _far(), frames=scenes[b]))  # not from the store: kept, no stat
+        return kept, gone, a_then, b_then
+
+    kept, gone, a_then, b_then = h.run_executor(ex, go)
+    assert kept.clip is not None and gone.clip is not None  # (both clips are made)
+    assert a_then and not b_then
+    assert asked == [a, b, a]
+    assert ex.has_scene(a) and ex.has_scene(b)
+
+
 def test_scene_larger_than_the_cache_is_refused(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, cache_bytes=1000)
 

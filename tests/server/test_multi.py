@@ -25,7 +25,7 @@ import pytest
 from puzzles_warp import Augmentor, ClipParams, codec
 from puzzles_warp.samples import sample_frames
 from puzzles_warp.server import run
-from puzzles_warp.server.errors import ApiError, Draining
+from puzzles_warp.server.errors import ApiError, Draining, SceneNotFound
 from puzzles_warp.server.executor import ClipJob, ClipResult, PrepareJob, SceneInfo
 from puzzles_warp.server.multi import MultiExecutor, NoHealthyWorker, parse_fail_worker
 from puzzles_warp.server.process import ServerProcess
@@ -116,6 +116,30 @@ def test_hot_scene_replicates_and_the_same_seed_gives_the_same_clip_on_either_wo
     assert ex.worker(1).has_scene(A), "the replica stays resident"
     (want,) = aug.scene_clips(aug.scene(scenes[A]), P2, [7])
     assert all(_same(r.clip, want) for r in results)
+
+
+def test_a_delete_while_a_replica_is_being_made_does_not_bring_the_scene_back(scenes, h):
+    # No store: the replica's frames are the holder's. Each worker sleeps 0.5 s before each batch,
+    # so the replica's clip is in worker 1's batch, its scene not yet prepared, when the scene goes.
+    ex = MultiExecutor(["cpu", "cpu"], replicate_load=1, delay_s=0.5, max_batch=1, batch_window_s=0.0)
+
+    async def go():
+        await ex.submit(PrepareJob(A, scenes[A], _far()))
+        while ex.worker(0).load():  # (answered from inside its batch: let the batch end)
+            await asyncio.sleep(0.01)
+        first = asyncio.ensure_future(ex.submit(ClipJob(A, P2, 1, _far())))  # the holder
+        await asyncio.sleep(0.1)
+        replica = asyncio.ensure_future(ex.submit(ClipJob(A, P2, 2, _far())))  # loads 1-0: worker 1
+        await asyncio.sleep(0.1)
+        assert ex.worker(1).load() == 1 and not ex.worker(1).has_scene(A)
+        assert ex.drop_scene(A)  # what DELETE does
+        return await asyncio.gather(first, replica, return_exceptions=True)
+
+    first, replica = h.run_executor(ex, go)
+    # Both were accepted before the DELETE: the holder's needed its resident copy (gone: 404), the
+    # replica's carried its frames (made). Neither keeps the scene.
+    assert isinstance(first, SceneNotFound) and replica.worker == 1
+    assert not ex.has_scene(A) and not any(w.has_scene(A) for w in (ex.worker(0), ex.worker(1)))
 
 
 def test_failed_worker_hands_over_in_flight_and_queued_jobs(scenes, aug, h):

@@ -347,6 +347,53 @@ def test_a_full_queue_is_answered_429(h, frames1):
         proc.close()
 
 
+def test_an_upload_whose_preparation_fails_for_a_passing_reason_stays_stored(h, tmp_path):
+    # An upload is stored before a pipeline worker prepares it, and another HTTP process may answer
+    # 200 for it on seeing the file. So a preparation that fails for a passing reason (504 queued
+    # past its deadline, 503 its worker killed) keeps the file, and the upload is answered as stored.
+    # Every batch sleeps 2 s first and a job's deadline is 2.8 s: an upload alone is prepared in
+    # time, one queued behind it is not.
+    store = tmp_path / "store"
+    proc = ServerProcess(["--device", "cpu", "--pipeline-workers", "1", "--store", str(store), "--worker-delay-ms", "2000",
+                          "--request-timeout-s", "2.8", "--batch-window-ms", "0"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)
+    proc.start()
+
+    def upload(frames):
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            return h.upload(c, frames)
+
+    try:
+        with ThreadPoolExecutor(1) as pool, httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            blocker = pool.submit(upload, sample_frames(1, 60, 80, seed=31))
+            time.sleep(0.3)  # its preparation holds the worker
+            late = upload(sample_frames(1, 60, 80, seed=32))
+            assert blocker.result().status_code == 201
+            assert late.status_code == 201, late.text
+            assert "preparing it failed (deadline_exceeded" in proc.log()
+            time.sleep(2.0)  # (the worker skips the expired job once its batch's sleep is over)
+            victim = _pipeline_pids(proc)[0]
+            killed = pool.submit(upload, sample_frames(1, 60, 80, seed=33))
+            time.sleep(1.0)  # its preparation is in the worker's batch
+            os.kill(victim, signal.SIGKILL)
+            killed = killed.result()
+            assert killed.status_code == 201, killed.text
+            for r in (late, killed):
+                body = r.json()
+                assert body["stored"] and not body["resident"], body
+                assert (store / f"{body['id']}.safetensors").exists()
+                assert c.get(f"/v1/scenes/{body['id']}").status_code == 200
+            # The HTTP process counts the job its worker took with it (the worker cannot any more).
+            assert h.metric(c.get("/metrics").text, 'puzzles_warp_jobs_total{outcome="lost"}') == 1
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not (
+                    _pipeline_pids(proc)[0] != victim and c.get("/readyz").status_code == 200):
+                time.sleep(0.1)
+            for r in (late, killed):  # the replacement prepares them from the store
+                assert h.clip_request(c, r.json()["id"], 0, PARAMS).status_code == 200
+    finally:
+        proc.close()
+
+
 def test_with_several_devices_the_workers_metrics_are_labelled_by_worker_and_device(h, frames1):
     proc = ServerProcess(["--devices", "cpu,cpu", "--http-workers", "2", "--pipeline-workers", "2",
                           "--batch-window-ms", "5"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0)

@@ -194,6 +194,33 @@ def test_sigterm_drains_in_flight_and_queued_requests(frames1, h):
         proc.close()
 
 
+@pytest.mark.parametrize("layout", [[], ["--pipeline-workers", "1"]], ids=["one-process", "pipeline-workers"])
+def test_requests_still_running_when_the_drain_time_is_up_are_answered_503_draining(frames1, h, layout):
+    # Each batch sleeps 3 s, three times the drain timeout: uvicorn cancels the clip in the batch and
+    # the one queued behind it, and they get the JSON 503 the client retries, not uvicorn's
+    # plain-text 500.
+    proc = ServerProcess(["--device", "cpu", *layout, "--worker-delay-ms", "3000", "--drain-timeout-s", "1",
+                          "--batch-window-ms", "0"], env={"PUZZLES_WARP_TOKEN": h.TOKEN}, port=0).start()
+    try:
+        with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
+            sid = h.upload(c, frames1).json()["id"]
+        in_batch, first = h.clips_in_threads(proc.url, sid, [1], h.PARAMS)
+        time.sleep(0.5)
+        queued, second = h.clips_in_threads(proc.url, sid, [2], h.PARAMS)
+        time.sleep(0.3)
+        proc.signal(signal.SIGTERM)
+        for t in in_batch + queued:
+            t.join(30)
+        for r in first + second:
+            h.assert_error(r, 503, None, "draining")
+            assert r.headers["retry-after"] == "1"
+        assert proc.proc.wait(30) == -signal.SIGTERM
+        log = proc.log()
+        assert "Cancel 2 running task(s)" in log and "Exception in ASGI application" not in log
+    finally:
+        proc.close()
+
+
 def test_a_worker_in_one_step_beyond_the_stall_limit_fails_the_liveness_probe_until_it_ends(h, frames1):
     # Each batch sleeps 3 s before its first step, three times the stall limit: a stand-in for a
     # hung device call. (The watch is off on CPU devices unless set.)
