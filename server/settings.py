@@ -141,6 +141,18 @@ class Settings(BaseSettings):
     max_resolution: int = Field(1024, ge=1, le=8192)
     """Largest side of a clip's views (params.resolution)."""
 
+    max_box_candidates: int = Field(256, ge=1, le=4096)
+    """Most candidate boxes a view (params.box_candidates). The planning of a clip, on the host of
+    the worker that batches it, grows with views^2 x candidates: at 64 views, 4,096 candidates,
+    256 rotation candidates and 64 coverage samples one clip planned for 0.73 s on the dev box
+    (every request in its batch waits for it); at these three limits, 21 ms."""
+
+    max_rotation_candidates: int = Field(32, ge=1, le=256)
+    """Most rotation candidates a view (params.rotation_candidates); see ``max_box_candidates``."""
+
+    max_coverage_samples: int = Field(24, ge=2, le=64)
+    """Most coverage samples a side (params.coverage_samples); see ``max_box_candidates``."""
+
     max_clip_pixels: int = Field(16 * MiB, ge=1)
     """Most output pixels of one clip (num_views x H x W: 64 views of 512x512, or 16 of 1024x1024).
     A clip's memory in the worker and its body (~7 bytes a pixel in float32) grow with it; 8 views

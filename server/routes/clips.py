@@ -79,6 +79,12 @@ def parse_clip_request(doc: Any, settings: Settings, prefix: str = "") -> tuple[
     if max(params.resolution) > settings.max_resolution:
         raise ApiError(422, f"resolution {list(params.resolution)} exceeds the limit of {settings.max_resolution} per side",
                        prefix + "params.resolution")
+    for name, limit in (("box_candidates", settings.max_box_candidates),
+                        ("rotation_candidates", settings.max_rotation_candidates),
+                        ("coverage_samples", settings.max_coverage_samples)):
+        # Planning work: one request must not hold its worker's batch for the others.
+        if getattr(params, name) > limit:
+            raise ApiError(422, f"{name} {getattr(params, name)} exceeds the limit of {limit}", prefix + "params." + name)
     if params.output_pixels > settings.max_clip_pixels:
         raise ApiError(422, f"num_views x resolution is {params.output_pixels} output pixels, over the limit of {settings.max_clip_pixels} "
                        "a clip (ask for fewer views or smaller ones)", prefix + "params")

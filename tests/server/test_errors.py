@@ -214,6 +214,11 @@ def _clip_corpus(scene_id, unknown_id):
         ("num_views over the limit", p, dict(json={"seed": 0, "params": {"num_views": 9, "resolution": [32, 32]}}), 422, "params.num_views"),
         ("num_views absurd", p, dict(json={"seed": 0, "params": {"num_views": 10**9}}), 422, "params.num_views"),
         ("resolution over the limit", p, dict(json={"seed": 0, "params": {"num_views": 2, "resolution": [256, 64]}}), 422, "params.resolution"),
+        # Planning knobs over the server's limits (defaults 256, 32, 24): one such clip planned
+        # for 0.73 s with all three at the model's maxima, holding its worker's batch.
+        ("box_candidates over the limit", p, dict(json={"seed": 0, "params": {**small, "box_candidates": 4096}}), 422, "params.box_candidates"),
+        ("rotation_candidates over the limit", p, dict(json={"seed": 0, "params": {**small, "rotation_candidates": 256}}), 422, "params.rotation_candidates"),
+        ("coverage_samples over the limit", p, dict(json={"seed": 0, "params": {**small, "coverage_samples": 64}}), 422, "params.coverage_samples"),
         ("views x resolution over the pixel limit", p, dict(json={"seed": 0, "params": {"num_views": 8, "resolution": [128, 128]}}), 422, "params"),
         ("resolution negative", p, dict(json={"seed": 0, "params": {"resolution": [-1, 64]}}), 422, "params.resolution.0"),
         ("resolution wrong arity", p, dict(json={"seed": 0, "params": {"resolution": [64]}}), 422, "params.resolution.1"),

@@ -122,3 +122,20 @@ def test_the_stall_watch_is_on_for_cuda_devices_and_off_for_cpu_devices_unless_s
     assert Settings(worker_stall_s=20).stall_limit_s("cpu") == 20.0
     assert Settings(worker_stall_s=0).stall_limit_s("cuda:0") == 0.0
     assert run.load_settings(["--worker-stall-s", "45"])[0].worker_stall_s == 45.0
+
+
+@pytest.mark.parametrize("name, default", [("box_candidates", 256), ("rotation_candidates", 32), ("coverage_samples", 24)])
+def test_planning_knobs_are_capped_by_their_settings(name, default):
+    from puzzles_warp.server.errors import ApiError
+    from puzzles_warp.server.routes.clips import parse_clip_request
+
+    s = Settings()
+    assert getattr(s, f"max_{name}") == default
+    base = {"num_views": 2, "resolution": [32, 32]}
+    _, params = parse_clip_request({"seed": 0, "params": {**base, name: default}}, s)
+    assert getattr(params, name) == default  # the limit itself is allowed
+    with pytest.raises(ApiError) as e:
+        parse_clip_request({"seed": 0, "params": {**base, name: default + 1}}, s)
+    assert e.value.status == 422 and e.value.field == f"params.{name}" and str(default) in e.value.message
+    s, _ = run.load_settings(["--device", "cpu", f"--max-{name.replace('_', '-')}", str(default + 8)])
+    parse_clip_request({"seed": 0, "params": {**base, name: default + 8}}, s)  # configurable
