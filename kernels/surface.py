@@ -1016,6 +1016,6 @@ def count_within_reference(index: np.ndarray, to_ref: np.ndarray) -> np.ndarray:
         h = np.asarray(to_ref, np.float64) @ grid
         px, py = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
     inside = (h[:, 2] > 0) & (px >= -0.5) & (px < W - 0.5) & (py >= -0.5) & (py < H - 0.5)
-    full = index.reshape(V, -1) >= 0
+    full = index.reshape(V, H * W) >= 0
     return np.stack([(inside & full).sum(axis=1), inside.sum(axis=1), full.sum(axis=1)], axis=1).astype(np.int32)
 

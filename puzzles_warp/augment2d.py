@@ -41,6 +41,9 @@ class Aug2D:
         perspective: ``[V]`` bool, perspective applied.
         persp_axis: ``[V, 3]`` unit axis in the image plane (z = 0).
         persp_deg: ``[V]`` angle of the perspective rotation, degrees.
+        persp_target: ``[V]`` the corner displacement the angle is solved for (relative to the
+            half-size; 0 where no perspective): a view whose intrinsics change later is solved
+            again for it (:func:`retilt`).
     """
 
     affine: np.ndarray
@@ -50,6 +53,7 @@ class Aug2D:
     perspective: np.ndarray
     persp_axis: np.ndarray
     persp_deg: np.ndarray
+    persp_target: np.ndarray
 
     def meta(self, i: int) -> dict | None:
         """JSON-ready description of view ``i``'s augmentation, or None when nothing was applied."""
@@ -89,14 +93,24 @@ def sample(view_keys: np.ndarray, params: ClipParams, K_views: np.ndarray) -> Au
         perspective=perspective,
         persp_axis=axis,
         persp_deg=np.zeros(V),
+        persp_target=np.where(perspective, params.perspective_distortion * pu[:, 1], 0.0),
     )
-    p = np.flatnonzero(perspective)
-    if len(p):
-        K_aff = _affine_intrinsics(np.asarray(K_views, np.float64)[p], out.roll_deg[p], out.scale[p], out.shift[p],
-                                   (Hout, Wout))
-        out.persp_deg[p] = np.degrees(np.arctan(_tilt_for(K_aff, axis[p], params.perspective_distortion * pu[p, 1],
-                                                          (Hout, Wout))))
+    retilt(out, np.arange(V), K_views, (Hout, Wout))
     return out
+
+
+def retilt(aug: Aug2D, idx: np.ndarray, K_views: np.ndarray, out_hw: tuple[int, int]) -> None:
+    """Solve the perspective angles of views ``idx`` (in place) for their intrinsics ``K_views
+    [len(idx), 3, 3]`` before the augmentation: the corners' motion depends on the focal length
+    and principal point, so a view planned again with other intrinsics (a fixed-intrinsics view
+    falling back to its crop) needs its angle solved again."""
+    idx = np.asarray(idx, np.int64)
+    p = np.flatnonzero(aug.perspective[idx])
+    if not len(p):
+        return
+    v = idx[p]
+    K_aff = _affine_intrinsics(np.asarray(K_views, np.float64)[p], aug.roll_deg[v], aug.scale[v], aug.shift[v], out_hw)
+    aug.persp_deg[v] = np.degrees(np.arctan(_tilt_for(K_aff, aug.persp_axis[v], aug.persp_target[v], out_hw)))
 
 
 # Largest tan of a perspective tilt (26.6 degrees), whatever the distortion asks for.

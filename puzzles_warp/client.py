@@ -48,9 +48,11 @@ JSON_BODY_BYTES = 16 << 20
 """Largest JSON answer read (scene summaries, health: a few KB)."""
 ERROR_BODY_BYTES = 64 << 10
 """Bytes of an error answer read; the rest is dropped (its message is shown cut to 500 characters)."""
-CLIP_HEADER_BYTES = 16 << 20
+CLIP_HEADER_BYTES = 100_000_000
 """Allowance for a clip body's safetensors header beyond its per-view part: the clip's metadata,
-whose overlap matrix grows with the square of the scene's frames (about 9 bytes an entry)."""
+whose overlap matrix grows with the square of the scene's frames (about 9 bytes an entry: 16 MiB
+at ~1,400 frames, which the server allows). This is safetensors' own limit on a header, so no
+clip that decodes is refused for its size."""
 VIEW_HEADER_BYTES = 64 << 10
 """Allowance for one view's metadata and tensor entries in a clip body's header (about 1 KB)."""
 

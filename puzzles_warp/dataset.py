@@ -182,7 +182,7 @@ class ClipDataset(IterableDataset):
         client = Client(self.url, self.token, **self.client_kwargs)
         pool = _Fetchers(self.prefetch)
         pending: collections.deque[Future] = collections.deque()
-        reupload = threading.Lock()
+        reupload = _Uploads(len(self._ids))
         try:
             # No upload up front: a scene the server does not know answers its first clip 404,
             # which uploads it (_fetch).
@@ -212,29 +212,41 @@ class ClipDataset(IterableDataset):
             pool.shutdown(then=client.close)
 
     def _fetch(self, client: Client, ids: list[str], index: int, epoch: int,
-               reupload: threading.Lock) -> list[dict[str, Any]]:
+               reupload: "_Uploads") -> list[dict[str, Any]]:
         k = index % len(ids)
         seed = self.seed_for(index, epoch)
+        seen = reupload.count[k]
         try:
             clip = client.clip(ids[k], seed, self.params, depth_dtype=self.depth_dtype)
         except NotFound:
             source = self._scenes[k]
             if isinstance(source, str):
                 raise
-            clip = self._reupload_and_fetch(client, ids, k, seed, source, reupload)
+            clip = self._reupload_and_fetch(client, ids, k, seed, source, reupload, seen)
         return clip.to_dust3r_views(dataset=self.dataset_name)
 
     def _reupload_and_fetch(self, client: Client, ids: list[str], k: int, seed: int, source: list[Frame],
-                            reupload: threading.Lock):
+                            reupload: "_Uploads", seen: int):
         """The clip of a frame scene the server does not know (not uploaded yet, evicted from a
         server without a store, or deleted): upload it (same content, same id) and ask again.
         Within this process the upload and its clip request go together under one lock, so that
         this worker's other threads cannot evict the scene in between; other processes still can,
-        hence the attempts, with a jittered pause between them."""
+        hence the attempts, with a jittered pause between them. A thread whose 404 came before
+        another thread's upload (``seen``: the scene's upload count when it asked) asks again
+        before uploading: the requests in flight at the start of an epoch upload a new scene once,
+        not once each."""
         jitter = random.Random()
         for attempt in range(REUPLOAD_ATTEMPTS):
-            with reupload:
+            with reupload.lock:
+                if reupload.count[k] != seen:
+                    seen = reupload.count[k]
+                    try:
+                        return client.clip(ids[k], seed, self.params, depth_dtype=self.depth_dtype)
+                    except NotFound:
+                        pass
                 ids[k] = client.upload_scene(source)
+                reupload.count[k] += 1
+                seen = reupload.count[k]
                 try:
                     return client.clip(ids[k], seed, self.params, depth_dtype=self.depth_dtype)
                 except NotFound:
@@ -244,6 +256,16 @@ class ClipDataset(IterableDataset):
                        f"scene {ids[k]} was evicted again before its clip, {REUPLOAD_ATTEMPTS} times after uploading "
                        "it: the scenes in use do not fit the server's cache together; give the server a --store "
                        "or more --cache-bytes, or use fewer scenes at once", "scene_id")
+
+
+class _Uploads:
+    """One iterator's uploads of its frame scenes: a lock that its fetch threads take turns at,
+    and how many times each scene was uploaded (read without the lock: a stale count only costs a
+    repeated request)."""
+
+    def __init__(self, num_scenes: int):
+        self.lock = threading.Lock()
+        self.count = [0] * num_scenes
 
 
 class _Fetchers:

@@ -531,6 +531,8 @@ class _Plan:
             self.pose_rot[back] = self.pose_src[back]
             self.dolly[back] = 0.0
             self.splat = self._needs_render()
+            # The crop's intrinsics move the corners differently: its perspective angle is solved again.
+            augment2d.retilt(self.aug, back, self.K_base[back], self.res)
             self._finalize(over, self.K_base, self.pose_rot)
             self.hole_fraction[back] = np.nan
             self.motion_holes[back] = np.nan

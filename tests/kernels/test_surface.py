@@ -342,6 +342,7 @@ def test_count_within_matches_its_twin(device, rng, tum_frame):
     want = ref.count_within(valid, M)
     assert np.abs(got - want).max() <= 2 and got[0, 1] < Hr * Wr
     assert kernels.count_within(np.zeros((0, 4, 4), np.int32), np.zeros((0, 3, 3)), device=device).shape == (0, 3)
+    assert ref.count_within(np.zeros((0, 4, 4), np.int32), np.zeros((0, 3, 3))).shape == (0, 3)
     with pytest.raises(ValueError, match="to_ref"):
         kernels.count_within(index, to_ref[:3], device=device)
 

@@ -48,6 +48,7 @@ def aug_of(roll_deg, scale, shift, persp=None) -> Aug2D:
     return Aug2D(
         affine=np.ones(V, bool), roll_deg=np.asarray(roll_deg, float), scale=np.asarray(scale, float),
         shift=np.asarray(shift, float), perspective=persp_deg != 0, persp_axis=persp_axis, persp_deg=persp_deg,
+        persp_target=np.zeros(V),
     )
 
 

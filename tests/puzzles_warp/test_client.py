@@ -277,7 +277,7 @@ def test_answers_are_read_within_a_size_limit_and_never_decompressed(sleeps):
 
     def endless():
         chunk = bytes(1 << 20)
-        for _ in range(64):
+        for _ in range(160):
             sent.append(len(chunk))
             yield chunk
 
@@ -289,10 +289,19 @@ def test_answers_are_read_within_a_size_limit_and_never_decompressed(sleeps):
     # A Content-Length beyond the limit is refused before any of the body is read.
     sent.clear()
     with Client("http://127.0.0.1:1", transport=httpx.MockTransport(
-            lambda r: _clip_reply(endless(), **{"content-length": str(64 << 20)}))) as c:
+            lambda r: _clip_reply(endless(), **{"content-length": str(256 << 20)}))) as c:
         with pytest.raises(BadResponse, match="announced"):
             c.clip("a" * 32, 3, SMALL)
     assert sent == []
+    # A clip of a long video carries its scene's N x N overlap matrix in its metadata: 16.6 MiB
+    # at 1,400 frames, which the server allows, was refused when 16 MiB was allowed for it.
+    aug = Augmentor("cpu")
+    clip = aug.image_to_clip(sample_frames(1, 32, 40)[0], SMALL, 3)
+    clip.meta["overlap_matrix"] = np.round(np.random.default_rng(0).random((1400, 1400)), 6).tolist()
+    big = codec.encode_clip(clip)
+    assert len(big) > 16 << 20
+    with Client("http://127.0.0.1:1", transport=httpx.MockTransport(lambda r: _clip_reply(big))) as c:
+        assert len(c.clip("a" * 32, 3, SMALL).meta["overlap_matrix"]) == 1400
     # The options that grow the body grow the limit.
     sizes = [client_mod._clip_bytes((4, 64, 64), *opts) for opts in
              (("float16", False, False), ("float32", False, False), ("float32", True, False), ("float32", True, True))]

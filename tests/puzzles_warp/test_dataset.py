@@ -280,7 +280,7 @@ def test_a_cache_that_never_keeps_the_scene_gives_a_clear_error():
 
     ds = ClipDataset("http://127.0.0.1:1", [sample_frames(1, 24, 32)], clips_per_epoch=1)
     with pytest.raises(NotFound, match="--store"):
-        ds._fetch(Thrashing(), ["b" * 32], 0, 0, threading.Lock())
+        ds._fetch(Thrashing(), ["b" * 32], 0, 0, dataset_mod._Uploads(1))
     assert Thrashing.uploads == dataset_mod.REUPLOAD_ATTEMPTS
 
 
@@ -297,6 +297,7 @@ class _FakeService(http.server.ThreadingHTTPServer):
 
     def __init__(self, known=()):
         self.known, self.requests, self.lock = set(known), [], threading.Lock()
+        self.slow_404_s = 0.0  # (holds each 404: every request in flight gets one before an upload)
         server = self
 
         class Handler(http.server.BaseHTTPRequestHandler):
@@ -310,6 +311,7 @@ class _FakeService(http.server.ThreadingHTTPServer):
                 self.wfile.write(body)
 
             def _unknown(self) -> None:
+                time.sleep(server.slow_404_s)
                 self._answer(404, b'{"error":{"code":"scene_not_found","message":"unknown scene","field":"scene_id"}}')
 
             def do_GET(self):
@@ -371,6 +373,21 @@ def test_frame_scenes_are_hashed_once_and_uploaded_when_the_server_answers_404(m
     assert len(hashed) == 2
     assert not [r for r in srv.requests if r[0] == "GET"]
     assert srv.requests.count(("POST", "/v1/scenes")) == 2 and srv.known == set(ds._ids)
+
+
+def test_the_requests_in_flight_for_a_new_scene_upload_it_once():
+    # Every request in flight gets its 404 before the first upload; each thread then took the
+    # lock and uploaded the whole scene again (4 uploads for prefetch 4 against a real server).
+    srv = _FakeService()
+    srv.slow_404_s = 0.3
+    try:
+        ds = ClipDataset(srv.url, [sample_frames(1, 24, 32, seed=3)], PARAMS, clips_per_epoch=12, prefetch=6)
+        assert sorted(_seeds(ds)) == sorted(ds.seed_for(i, 0) for i in range(12))
+    finally:
+        srv.close()
+    clips = [r for r in srv.requests if r[0] == "POST" and r[1] != "/v1/scenes"]
+    assert srv.requests.count(("POST", "/v1/scenes")) == 1
+    assert len(clips) >= 12 + 5  # the first six 404 (in flight together), then all answered
 
 
 def test_a_service_error_in_a_dataloader_worker_reaches_the_loop_as_itself():

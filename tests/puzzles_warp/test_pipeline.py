@@ -388,3 +388,24 @@ def test_call_shapes_of_image_to_clips(aug, room):
         with pytest.raises(InputError) as e:
             aug.image_to_clips([room], params, seeds)
         assert e.value.field == "seeds"
+
+
+def test_a_view_that_falls_back_to_its_crop_keeps_the_perspective_bound(aug, monkeypatch):
+    """The perspective angle is solved for a view's intrinsics; a fixed-intrinsics view that falls
+    back to its crop (too many holes) has other intrinsics, and with the angle of the first plan
+    its corners moved 2.6x as far as the bound."""
+    from puzzles_warp import augment2d
+
+    applied = []
+    apply = augment2d.apply
+    monkeypatch.setattr(augment2d, "apply", lambda K, pose, a, hw: applied.append((np.array(K, np.float64), a, hw))
+                        or apply(K, pose, a, hw))
+    params = ClipParams(num_views=6, resolution=(64, 64), perspective_prob=1.0, fixed_intrinsics_prob=1.0,
+                        rotation_prob=0.0, max_hole_fraction=0.0, affine_prob=0.0)
+    clips = aug.image_to_clips(sample_frames(1, 120, 160), params, list(range(8)))
+    assert len(applied) > 1  # views were planned again
+    assert any(v.meta["calibration_note"] for c in clips for v in c.views)
+    for K, a, hw in applied:
+        K_aff = augment2d._affine_intrinsics(K, a.roll_deg, a.scale, a.shift, hw)
+        moved = augment2d._corner_displacement(K_aff, a.persp_axis, np.tan(np.radians(a.persp_deg))[:, None], hw)
+        assert moved.max() <= params.perspective_distortion + 1e-3
