@@ -390,7 +390,8 @@ class _Plan:
             self._rotate(r_idx)
 
         # 5. 2D augmentation as camera changes, then the render mode of each view.
-        self.aug = augment2d.sample(self.keys, params, K_base)
+        # (The perspective angles are solved where the augmentation meets its intrinsics: _finalize.)
+        self.aug = augment2d.sample(self.keys, params)
         self.splat = self._needs_render()
         self.K_final = np.zeros((V, 3, 3), np.float32)
         self.pose_final = np.zeros((V, 4, 4), np.float32)
@@ -472,7 +473,9 @@ class _Plan:
         and the map from each view's pixels to the un-augmented view: ``max_hole_fraction`` is tested
         on the pixels it maps inside (holes of the camera motion), not on the corners a roll or a
         shift brings in, which the source may never have seen. ``aug_outside`` is the share of the
-        view outside (sampled on a grid; metadata)."""
+        view outside (sampled on a grid; metadata). The perspective angles are solved for ``K``
+        first: a view planned again with other intrinsics (its crop) gets its own."""
+        augment2d.retilt(self.aug, idx, K[idx], self.res)
         sub = augment2d.Aug2D(**{k: getattr(self.aug, k)[idx] for k in vars(self.aug)})
         Kf, Pf = augment2d.apply(K[idx], pose[idx], sub, self.res)
         with np.errstate(over="ignore"):  # (an overflow is refused by _require_sound_cameras)
@@ -531,8 +534,6 @@ class _Plan:
             self.pose_rot[back] = self.pose_src[back]
             self.dolly[back] = 0.0
             self.splat = self._needs_render()
-            # The crop's intrinsics move the corners differently: its perspective angle is solved again.
-            augment2d.retilt(self.aug, back, self.K_base[back], self.res)
             self._finalize(over, self.K_base, self.pose_rot)
             self.hole_fraction[back] = np.nan
             self.motion_holes[back] = np.nan

@@ -81,8 +81,7 @@ class Scene:
         centres = world[:, :3, 3] if own_origins else world[:, :3, 3].mean(axis=0, keepdims=True)
         origins = np.round(centres / ORIGIN_GRID) * ORIGIN_GRID if len(frames) else np.zeros((1, 3))
         self.frame_origin = np.broadcast_to(origins, (len(frames), 3)).copy()
-        shared = len(frames) == 0 or bool((self.frame_origin == self.frame_origin[0]).all())
-        self.origin = (self.frame_origin[0].copy() if len(frames) else np.zeros(3)) if shared else None
+        self.origin = origins[0].copy() if (origins == origins[0]).all() else None
         world[:, :3, 3] -= self.frame_origin
         self.pose = world.astype(np.float32)
         self.valid = self.depth > 0

@@ -129,7 +129,8 @@ async def upload_scene(request: Request, service: Service = Depends(get_service)
                         raise
                     log.warning("scene %s is stored, but preparing it failed (%s: %s); its first clip prepares it",
                                 sid, e.code, e.message)
-            if service.store is not None:
+            # (An executor whose residency is the store wrote the file before preparing it.)
+            if service.store is not None and not (prepared and service.executor.residency_is_storage):
                 try:
                     # Also when the file is there: a truncated or corrupt one is written again.
                     await run_in_threadpool(service.store.ensure, sid, frames)
