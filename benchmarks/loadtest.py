@@ -207,6 +207,32 @@ def busy_cores(before: tuple[int, int] | None, after: tuple[int, int] | None) ->
     return (after[0] - before[0]) / (after[1] - before[1]) * (os.cpu_count() or 1)
 
 
+def role_cpu() -> dict[str, float]:
+    """CPU seconds so far of the server's processes by role (``http``, ``pipe``: the names of
+    ``puzzles_warp.server.procname``, ``puzzles-http-N`` and ``puzzles-pipe-N``), from
+    ``/proc/<pid>/stat`` (empty where there is none). A process that exits within a level is lost
+    to it, one that starts counts from zero."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        pids = [d for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return out
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                text = f.read()
+        except OSError:
+            continue
+        comm = text[text.find("(") + 1:text.rfind(")")]
+        if not comm.startswith("puzzles-"):
+            continue
+        role = comm[len("puzzles-"):].split("-")[0]
+        fields = text[text.rfind(")") + 2:].split()
+        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return out
+
+
 def clip_body(seed: int, fields: dict) -> bytes:
     """JSON body of one clip request: the seed and the level's fixed fields (params, depth dtype)."""
     return json.dumps({"seed": seed, **fields}, separators=(",", ":")).encode()
@@ -237,6 +263,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
     before = _server_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
     cpu_before = host_cpu()
+    roles_before = role_cpu()
     if procs <= 1:
         reqs = await _requesters(kind, client, url, headers or {}, timeout, concurrency)
         t0 = time.perf_counter()
@@ -267,6 +294,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
             await loop.run_in_executor(None, collect, ready, children, 120)
             t0 = time.perf_counter()
             cpu_before = host_cpu()
+            roles_before = role_cpu()
             start.set()
             raws = await loop.run_in_executor(None, collect, result, children, duration + timeout + 120)
             elapsed = time.perf_counter() - t0
@@ -276,6 +304,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
                 if ch.is_alive():
                     ch.terminate()
     cpu_after = host_cpu()
+    roles_after = role_cpu()
     after = _server_totals((await client.get("/metrics")).text)
     latencies = sorted(x for r in raws for x in r["latencies"])
     errors: Counter = Counter()
@@ -317,6 +346,9 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         # server and the kernel's loopback work; on one host they compete for the same cores).
         "host_busy_cores": None if (b := busy_cores(cpu_before, cpu_after)) is None else round(b, 2),
         "client_cores": round(sum(r["cpu_s"] for r in raws) / elapsed, 2) if elapsed > 0 else None,
+        # The server's share, by role (its processes' names; see role_cpu).
+        **{f"{role}_cores": round((roles_after.get(role, 0.0) - roles_before.get(role, 0.0)) / elapsed, 2)
+           if elapsed > 0 and role in roles_after else None for role in ("http", "pipe")},
         "client": kind,
     }
 
@@ -386,6 +418,8 @@ _COLUMNS = (  # (title, the cell of one level's result): the printed table and -
     ("encode ms", lambda r: _f2(r["server_encode_ms"])),
     ("busy cores", lambda r: _f2(r.get("host_busy_cores"))),
     ("client cores", lambda r: _f2(r.get("client_cores"))),
+    ("http cores", lambda r: _f2(r.get("http_cores"))),
+    ("pipeline cores", lambda r: _f2(r.get("pipe_cores"))),
     ("gc ms/s", lambda r: _f2(r.get("gc_ms_per_s"))),
     ("full gcs", _full),
     ("ok", lambda r: str(r["ok"])),

@@ -8,9 +8,9 @@ Convention (DESIGN.md section 1): pinhole camera with OpenCV axes, pixel ``(u, v
 ``(u, v)``, ``K`` 3x3 intrinsics, ``camera_pose`` 4x4 camera-to-world, depth is z with 0 = invalid.
 """
 
-from ._common import cpu_threads, resolve_device, set_cpu_threads
+from ._common import cpu_threads, resolve_device, set_cpu_threads, upload_packed
 from .agreement import agreement
-from .assemble import scatter_views
+from .assemble import scatter_images, scatter_views
 from .boxes import choose_boxes
 from .coverage import coverage
 from .normals import normals
@@ -33,9 +33,11 @@ __all__ = [
     "resample",
     "resolve_device",
     "resolve_surface",
+    "scatter_images",
     "scatter_views",
     "set_cpu_threads",
     "splat",
     "surface_planes",
     "unproject",
+    "upload_packed",
 ]

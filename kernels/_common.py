@@ -146,6 +146,41 @@ def to_warp(a: Any, dtype: Any, device: wp.context.Device, name: str) -> wp.arra
     return wp.array(arr, dtype=dtype, device=device)
 
 
+_PACK_ALIGN = 256
+
+
+def upload_packed(items: Sequence[tuple[Any, Any]], device: wp.context.Device, pack: bool | None = None) -> list[wp.array]:
+    """Small host arrays to ``device`` in one copy: ``items`` are ``(array, warp dtype)`` pairs
+    (converted as :func:`to_warp` converts them), packed into one host buffer (each at a 256-byte
+    aligned offset), uploaded as one device array, and returned as typed Warp arrays viewing it
+    (each keeps the upload alive). On CUDA an array made from host data costs ~29 us of host time
+    and a view of device memory a few, so a pass's dozen camera, slot and mask arrays go up for
+    the price of about one. Off CUDA the arrays are made one by one (host memory: nothing to
+    gain) unless ``pack`` says otherwise (``None``: pack on CUDA only)."""
+    if not (device.is_cuda if pack is None else pack):
+        return [to_warp(a, dt, device, "packed") for a, dt in items]
+    hosts, offsets, size = [], [], 0
+    for a, dt in items:
+        dtype_shape = tuple(getattr(dt, "_shape_", ()))
+        arr = np.ascontiguousarray(a, dtype=wp.dtype_to_numpy(getattr(dt, "_wp_scalar_type_", dt)))
+        if dtype_shape and tuple(arr.shape[-len(dtype_shape):]) != dtype_shape:
+            raise ValueError(f"upload_packed: trailing shape {arr.shape} does not fit {dt.__name__}")
+        hosts.append(arr)
+        offsets.append(size)
+        size += -(-arr.nbytes // _PACK_ALIGN) * _PACK_ALIGN
+    buf = np.zeros(max(size, 1), np.uint8)
+    for arr, off in zip(hosts, offsets):
+        buf[off:off + arr.nbytes] = arr.reshape(-1).view(np.uint8)
+    base = wp.array(buf, dtype=wp.uint8, device=device)
+    out = []
+    for (a, dt), arr, off in zip(items, hosts, offsets):
+        shape = arr.shape[: arr.ndim - len(getattr(dt, "_shape_", ()))]
+        v = wp.array(ptr=base.ptr + off, dtype=dt, shape=shape, device=device)
+        v._ref = base  # (a view does not own its memory: the upload lives as long as its views)
+        out.append(v)
+    return out
+
+
 def to_output(a: wp.array, as_warp: bool) -> Any:
     """Return ``a`` unchanged for Warp callers, or as a NumPy array (one device-to-host copy)."""
     return a if as_warp else a.numpy()

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from ._common import any_warp, call_device, check_cameras, check_shape, to_warp
+from ._common import any_warp, call_device, check_cameras, check_shape, to_warp, upload_packed
 from .splat import _check_ranges, _check_size
 
 # No FMA contraction: every decision (in front, inside the image, front-facing) is taken on values
@@ -24,6 +24,11 @@ wp.set_module_options({"fuse_fp": False, "enable_backward": False, "optimization
 # most _MAX_CHUNKS of them (bounding atomics per counter) however many points it has.
 _MIN_CHUNK = 32
 _MAX_CHUNKS = 256
+
+
+PACK_UPLOADS: bool | None = None
+"""Whether NumPy inputs go to the device in one packed copy (:func:`~._common.upload_packed`);
+None: on CUDA only (tests switch it on to run the packed path on the CPU)."""
 
 
 @wp.kernel
@@ -193,20 +198,27 @@ def coverage(
 
     as_warp = any_warp(points, normals, K, camera_pose, point_ranges)
     dev = call_device(device, points, normals, K, camera_pose, point_ranges)
-    pts_w = to_warp(points, wp.vec3, dev, "points")
-    nrm_w = to_warp(normals, wp.vec3, dev, "normals")
-    K_w = to_warp(K, wp.mat33, dev, "K")
-    T_w = to_warp(camera_pose, wp.mat44, dev, "camera_pose")
     use_ranges = int(point_ranges is not None)
-    if use_ranges:
-        ranges_w = to_warp(point_ranges, wp.int32, dev, "point_ranges")
+    run = bool(num_cands and longest)
+    if not as_warp and (dev.is_cuda if PACK_UPLOADS is None else PACK_UPLOADS):
+        # Host inputs and the zeroed counts in one upload (the pipeline scores every batch's
+        # rotation candidates here, and each array from host data costs its own copy).
+        ranges = point_ranges if use_ranges else np.zeros((1, 2), np.int32)
+        pts_w, nrm_w, K_w, T_w, ranges_w, counts = upload_packed(
+            [(points, wp.vec3), (normals, wp.vec3), (K, wp.mat33), (camera_pose, wp.mat44), (ranges, wp.int32),
+             (np.zeros((num_cands if run else 0, 3), np.int32), wp.int32)], dev, pack=True)
     else:
-        ranges_w = wp.zeros((1, 2), dtype=wp.int32, device=dev)
-
-    scores = wp.zeros((2, num_cands), dtype=wp.float32, device=dev)
-    if num_cands and longest:
+        pts_w = to_warp(points, wp.vec3, dev, "points")
+        nrm_w = to_warp(normals, wp.vec3, dev, "normals")
+        K_w = to_warp(K, wp.mat33, dev, "K")
+        T_w = to_warp(camera_pose, wp.mat44, dev, "camera_pose")
+        ranges_w = to_warp(point_ranges, wp.int32, dev, "point_ranges") if use_ranges \
+            else wp.zeros((1, 2), dtype=wp.int32, device=dev)
+        counts = wp.zeros((num_cands, 3), dtype=wp.int32, device=dev) if run else None
+    # (Every score is written by _coverage_scores when it runs.)
+    scores = (wp.empty if run else wp.zeros)((2, num_cands), dtype=wp.float32, device=dev)
+    if run:
         chunk = max(_MIN_CHUNK, -(-longest // _MAX_CHUNKS))
-        counts = wp.zeros((num_cands, 3), dtype=wp.int32, device=dev)
         wp.launch(
             _coverage_counts,
             dim=(num_cands, -(-longest // chunk)),

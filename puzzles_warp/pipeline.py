@@ -14,6 +14,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -482,9 +483,7 @@ class _Plan:
             self.K_final[idx] = Kf.astype(np.float32)
             self.pose_final[idx] = Pf.astype(np.float32)
         Hout, Wout = self.res
-        n = 24
-        gu, gv = np.meshgrid((np.arange(n) + 0.5) / n * Wout - 0.5, (np.arange(n) + 0.5) / n * Hout - 0.5)
-        grid = np.stack([gu.ravel(), gv.ravel(), np.ones(n * n)])
+        grid = _outside_grid(Hout, Wout)
         Hm = homography(K[idx], pose[idx, :3, :3], Kf, Pf[:, :3, :3])
         self.to_unaugmented[idx] = Hm
         h = Hm @ grid
@@ -564,26 +563,31 @@ class _Plan:
             Hm = homography(scene.K[f], scene.pose[f, :3, :3], K32[hs], P32[hs, :3, :3]).astype(np.float32)
             ratio = scene.K[f, 0, 0].astype(np.float64) / K32[hs, 0, 0]
             taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
-            # Cameras and frame indices go to the device once per pass (the planning validated
-            # them), not once per kernel call.
-            h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
-            h_f = to_warp(f, wp.int32, device, "frame_index")
             # resample checks NumPy inputs only, and these may go up as Warp arrays. (The taps are
             # clipped into range; a NaN ratio, the one escape, comes with a NaN homography.)
             if not np.isfinite(Hm).all():
                 raise InputError("a view's homography to its source is not finite in float32: the scene's cameras "
                                  "and the params are too extreme together", "params")
-            h_H, h_taps = (to_warp(Hm, wp.mat33, device, "homography"), to_warp(taps, wp.int32, device, "taps")) if up \
-                else (Hm, taps)
-            h_nb = wp.zeros(len(hs), dtype=wp.bool, device=device) if up else False
-            h_slots = self._slots(hs, device)
+            # Cameras and frame indices go to the device once per pass (the planning validated
+            # them), not once per kernel call.
+            if up:
+                h_K, h_P, h_f, h_H, h_taps, h_nb, h_slots = kernels.upload_packed(
+                    [(K32[hs], wp.mat33), (P32[hs], wp.mat44), (f, wp.int32), (Hm, wp.mat33), (taps, wp.int32),
+                     (np.zeros(len(hs), bool), wp.bool), (hs, wp.int32)], device, pack=True)
+            else:
+                h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
+                h_f, h_H, h_taps, h_nb = to_warp(f, wp.int32, device, "frame_index"), Hm, taps, False
+                h_slots = self._slots(hs, device)
         if len(ss):
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
-            s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
-            s_nb = wp.full(len(ss), True, dtype=wp.bool, device=device) if up else True
-            s_ref = to_warp(self.to_unaugmented[ss], wp.mat33d, device, "to_ref") if up else self.to_unaugmented[ss]
-            s_slots = self._slots(ss, device)
+            if up:
+                s_K, s_P, s_nb, s_ref, s_slots = kernels.upload_packed(
+                    [(K32[ss], wp.mat33), (P32[ss], wp.mat44), (np.ones(len(ss), bool), wp.bool),
+                     (self.to_unaugmented[ss], wp.mat33d), (ss, wp.int32)], device, pack=True)
+            else:
+                s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
+                s_nb, s_ref, s_slots = True, self.to_unaugmented[ss], self._slots(ss, device)
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, s_K, s_P, Hout, Wout, radius=radius,
                 point_ranges=ranges, return_index=True, device=device,
@@ -637,16 +641,14 @@ class _Plan:
 
     @staticmethod
     def _slots(idx: np.ndarray, device) -> Any:
-        """Views' slots in the batch arrays: one upload for the three scatters on CUDA (the CPU
+        """Views' slots in the batch arrays: uploaded with the pass's other inputs on CUDA (the CPU
         copies with NumPy slots directly)."""
         slots = idx.astype(np.int32)
         return wp.array(slots, dtype=wp.int32, device=device) if device.is_cuda else slots
 
     @staticmethod
     def _place(out: dict, slots: Any, rgb, depth, valid) -> None:
-        kernels.scatter_views(rgb, slots, out["rgb"])
-        kernels.scatter_views(depth, slots, out["depth"])
-        kernels.scatter_views(valid, slots, out["valid"])
+        kernels.scatter_images(rgb, depth, valid, slots, out)
 
     def _splat_ranges(self, ss: np.ndarray, radius: np.ndarray, coarse: np.ndarray) -> np.ndarray:
         """Point ranges ``[S, R, 2]`` that rendered views ``ss`` splat: their frame's points, or
@@ -855,6 +857,16 @@ class _Plan:
                 }
             )
         return clips
+
+
+@functools.lru_cache(maxsize=64)
+def _outside_grid(height: int, width: int, n: int = 24) -> np.ndarray:
+    """``[3, n * n]`` homogeneous pixel centres of an n x n grid over an output view, where
+    ``aug_outside`` is sampled (read-only: shared by every call of one resolution)."""
+    gu, gv = np.meshgrid((np.arange(n) + 0.5) / n * width - 0.5, (np.arange(n) + 0.5) / n * height - 0.5)
+    grid = np.stack([gu.ravel(), gv.ravel(), np.ones(n * n)])
+    grid.setflags(write=False)
+    return grid
 
 
 def _np(a: Any) -> np.ndarray:

@@ -52,8 +52,10 @@ def pipeline_main(settings: Settings, index: int, handles: PoolHandles, conn: Co
     supervisor's :class:`~puzzles_warp.server.stall.BatchClock` of its slot)."""
     from puzzles_warp import kernels
 
+    from .procname import name_process
     from .run import configure_logging
 
+    name_process(f"pipe-{index}")
     configure_logging(settings)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(settings.switch_interval_ms / 1000.0)

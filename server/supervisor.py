@@ -108,8 +108,10 @@ def child_main(settings: Settings, sock: socket.socket, conn: Connection, pool=N
     :class:`~puzzles_warp.server.stall.BatchClock`), for the supervisor's stall watch. ``index``:
     its place among the HTTP workers.
     """
+    from .procname import name_process
     from .run import build_server, configure_logging
 
+    name_process(f"http-{index}")
     configure_logging(settings)
     executor = None
     if pool is not None:
@@ -579,6 +581,9 @@ def serve(settings: Settings) -> int:
     """Run ``settings.http_workers`` children until a signal or a fatal failure (see the module
     docstring). Exits by the signal that stopped it, as one server process does; otherwise returns
     the exit status (a child's startup failure, or 1 once a child exhausted its restarts)."""
+    from .procname import name_process
+
+    name_process("super")
     n = settings.http_workers
     cleanup: list[Path] = []
     metrics_dir = Path(tempfile.mkdtemp(prefix="puzzles-warp-metrics-"))

@@ -220,3 +220,23 @@ def test_concurrent_cpu_launches_do_not_share_tile_storage(tmp_path):
     script.write_text(_RACE)
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+
+
+@pytest.mark.parametrize("pack", [True, None])
+def test_upload_packed_gives_each_array_its_values_and_type(device, pack):
+    rng = np.random.default_rng(3)
+    items = [(rng.random((3, 3, 3)).astype(np.float32), wp.mat33), (rng.random((2, 4, 4)), wp.mat44),
+             (np.array([5, -1, 7]), wp.int32), (np.array([True, False]), wp.bool),
+             (rng.random((1, 3, 3)), wp.mat33d), (np.zeros(0, np.int64), wp.int32)]
+    got = kernels.upload_packed(items, wp.get_device(device), pack=pack)
+    for (a, dt), w in zip(items, got):
+        assert w.dtype == dt and w.device == wp.get_device(device)
+        want = np.asarray(a, dtype=wp.dtype_to_numpy(getattr(dt, "_wp_scalar_type_", dt)))
+        np.testing.assert_array_equal(w.numpy(), want)
+    # Packed arrays are views of one upload, 256-byte aligned, which they keep alive.
+    if pack or wp.get_device(device).is_cuda:
+        bases = {id(w._ref) for w in got}
+        base = got[0]._ref
+        assert len(bases) == 1 and all((w.ptr - base.ptr) % 256 == 0 for w in got)
+    with pytest.raises(ValueError, match="mat33"):
+        kernels.upload_packed([(np.zeros((2, 4)), wp.mat33)], wp.get_device(device), pack=True)

@@ -105,7 +105,18 @@ def test_zero_normals_and_points_behind(device):
     assert front[0] == 0.5 and img[0] == 0.5
 
 
-def test_batched_candidates_with_ranges(device, rng):
+@pytest.fixture(params=[None, True], ids=["default", "packed"])
+def packing(request, monkeypatch):
+    """Host inputs as the device's default takes them (CUDA: packed into one upload), then packed on
+    any device (so that the CPU runs CUDA's upload path too)."""
+    import importlib
+
+    # (the package's ``coverage`` is the function; its module holds the switch)
+    monkeypatch.setattr(importlib.import_module("puzzles_warp.kernels.coverage"), "PACK_UPLOADS", request.param)
+    return request.param
+
+
+def test_batched_candidates_with_ranges(device, rng, packing):
     """Many candidates with ranges of various lengths (0, 1, across the 32-point chunk size and
     beyond 32 * 256 points, where chunks grow) in one launch vs the twin and vs one-by-one calls."""
     P = 12000
@@ -193,7 +204,7 @@ def test_real_frame(device, tum_frame):
 
 
 @pytest.mark.parametrize("P,C,h,w", [(0, 3, H, W), (10, 0, H, W), (10, 2, 1, 1), (10, 2, 0, W)])
-def test_empty_sizes(device, rng, P, C, h, w):
+def test_empty_sizes(device, rng, P, C, h, w, packing):
     pts = rng.uniform((-0.1, -0.1, 1), (0.1, 0.1, 2), size=(P, 3)).astype(np.float32)
     normals = np.tile(np.float32([0, 0, -1]), (P, 1))
     Ks = np.tile(intrinsics(1, 1, (w - 1) / 2, (h - 1) / 2), (C, 1, 1))

@@ -367,6 +367,47 @@ def test_scatter_views(device, rng):
         kernels.scatter_views(wsrc, np.array([1, 1, 2], np.int32), wdst)
 
 
+def test_scatter_images_equals_three_scatters(device, rng):
+    import warp as wp
+
+    n, V, H, W = 3, 6, 4, 5
+    rgb = rng.integers(0, 256, (n, H, W, 3), dtype=np.uint8)
+    depth = rng.random((n, H, W)).astype(np.float32)
+    valid = rng.random((n, H, W)) < 0.5
+    srcs = [wp.array(rgb, dtype=wp.vec3ub, device=device), wp.array(depth, dtype=wp.float32, device=device),
+            wp.array(valid, dtype=wp.bool, device=device)]
+
+    def blank():
+        return {"rgb": wp.zeros((V, H, W), dtype=wp.vec3ub, device=device),
+                "depth": wp.full((V, H, W), -1.0, dtype=wp.float32, device=device),
+                "valid": wp.zeros((V, H, W), dtype=wp.bool, device=device)}
+
+    # Host slots (the CPU's vectorised copies) and device slots (the kernel), against scatter_views.
+    for slots in (np.array([4, 0, 2], np.int32), wp.array([4, 0, 2], dtype=wp.int32, device=device)):
+        got, want = blank(), blank()
+        kernels.scatter_images(*srcs, slots, got)
+        for src, k in zip(srcs, ("rgb", "depth", "valid")):
+            kernels.scatter_views(src, slots, want[k])
+            np.testing.assert_array_equal(got[k].numpy(), want[k].numpy())
+        np.testing.assert_array_equal(got["rgb"].numpy()[[4, 0, 2]], rgb)
+        assert (got["depth"].numpy()[[1, 3, 5]] == -1).all()
+    # Device slots out of range write nothing; host ones are refused; so are mismatched arrays.
+    got = blank()
+    kernels.scatter_images(*srcs, wp.array([1, 9, -2], dtype=wp.int32, device=device), got)
+    assert (got["depth"].numpy()[[0, 2, 3, 4, 5]] == -1).all() and (got["depth"].numpy()[1] == depth[0]).all()
+    with pytest.raises(ValueError, match="distinct"):
+        kernels.scatter_images(*srcs, np.array([1, 1, 2]), blank())
+    with pytest.raises(ValueError, match="depth"):
+        kernels.scatter_images(srcs[0], srcs[2], srcs[2], np.array([0, 1, 2]), blank())
+    with pytest.raises(ValueError, match="share one"):
+        kernels.scatter_images(srcs[0], srcs[1][:2], srcs[2], np.array([0, 1, 2]), blank())
+    with pytest.raises(ValueError, match="do not fit"):
+        small = {k: wp.zeros((V, H, W - 1), dtype=a.dtype, device=device) for k, a in blank().items()}
+        kernels.scatter_images(*srcs, np.array([0, 1, 2]), small)
+    empty = [wp.zeros((0, H, W), dtype=a.dtype, device=device) for a in srcs]
+    kernels.scatter_images(*empty, np.zeros(0, np.int32), blank())  # (nothing to do)
+
+
 def test_out_of_range_indices_are_refused_or_guarded(small_scene, device):
     """NumPy indices out of range are a ValueError; Warp ones (not checked on the host) are no hit,
     never a read outside the arrays (found by running the kernels under Warp's bounds checks)."""

@@ -65,6 +65,17 @@ def test_client_processes_split_the_level(tmp_path, client):
     assert lvl["p50_ms"] <= lvl["p99_ms"] and lvl["mean_batch"] >= 1
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="the roles' cores are read from Linux's /proc")
+def test_the_servers_cores_are_reported_by_role(tmp_path):
+    stdout, result = _sweep(tmp_path, "--levels", "2", "--http-workers", "2", "--pipeline-workers", "1")
+    (lvl,) = result["levels"]
+    assert lvl["ok"] > 0 and lvl["errors"] == {}
+    # Both roles worked; together, within what the whole host was seen to do.
+    assert lvl["http_cores"] > 0 and lvl["pipe_cores"] > 0
+    assert lvl["http_cores"] + lvl["pipe_cores"] <= lvl["host_busy_cores"] + 0.25
+    assert "http cores" in stdout and "pipeline cores" in stdout
+
+
 @pytest.mark.parametrize("url", ["http://10.0.0.1:8000", "http://example.com", "http://127.0.0.1.nip.io:8000",
                                  "ftp://127.0.0.1/", "http://0.0.0.0:8000", "file:///etc/passwd"])
 def test_refuses_non_loopback_urls(url, loadtest, capsys):

@@ -85,6 +85,36 @@ def test_readyz_lists_the_ready_pipeline_workers(server, fresh):
     assert str(_exchange(server)).startswith("/dev/shm/") == os.access("/dev/shm", os.W_OK)
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every live process below ``pid``, from /proc."""
+    children: dict[int, list[int]] = {}
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            text = Path(f"/proc/{d}/stat").read_text()
+        except (OSError, ValueError):
+            continue
+        ppid = int(text[text.rfind(")") + 2:].split()[1])
+        children.setdefault(ppid, []).append(int(d))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/comm").exists(), reason="process names are read from Linux's /proc")
+def test_each_process_is_named_for_its_role(server, fresh):
+    # ps and top tell the roles apart, and the load test sums its cores by them.
+    names = set()
+    for pid in [server.proc.pid, *_descendants(server.proc.pid)]:
+        try:
+            names.add(Path(f"/proc/{pid}/comm").read_text().strip())
+        except OSError:
+            pass
+    assert {"puzzles-super", "puzzles-http-0", "puzzles-http-1", "puzzles-pipe-0", "puzzles-pipe-1"} <= names, names
+
+
 def test_every_serving_process_freezes_its_heap_once_ready(server, fresh, h):
     # Each HTTP process before it serves and after its executor is ready; each pipeline worker
     # before it reports ready. The gauge sums the live processes' counts.
