@@ -207,30 +207,51 @@ def busy_cores(before: tuple[int, int] | None, after: tuple[int, int] | None) ->
     return (after[0] - before[0]) / (after[1] - before[1]) * (os.cpu_count() or 1)
 
 
-def role_cpu() -> dict[str, float]:
-    """CPU seconds so far of the server's processes by role (``http``, ``pipe``: the names of
-    ``puzzles_warp.server.procname``, ``puzzles-http-N`` and ``puzzles-pipe-N``), from
-    ``/proc/<pid>/stat`` (empty where there is none). A process that exits within a level is lost
-    to it, one that starts counts from zero."""
-    out: dict[str, float] = {}
+def role_cpu(root: int | None = None) -> dict[str, dict[int, float]]:
+    """CPU seconds so far of the server's processes by role and pid (roles ``http``, ``pipe``:
+    the names of ``puzzles_warp.server.procname``, ``puzzles-http-N`` and ``puzzles-pipe-N``),
+    from ``/proc/<pid>/stat``: the processes below ``root`` (the spawned server), or with no root
+    every process so named on the host. Empty where there is no ``/proc``."""
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     try:
-        pids = [d for d in os.listdir("/proc") if d.isdigit()]
+        pids = [int(d) for d in os.listdir("/proc") if d.isdigit()]
     except OSError:
-        return out
+        return {}
+    stats, children = {}, {}
     for pid in pids:
         try:
             with open(f"/proc/{pid}/stat") as f:
                 text = f.read()
-        except OSError:
+        except OSError:  # (gone meanwhile)
             continue
         comm = text[text.find("(") + 1:text.rfind(")")]
-        if not comm.startswith("puzzles-"):
-            continue
-        role = comm[len("puzzles-"):].split("-")[0]
         fields = text[text.rfind(")") + 2:].split()
-        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        children.setdefault(int(fields[1]), []).append(pid)
+        stats[pid] = (comm, (int(fields[11]) + int(fields[12])) / tick)  # utime, stime
+    if root is not None:
+        keep, todo = set(), [root]
+        while todo:
+            for c in children.get(todo.pop(), []):
+                keep.add(c)
+                todo.append(c)
+    else:
+        keep = set(stats)
+    out: dict[str, dict[int, float]] = {}
+    for pid in keep & set(stats):
+        comm, cpu = stats[pid]
+        if comm.startswith("puzzles-"):
+            out.setdefault(comm[len("puzzles-"):].split("-")[0], {})[pid] = cpu
     return out
+
+
+def role_cores(before: dict[str, dict[int, float]], after: dict[str, dict[int, float]], role: str,
+               elapsed: float) -> float | None:
+    """Cores ``role``'s processes used between two :func:`role_cpu` readings; None when there are
+    none, or when the set of processes changed meanwhile (one restarted: its figure would be off)."""
+    b, a = before.get(role), after.get(role)
+    if not a or not b or set(a) != set(b) or elapsed <= 0:
+        return None
+    return round((sum(a.values()) - sum(b.values())) / elapsed, 2)
 
 
 def clip_body(seed: int, fields: dict) -> bytes:
@@ -258,12 +279,13 @@ def _client_process(kind: str, url: str, headers: dict, timeout: float, path: st
 
 async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurrency: int, duration: float,
                     max_requests: int, seeds, *, procs: int = 1, url: str = "", headers: dict | None = None,
-                    timeout: float = 30.0, kind: str = "raw") -> dict:
-    """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`)."""
+                    timeout: float = 30.0, kind: str = "raw", root: int | None = None) -> dict:
+    """One concurrency level; ``fields`` are every request's fixed fields (see :func:`clip_body`);
+    ``root``: the spawned server's pid (its processes' cores are reported by role)."""
     before = _server_totals((await client.get("/metrics")).text)
     t0 = time.perf_counter()
     cpu_before = host_cpu()
-    roles_before = role_cpu()
+    roles_before = role_cpu(root)
     if procs <= 1:
         reqs = await _requesters(kind, client, url, headers or {}, timeout, concurrency)
         t0 = time.perf_counter()
@@ -294,7 +316,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
             await loop.run_in_executor(None, collect, ready, children, 120)
             t0 = time.perf_counter()
             cpu_before = host_cpu()
-            roles_before = role_cpu()
+            roles_before = role_cpu(root)
             start.set()
             raws = await loop.run_in_executor(None, collect, result, children, duration + timeout + 120)
             elapsed = time.perf_counter() - t0
@@ -304,7 +326,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
                 if ch.is_alive():
                     ch.terminate()
     cpu_after = host_cpu()
-    roles_after = role_cpu()
+    roles_after = role_cpu(root)
     after = _server_totals((await client.get("/metrics")).text)
     latencies = sorted(x for r in raws for x in r["latencies"])
     errors: Counter = Counter()
@@ -347,8 +369,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "host_busy_cores": None if (b := busy_cores(cpu_before, cpu_after)) is None else round(b, 2),
         "client_cores": round(sum(r["cpu_s"] for r in raws) / elapsed, 2) if elapsed > 0 else None,
         # The server's share, by role (its processes' names; see role_cpu).
-        **{f"{role}_cores": round((roles_after.get(role, 0.0) - roles_before.get(role, 0.0)) / elapsed, 2)
-           if elapsed > 0 and role in roles_after else None for role in ("http", "pipe")},
+        **{f"{role}_cores": role_cores(roles_before, roles_after, role, elapsed) for role in ("http", "pipe")},
         "client": kind,
     }
 
@@ -385,7 +406,8 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         for c in args.levels:
             procs = min(args.client_procs, c)
             levels.append(await run_level(client, path, fields, c, args.duration, args.max_requests, seeds, procs=procs,
-                                          url=url, headers=headers, timeout=args.timeout, kind=args.client))
+                                          url=url, headers=headers, timeout=args.timeout, kind=args.client,
+                                          root=getattr(args, "server_pid", None)))
             if not args.quiet:
                 print(_row(levels[-1]), flush=True) if len(levels) > 1 else print(_header() + "\n" + _row(levels[-1]), flush=True)
         return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
@@ -501,6 +523,7 @@ def main(argv=None) -> int:
                                env={"PUZZLES_WARP_TOKEN": args.token or ""})
         server.start()
         url = server.url
+        args.server_pid = server.proc.pid
     else:
         url = args.url.rstrip("/")
     if args.client == "raw" and urlsplit(url).scheme != "http":

@@ -150,13 +150,16 @@ _PACK_ALIGN = 256
 
 
 def upload_packed(items: Sequence[tuple[Any, Any]], device: wp.context.Device, pack: bool | None = None) -> list[wp.array]:
-    """Small host arrays to ``device`` in one copy: ``items`` are ``(array, warp dtype)`` pairs
-    (converted as :func:`to_warp` converts them), packed into one host buffer (each at a 256-byte
+    """Small host arrays to ``device`` in one copy: ``items`` are ``(array, warp dtype)`` pairs of
+    NumPy-like host data (converted as :func:`to_warp` converts them; a Warp array is refused:
+    moving it would be a hidden transfer), packed into one host buffer (each at a 256-byte
     aligned offset), uploaded as one device array, and returned as typed Warp arrays viewing it
     (each keeps the upload alive). On CUDA an array made from host data costs ~29 us of host time
     and a view of device memory a few, so a pass's dozen camera, slot and mask arrays go up for
     the price of about one. Off CUDA the arrays are made one by one (host memory: nothing to
     gain) unless ``pack`` says otherwise (``None``: pack on CUDA only)."""
+    if any(is_warp(a) for a, _ in items):
+        raise ValueError("upload_packed: takes host arrays, not Warp arrays")
     if not (device.is_cuda if pack is None else pack):
         return [to_warp(a, dt, device, "packed") for a, dt in items]
     hosts, offsets, size = [], [], 0
@@ -168,13 +171,17 @@ def upload_packed(items: Sequence[tuple[Any, Any]], device: wp.context.Device, p
         hosts.append(arr)
         offsets.append(size)
         size += -(-arr.nbytes // _PACK_ALIGN) * _PACK_ALIGN
-    buf = np.zeros(max(size, 1), np.uint8)
+    buf = np.empty(max(size, 1), np.uint8)
+    end = 0
     for arr, off in zip(hosts, offsets):
+        buf[end:off] = 0  # (the alignment padding: no stale host bytes go to the device)
         buf[off:off + arr.nbytes] = arr.reshape(-1).view(np.uint8)
+        end = off + arr.nbytes
+    buf[end:] = 0
     base = wp.array(buf, dtype=wp.uint8, device=device)
     out = []
     for (a, dt), arr, off in zip(items, hosts, offsets):
-        shape = arr.shape[: arr.ndim - len(getattr(dt, "_shape_", ()))]
+        shape = arr.shape[: arr.ndim - len(getattr(dt, "_shape_", ()))] or (1,)  # (one matrix: as to_warp)
         v = wp.array(ptr=base.ptr + off, dtype=dt, shape=shape, device=device)
         v._ref = base  # (a view does not own its memory: the upload lives as long as its views)
         out.append(v)

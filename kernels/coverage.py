@@ -28,7 +28,11 @@ _MAX_CHUNKS = 256
 
 PACK_UPLOADS: bool | None = None
 """Whether NumPy inputs go to the device in one packed copy (:func:`~._common.upload_packed`);
-None: on CUDA only (tests switch it on to run the packed path on the CPU)."""
+None: on CUDA, for clouds of at most :data:`PACK_MAX_BYTES` (tests switch it on to run the
+packed path on the CPU)."""
+PACK_MAX_BYTES = 4 << 20
+"""Largest points + normals packed by default: packing copies them once more on the host, which
+pays for a saved upload only while they are small (the pipeline's: at most a few hundred KB)."""
 
 
 @wp.kernel
@@ -200,7 +204,8 @@ def coverage(
     dev = call_device(device, points, normals, K, camera_pose, point_ranges)
     use_ranges = int(point_ranges is not None)
     run = bool(num_cands and longest)
-    if not as_warp and (dev.is_cuda if PACK_UPLOADS is None else PACK_UPLOADS):
+    small = not as_warp and np.asarray(points).nbytes + np.asarray(normals).nbytes <= PACK_MAX_BYTES
+    if not as_warp and (dev.is_cuda and small if PACK_UPLOADS is None else PACK_UPLOADS):
         # Host inputs and the zeroed counts in one upload (the pipeline scores every batch's
         # rotation candidates here, and each array from host data costs its own copy).
         ranges = point_ranges if use_ranges else np.zeros((1, 2), np.int32)

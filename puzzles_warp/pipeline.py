@@ -641,8 +641,8 @@ class _Plan:
 
     @staticmethod
     def _slots(idx: np.ndarray, device) -> Any:
-        """Views' slots in the batch arrays: uploaded with the pass's other inputs on CUDA (the CPU
-        copies with NumPy slots directly)."""
+        """Views' slots in the batch arrays, for a pass that does not upload first: one upload
+        for the scatter on CUDA (the CPU copies with NumPy slots directly)."""
         slots = idx.astype(np.int32)
         return wp.array(slots, dtype=wp.int32, device=device) if device.is_cuda else slots
 

@@ -9,7 +9,6 @@ load generator cannot say which of them used the host's cores (``loadtest.py``'s
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 PREFIX = "puzzles-"
@@ -29,7 +28,7 @@ def name_process(role: str) -> bool:
         return False
     name = (PREFIX + role).encode()[:15]
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc = ctypes.CDLL(None, use_errno=True)  # (the running process's C library, no ldconfig search)
         return libc.prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False

@@ -141,8 +141,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "" if settings.token else "; no token is set, so anyone who can reach it may use it")
 
     if settings.supervised:
+        from .procname import name_process
         from .supervisor import serve
 
+        name_process("super")  # (here, not in serve: a test calling serve keeps its own name)
         return serve(settings)
 
     server = build_server(settings)

@@ -581,9 +581,6 @@ def serve(settings: Settings) -> int:
     """Run ``settings.http_workers`` children until a signal or a fatal failure (see the module
     docstring). Exits by the signal that stopped it, as one server process does; otherwise returns
     the exit status (a child's startup failure, or 1 once a child exhausted its restarts)."""
-    from .procname import name_process
-
-    name_process("super")
     n = settings.http_workers
     cleanup: list[Path] = []
     metrics_dir = Path(tempfile.mkdtemp(prefix="puzzles-warp-metrics-"))

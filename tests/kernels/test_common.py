@@ -240,3 +240,8 @@ def test_upload_packed_gives_each_array_its_values_and_type(device, pack):
         assert len(bases) == 1 and all((w.ptr - base.ptr) % 256 == 0 for w in got)
     with pytest.raises(ValueError, match="mat33"):
         kernels.upload_packed([(np.zeros((2, 4)), wp.mat33)], wp.get_device(device), pack=True)
+    # One matrix is an array of one, as to_warp makes it; Warp arrays are refused (no hidden moves).
+    (one,) = kernels.upload_packed([(np.eye(3), wp.mat33)], wp.get_device(device), pack=True)
+    assert one.shape == (1,) and np.array_equal(one.numpy()[0], np.eye(3))
+    with pytest.raises(ValueError, match="not Warp arrays"):
+        kernels.upload_packed([(wp.zeros(3, dtype=wp.int32, device=device), wp.int32)], wp.get_device(device))
