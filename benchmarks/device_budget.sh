@@ -4,7 +4,7 @@
 # the budget, and skipped when under 40 s are left. A run cut short still leaves its earlier files
 # in $OUT; $OUT/times.txt says when each ended and its status (124: cut at its limit).
 #   BUDGET=400 bash benchmarks/device_budget.sh [run names...]
-# Runs: tests, head, head_mps, base, multiproc, mps8, floors (default: the first five; the CUDA
+# Runs: tests, head, head_mps, base, multiproc, mps8, floors, p5c5, p7mps (default: the first five; the CUDA
 # tests first, since session 10 changed the surface kernel, untested on CUDA). "base" needs
 # a copy of an earlier tree in out/base (git archive C | tar -x -C out/base), carried (else rc=1).
 set -uo pipefail
@@ -30,6 +30,9 @@ for run in "${@:-tests head head_mps base multiproc}"; do for r in $run; do case
   multiproc) step 150 multiproc env PROCS=16 MP_OUT=device BATCH=64 MP_SECONDS=3 bash "$RUN" multiproc,multiproc-mps;;
   tests) step 120 tests bash "$RUN" tests;;
   mps8) step 130 mps8 env "${LT[@]}" PIPELINE_WORKERS=8 SERVER_ARGS=--cuda-mps TAG=_head_mps8 bash "$RUN" loadtest-mp;;
+  # Session 15's layouts, with 5 load processes: 5 pipeline workers, and 7 under MPS (8-16 % more on one H200 host).
+  p5c5) step 130 p5c5 env "${LT[@]}" PIPELINE_WORKERS=5 CLIENT_PROCS=5 TAG=_p5c5 bash "$RUN" loadtest-mp;;
+  p7mps) step 130 p7mps env "${LT[@]}" PIPELINE_WORKERS=7 CLIENT_PROCS=5 SERVER_ARGS=--cuda-mps TAG=_p7mps bash "$RUN" loadtest-mp;;
   floors) step 150 floors env CONNECTIONS=1,2,4,8 BATCHES=1,5,16 bash "$RUN" floors,count,host;;
   *) mark "$r" "unknown run";;
 esac; done; done

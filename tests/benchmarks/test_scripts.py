@@ -149,3 +149,14 @@ def test_device_budget_default_runs_the_cuda_tests_first_and_exits_0(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "calls.txt").read_text().splitlines() == [
         "tests", "loadtest-mp", "loadtest-mp", "loadtest-base", "multiproc,multiproc-mps"]
+
+
+def test_device_budget_layout_runs_set_workers_load_processes_and_mps(tmp_path):
+    stub = tmp_path / "stub.sh"
+    stub.write_text('echo "$1 P=$PIPELINE_WORKERS C=$CLIENT_PROCS MPS=${SERVER_ARGS:-} TAG=$TAG" >> "$OUT/calls.txt"\n')
+    env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEVICE_RUN": str(stub), "BUDGET": "600"}
+    proc = subprocess.run(["bash", str(BENCH / "device_budget.sh"), "p5c5", "p7mps"], capture_output=True, text=True,
+                          timeout=60, cwd=BENCH.parent, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "calls.txt").read_text().splitlines() == [
+        "loadtest-mp P=5 C=5 MPS= TAG=_p5c5", "loadtest-mp P=7 C=5 MPS=--cuda-mps TAG=_p7mps"]
