@@ -137,13 +137,17 @@ def to_warp(a: Any, dtype: Any, device: wp.context.Device, name: str) -> wp.arra
                 a = a.contiguous()
             return a.view(dtype)
         raise ValueError(f"{name}: Warp array dtype {a.dtype.__name__} does not fit {dtype.__name__}")
-    np_scalar = wp.dtype_to_numpy(scalar)
-    arr = np.ascontiguousarray(a, dtype=np_scalar)
-    if dtype_shape:
-        if tuple(arr.shape[-len(dtype_shape):]) != dtype_shape:
-            raise ValueError(f"{name}: trailing shape {arr.shape} does not fit {dtype.__name__}")
-        return wp.array(arr, dtype=dtype, device=device)
-    return wp.array(arr, dtype=dtype, device=device)
+    return wp.array(_host_array(a, dtype, name), dtype=dtype, device=device)
+
+
+def _host_array(a: Any, dtype: Any, name: str) -> np.ndarray:
+    """Host data as the contiguous NumPy array a Warp array of ``dtype`` is made from: cast to its
+    scalar type, its trailing shape that of ``dtype`` (a vector or matrix type)."""
+    dtype_shape = tuple(getattr(dtype, "_shape_", ()))
+    arr = np.ascontiguousarray(a, dtype=wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype)))
+    if dtype_shape and tuple(arr.shape[-len(dtype_shape):]) != dtype_shape:
+        raise ValueError(f"{name}: trailing shape {arr.shape} does not fit {dtype.__name__}")
+    return arr
 
 
 _PACK_ALIGN = 256
@@ -164,10 +168,7 @@ def upload_packed(items: Sequence[tuple[Any, Any]], device: wp.context.Device, p
         return [to_warp(a, dt, device, "packed") for a, dt in items]
     hosts, offsets, size = [], [], 0
     for a, dt in items:
-        dtype_shape = tuple(getattr(dt, "_shape_", ()))
-        arr = np.ascontiguousarray(a, dtype=wp.dtype_to_numpy(getattr(dt, "_wp_scalar_type_", dt)))
-        if dtype_shape and tuple(arr.shape[-len(dtype_shape):]) != dtype_shape:
-            raise ValueError(f"upload_packed: trailing shape {arr.shape} does not fit {dt.__name__}")
+        arr = _host_array(a, dt, "upload_packed")
         hosts.append(arr)
         offsets.append(size)
         size += -(-arr.nbytes // _PACK_ALIGN) * _PACK_ALIGN

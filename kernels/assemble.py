@@ -113,22 +113,19 @@ def scatter_images(rgb: wp.array, depth: wp.array, valid: wp.array, slots: Any, 
         out: ``{"rgb", "depth", "valid"}`` ``[V, H, W]`` Warp arrays of the same dtypes and device.
     """
     src = {"rgb": rgb, "depth": depth, "valid": valid}
-    want = {"rgb": wp.vec3ub, "depth": wp.float32, "valid": wp.bool}
-    n = shape = None
-    for name, a in (*src.items(), *((f"out[{k!r}]", out.get(k)) for k in src)):
-        key = name.split("'")[1] if name.startswith("out") else name
-        if not isinstance(a, wp.array) or a.dtype != want[key] or a.ndim != 3:
-            raise ValueError(f"scatter_images: {name} must be a 3D Warp array of {want[key].__name__}")
-        if a.device != rgb.device:
-            raise ValueError(f"scatter_images: {name} is on {a.device}, not {rgb.device}")
-        if name.startswith("out"):
-            if shape is not None and tuple(a.shape) != shape:
-                raise ValueError(f"scatter_images: out arrays must share one [V, H, W] shape, got {a.shape} and {shape}")
-            shape = tuple(a.shape)
-        elif n is None:
-            n = tuple(a.shape)
-        elif tuple(a.shape) != n:
-            raise ValueError(f"scatter_images: rgb, depth and valid must share one [n, H, W] shape, got {a.shape} and {n}")
+    for k, dt in (("rgb", wp.vec3ub), ("depth", wp.float32), ("valid", wp.bool)):
+        for name, a in ((k, src[k]), (f"out[{k!r}]", out.get(k))):
+            if not isinstance(a, wp.array) or a.dtype != dt or a.ndim != 3:
+                raise ValueError(f"scatter_images: {name} must be a 3D Warp array of {dt.__name__}")
+            if a.device != rgb.device:
+                raise ValueError(f"scatter_images: {name} is on {a.device}, not {rgb.device}")
+    n, shape = tuple(rgb.shape), tuple(out["rgb"].shape)
+    if any(tuple(a.shape) != n for a in src.values()):
+        raise ValueError(f"scatter_images: rgb, depth and valid must share one [n, H, W] shape, got "
+                         f"{[tuple(a.shape) for a in src.values()]}")
+    if any(tuple(out[k].shape) != shape for k in src):
+        raise ValueError(f"scatter_images: out arrays must share one [V, H, W] shape, got "
+                         f"{[tuple(out[k].shape) for k in src]}")
     if n[1:] != shape[1:]:
         raise ValueError(f"scatter_images: views of {n[1:]} do not fit slots of {shape[1:]}")
     s = _check_slots(slots, n[0], shape[0])
@@ -141,4 +138,3 @@ def scatter_images(rgb: wp.array, depth: wp.array, valid: wp.array, slots: Any, 
         return
     wp.launch(_scatter_images, dim=n, inputs=[rgb, depth, valid, to_warp(slots, wp.int32, rgb.device, "slots"),
                                             out["rgb"], out["depth"], out["valid"]], device=rgb.device)
-
