@@ -18,7 +18,7 @@ import multiprocessing as mp
 import sys
 import time
 
-from children import collect
+from children import run_together
 from common import (add_results_option, add_surface_option, append_results, apply_surface_option, device_name, gpu_info,
                     save, table)
 
@@ -67,18 +67,7 @@ def run(device: str, out: str, frames: int, procs: int, batch: int, duration: fl
     ready, result, start = ctx.Queue(), ctx.Queue(), ctx.Event()
     ps = [ctx.Process(target=_child, args=(device, out, frames, batch, duration, i, ready, start, result, single_pass))
           for i in range(procs)]
-    for p in ps:
-        p.start()
-    try:
-        collect(ready, ps, 600)
-        start.set()
-        res = collect(result, ps, 600 + duration)
-    finally:
-        for p in ps:
-            if p.is_alive() and not start.is_set():
-                p.terminate()
-    for p in ps:
-        p.join(timeout=60)
+    res = run_together(ps, ready, start, result, duration)
     clips = sum(r[1] for r in res)
     wall = max(r[2] for r in res)
     cpu = sum(r[3] for r in res)

@@ -22,3 +22,22 @@ def collect(queue, children, timeout: float) -> list:
             if dead or time.monotonic() > end:
                 raise RuntimeError(f"benchmark processes failed (exit codes {dead}) or timed out") from None
     return out
+
+
+def run_together(children, ready, start, result, duration: float) -> list:
+    """Start ``children`` (processes that put their index on ``ready`` once warm, wait for the
+    ``start`` event, then put one result on ``result``), start them together once all are warm,
+    and return their results; children still warming up when something fails are terminated."""
+    for p in children:
+        p.start()
+    try:
+        collect(ready, children, 600)
+        start.set()
+        res = collect(result, children, 600 + duration)
+    finally:
+        for p in children:
+            if p.is_alive() and not start.is_set():
+                p.terminate()
+    for p in children:
+        p.join(timeout=60)
+    return res

@@ -85,6 +85,12 @@ case ",$steps," in *,multiproc-mps,*)
   cp -r "$CUDA_MPS_LOG_DIRECTORY" "$OUT/mps_log${TAG:-}" 2>/dev/null
   unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY;;
 esac
+case ",$steps," in *,contention,*)
+  # What slows a small batch on a shared host: CPU burners against GPU peers, with and without MPS.
+  python3 benchmarks/bench_contention.py "${RES[@]}" --device cuda:0 --batch ${BATCH:-2} --burners ${BURNERS:-6,11} \
+    --peers ${PEERS:-4,6} --mps --json "$OUT/contention.json" 2>&1 | grep -v "^Warp\|CUDA Toolkit\|Devices:\|Kernel cache\|\"c" \
+    | tee "$OUT/contention.txt";;
+esac
 case ",$steps," in *,profile-service,*)
   # py-spy (carried in .whl) on two HTTP processes under load: GIL holders and running threads.
   PATH=/tmp/site/bin:$PATH python3 benchmarks/profile_service.py --device cuda:0 --http-workers ${HTTP_WORKERS:-8} \

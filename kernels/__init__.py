@@ -12,7 +12,7 @@ from ._common import cpu_threads, resolve_device, set_cpu_threads, upload_packed
 from .agreement import agreement
 from .assemble import scatter_images, scatter_views
 from .boxes import choose_boxes
-from .coverage import coverage
+from .coverage import coverage, coverage_pairs
 from .normals import normals
 from .overlap import overlap_matrix
 from .resample import resample
@@ -26,6 +26,7 @@ __all__ = [
     "count_per_view",
     "count_within",
     "coverage",
+    "coverage_pairs",
     "cpu_threads",
     "mask_disagreeing",
     "normals",

@@ -246,6 +246,66 @@ def coverage(
     return host[0], host[1]
 
 
+def coverage_pairs(points: np.ndarray, normals: np.ndarray, K: np.ndarray, camera_pose: np.ndarray,
+                   start: np.ndarray, lengths: np.ndarray, height: int, width: int,
+                   theta_valid_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`coverage` on the host, the twin's body: float32 arrays as :func:`coverage` takes them;
+    candidate c scores points ``start[c] : start[c] + lengths[c]`` (int64, inside the cloud).
+
+    No checks: for callers whose inputs are sound by construction. The pipeline scores its
+    rotation candidates here (a batch's few thousand pairs: cheaper than a device round trip, whose
+    wait is, with several processes on one GPU, also a wait for this one's time slice; and checking
+    a hundred candidate cameras costs more than scoring them)."""
+    f32 = np.float32
+    cos_valid = _check_theta(theta_valid_deg)
+    num_cands = len(K)
+    longest = int(lengths.max(initial=0))
+    j = np.arange(longest)
+    live = j[None, :] < lengths[:, None]  # [C, L]: pair (c, j) is point start[c] + j
+    idx = np.where(live, start[:, None] + j[None, :], 0)
+    if len(points):
+        # Per point first (the normal's terms do not depend on the candidate), then per pair.
+        nx, ny, nz = normals[:, 0], normals[:, 1], normals[:, 2]
+        with np.errstate(all="ignore"):
+            nn_pt = nx * nx + ny * ny + nz * nz
+            ok_pt = (nn_pt > 0) & np.isfinite(nn_pt)
+            snn_pt = np.sqrt(nn_pt)
+        px, py, pz = (points[:, i].take(idx) for i in range(3))
+        nx, ny, nz = (normals[:, i].take(idx) for i in range(3))
+        normal_ok = live & ok_pt.take(idx)
+        snn = snn_pt.take(idx)
+    else:
+        px = py = pz = nx = ny = nz = snn = np.zeros((num_cands, longest), f32)
+        normal_ok = live
+
+    def col(a, i, k):  # [C, 1]: one entry of each candidate's matrix, against its points
+        return a[:, i, k, None]
+
+    T = camera_pose
+    with np.errstate(all="ignore"):
+        dx = px - col(T, 0, 3)
+        dy = py - col(T, 1, 3)
+        dz = pz - col(T, 2, 3)
+        z = col(T, 0, 2) * dx + col(T, 1, 2) * dy + col(T, 2, 2) * dz
+        ahead = live & (z > 0) & np.isfinite(z)
+        x = col(T, 0, 0) * dx + col(T, 1, 0) * dy + col(T, 2, 0) * dz
+        y = col(T, 0, 1) * dx + col(T, 1, 1) * dy + col(T, 2, 1) * dz
+        fu = np.floor(col(K, 0, 0) * x / z + col(K, 0, 2) + f32(0.5))
+        fv = np.floor(col(K, 1, 1) * y / z + col(K, 1, 2) + f32(0.5))
+        inside = ahead & (fu >= 0) & (fu < width) & (fv >= 0) & (fv < height)
+        dot = -(nx * dx + ny * dy + nz * dz)
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        facing = ahead & normal_ok & (dot > cos_valid * (snn * dist))
+    num_normal = normal_ok.sum(axis=1)
+    front_cov = np.zeros(num_cands, f32)
+    img_cov = np.zeros(num_cands, f32)
+    has_n = num_normal > 0
+    front_cov[has_n] = facing.sum(axis=1)[has_n].astype(f32) / num_normal[has_n].astype(f32)
+    has_p = lengths > 0
+    img_cov[has_p] = inside.sum(axis=1)[has_p].astype(f32) / lengths[has_p].astype(f32)
+    return front_cov, img_cov
+
+
 def coverage_reference(
     points: np.ndarray,
     normals: np.ndarray,
@@ -260,39 +320,19 @@ def coverage_reference(
     """NumPy twin of :func:`coverage` (same arguments, NumPy only, same definitions).
 
     Evaluates the same float32 expressions in the same order (so every per-point decision, and
-    hence every score, equals the kernel's); loops over candidates, vectorised over points.
+    hence every score, equals the kernel's), vectorised over every (candidate, point) pair
+    (:func:`coverage_pairs`): memory grows with candidates x the longest range.
     """
     f32 = np.float32
     points = np.asarray(points, dtype=f32).reshape(-1, 3)
     normals = np.asarray(normals, dtype=f32).reshape(-1, 3)
     K = np.asarray(K, dtype=f32).reshape(-1, 3, 3)
     camera_pose = np.asarray(camera_pose, dtype=f32).reshape(-1, 4, 4)
-    cos_valid = _check_theta(theta_valid_deg)
     num_cands, num_points = K.shape[0], points.shape[0]
-    front_cov = np.zeros(num_cands, dtype=f32)
-    img_cov = np.zeros(num_cands, dtype=f32)
-    for c in range(num_cands):
-        start, end = (
-            (0, num_points) if point_ranges is None else (int(point_ranges[c][0]), int(point_ranges[c][1]))
-        )
-        p, n, T, k = points[start:end], normals[start:end], camera_pose[c], K[c]
-        with np.errstate(all="ignore"):
-            nn = n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2]
-            normal_ok = (nn > 0) & np.isfinite(nn)
-            dx, dy, dz = p[:, 0] - T[0, 3], p[:, 1] - T[1, 3], p[:, 2] - T[2, 3]
-            z = T[0, 2] * dx + T[1, 2] * dy + T[2, 2] * dz
-            ahead = (z > 0) & np.isfinite(z)
-            x = T[0, 0] * dx + T[1, 0] * dy + T[2, 0] * dz
-            y = T[0, 1] * dx + T[1, 1] * dy + T[2, 1] * dz
-            fu = np.floor(k[0, 0] * x / z + k[0, 2] + f32(0.5))
-            fv = np.floor(k[1, 1] * y / z + k[1, 2] + f32(0.5))
-            inside = ahead & (fu >= 0) & (fu < width) & (fv >= 0) & (fv < height)
-            dot = -(n[:, 0] * dx + n[:, 1] * dy + n[:, 2] * dz)
-            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
-            facing = ahead & normal_ok & (dot > cos_valid * (np.sqrt(nn) * dist))
-        num_normal = int(normal_ok.sum())
-        if num_normal:
-            front_cov[c] = f32(int(facing.sum())) / f32(num_normal)
-        if end > start:
-            img_cov[c] = f32(int(inside.sum())) / f32(end - start)
-    return front_cov, img_cov
+    if point_ranges is None:
+        start = np.zeros(num_cands, np.int64)
+        lengths = np.full(num_cands, num_points, np.int64)
+    else:
+        r = np.asarray(point_ranges, dtype=np.int64).reshape(num_cands, 2)
+        start, lengths = r[:, 0], r[:, 1] - r[:, 0]
+    return coverage_pairs(points, normals, K, camera_pose, start, lengths, height, width, theta_valid_deg)

@@ -2,8 +2,8 @@
 
 Every clip is planned on the host with vectorised NumPy over all views of all clips of a call
 (boxes, calibration, rotation candidates, 2D augmentation), then rendered with a fixed number of
-batched kernel launches for the whole call: one coverage launch scores every rotation candidate,
-one resample launch makes every view that shares its source's camera centre (exact), one splat
+batched kernel launches for the whole call: every rotation candidate is scored at once (on the host
+for a batch's few thousand pairs, else by one coverage launch), one resample launch makes every view that shares its source's camera centre (exact), one splat
 launch (plus surface resolution and agreement) renders every view from another centre.
 
 Convention:
@@ -42,6 +42,10 @@ MAX_AUTO_RADIUS = 4
 CULL_SPLAT = True
 """On the CPU, splat each rendered view's frames only over the rows that can reach it
 (:meth:`_Plan._row_bands`); switching it off changes no output (a test pins that), only the work."""
+HOST_COVERAGE_PAIRS = 1 << 18
+"""Rotation candidates are scored on the host (:func:`~puzzles_warp.kernels.coverage_pairs`, the
+coverage kernel's scores exactly) while candidates x their longest sample set stays within this; beyond
+it, by the coverage kernel on the scene's device. Either way the clips are the same."""
 UPLOAD_FIRST: bool | None = None
 """Upload every host input of a render pass before its first launch (:meth:`_Plan._render`);
 ``None``: on CUDA devices only. The clips are the same either way (a test pins that)."""
@@ -374,7 +378,7 @@ class _Plan:
         self.K_base, self.pose_base = K_base, pose_base
         self._require_sound_cameras(K_base, pose_base, "calibrated")
 
-        # 4. Centroid rotations: all candidates of all gated views scored by one coverage launch.
+        # 4. Centroid rotations: all candidates of all gated views scored at once.
         gate = (self.m_of > 0) & (rng.uniform(self.keys, rng.ROT_GATE) < params.rotation_prob)
         self.rot_status = np.where(self.m_of == 0, "first_view", np.where(gate, "pending", "not_sampled")).astype(object)
         enough = n_valid >= calibration.MIN_POSE_POINTS
@@ -446,12 +450,18 @@ class _Plan:
         pts = self.s_pts[r_idx][valid].astype(np.float32)
         nrm = self.s_nrm[r_idx][valid].astype(np.float32)
         starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        ranges = np.repeat(np.stack([starts, starts + cnt], -1), C, axis=0).astype(np.int32)
         Kc = np.repeat(self.K_base[r_idx], C, axis=0).astype(np.float32)
         Pc = cand.reshape(-1, 4, 4).astype(np.float32)
-        front, img = kernels.coverage(
-            pts, nrm, Kc, Pc, self.res[0], self.res[1], params.theta_valid_deg, point_ranges=ranges, device=self.scene.device
-        )
+        if len(Kc) * int(cnt.max()) <= HOST_COVERAGE_PAIRS:
+            # A batch's few thousand (candidate, sample) pairs score on the host, exactly as the
+            # kernel scores them: a device round trip would be the planning's one wait for the GPU.
+            # (Cameras derived from the validated base cameras: no boundary checks.)
+            front, img = kernels.coverage_pairs(pts, nrm, Kc, Pc, np.repeat(starts, C), np.repeat(cnt, C), self.res[0],
+                                                self.res[1], params.theta_valid_deg)
+        else:
+            ranges = np.repeat(np.stack([starts, starts + cnt], -1), C, axis=0).astype(np.int32)
+            front, img = kernels.coverage(pts, nrm, Kc, Pc, self.res[0], self.res[1], params.theta_valid_deg,
+                                          point_ranges=ranges, device=self.scene.device)
         front = np.asarray(front).reshape(len(r_idx), C)
         img = np.asarray(img).reshape(len(r_idx), C)
         best, passes = motion.choose_candidate(front, img, params)

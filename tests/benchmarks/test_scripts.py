@@ -155,8 +155,24 @@ def test_device_budget_layout_runs_set_workers_load_processes_and_mps(tmp_path):
     stub = tmp_path / "stub.sh"
     stub.write_text('echo "$1 P=$PIPELINE_WORKERS C=$CLIENT_PROCS MPS=${SERVER_ARGS:-} TAG=$TAG" >> "$OUT/calls.txt"\n')
     env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEVICE_RUN": str(stub), "BUDGET": "600"}
-    proc = subprocess.run(["bash", str(BENCH / "device_budget.sh"), "p5c5", "p7mps"], capture_output=True, text=True,
-                          timeout=60, cwd=BENCH.parent, env=env)
+    proc = subprocess.run(["bash", str(BENCH / "device_budget.sh"), "p5c5", "p7mps", "p8mps", "p9mps", "contention"],
+                          capture_output=True, text=True, timeout=60, cwd=BENCH.parent, env=env)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "calls.txt").read_text().splitlines() == [
-        "loadtest-mp P=5 C=5 MPS= TAG=_p5c5", "loadtest-mp P=7 C=5 MPS=--cuda-mps TAG=_p7mps"]
+        "loadtest-mp P=5 C=5 MPS= TAG=_p5c5", "loadtest-mp P=7 C=5 MPS=--cuda-mps TAG=_p7mps",
+        "loadtest-mp P=8 C=5 MPS=--cuda-mps TAG=_p8mps", "loadtest-mp P=9 C=5 MPS=--cuda-mps TAG=_p9mps",
+        "contention P= C= MPS= TAG="]
+
+
+def test_contention_probe_reports_each_background(tmp_path):
+    out = tmp_path / "contention.json"
+    res = tmp_path / "res.md"
+    _run("bench_contention.py", "--device", "cpu", "--batch", "1", "--duration", "0.5", "--burners", "1",
+         "--peers", "1", "--json", str(out), "--results", str(res))
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["background"] for r in rows] == ["alone", "cpu1", "gpu1"]
+    for r in rows:
+        assert r["calls"] >= 1 and r["wall ms"] > 0 and r["cpu ms"] > 0
+        assert r["wait ms"] == 0.0  # (the CPU device has no device reads to wait on)
+    assert rows[2]["peer calls/s"] > 0 and rows[0]["peer calls/s"] is None
+    assert "A small batch on a shared host (`bench_contention.py`)" in res.read_text()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from puzzles_warp.kernels.coverage import coverage, coverage_reference
+from puzzles_warp.kernels.coverage import coverage, coverage_pairs, coverage_reference
 
 
 def rotation(axis, deg: float) -> np.ndarray:
@@ -160,6 +160,33 @@ def test_batched_candidates_with_ranges(device, rng, packing):
     ref = coverage_reference(pts, normals, Ks, poses, H, W, 80.0)
     np.testing.assert_array_equal(got[0], ref[0])
     np.testing.assert_array_equal(got[1], ref[1])
+
+
+def test_pairs_take_starts_and_lengths_as_the_kernel_takes_ranges(device, rng):
+    """coverage_pairs (the pipeline's host path: starts and lengths, no checks) against the kernel
+    with the same ranges: exact, as the twin is (same float32 expressions)."""
+    P = 5000
+    pts = rng.normal(loc=(0, 0, 3), scale=(1.5, 1.0, 1.0), size=(P, 3)).astype(np.float32)
+    normals = rng.normal(size=(P, 3)).astype(np.float32)
+    normals[rng.random(P) < 0.1] = 0.0
+    normals[7] = [np.nan, 0, 1]
+    pts[rng.choice(P, 4, replace=False)] = [[np.nan, 0, 1], [0, np.inf, 2], [0, 0, 0], [0, 0, -1]]
+    lengths = np.array([0, 1, 31, 144, 144, 1000, P])
+    starts = np.array([min(int(rng.integers(0, P - n + 1)), P - n) for n in lengths])
+    C = len(lengths)
+    poses = np.stack([pose(rotation(rng.normal(size=3), rng.uniform(0, 60)), rng.normal(size=3) * 0.5)
+                      for _ in range(C)])
+    Ks = np.stack([intrinsics(rng.uniform(30, 80), rng.uniform(30, 80), rng.uniform(20, 40), rng.uniform(10, 30))
+                   for _ in range(C)])
+    got = coverage_pairs(pts, normals, Ks, poses, starts, lengths, H, W, 100.0)
+    dev = coverage(pts, normals, Ks, poses, H, W, 100.0, point_ranges=np.stack([starts, starts + lengths], 1),
+                   device=device)
+    for g, d in zip(got, dev):
+        assert g.dtype == np.float32 and g.shape == (C,)
+        np.testing.assert_array_equal(g, d)
+    assert got[0][0] == got[1][0] == 0.0 and 0.0 < got[1][-1] < 1.0 and 0.0 < got[0][-1] < 1.0
+    e = coverage_pairs(pts[:0], normals[:0], Ks, poses, np.zeros(C, np.int64), np.zeros(C, np.int64), H, W, 100.0)
+    assert e[0].shape == (C,) and not e[0].any() and not e[1].any()
 
 
 def point_map_normals(pts: np.ndarray) -> np.ndarray:

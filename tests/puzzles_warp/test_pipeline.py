@@ -409,3 +409,47 @@ def test_a_view_that_falls_back_to_its_crop_keeps_the_perspective_bound(aug, mon
         K_aff = augment2d._affine_intrinsics(K, a.roll_deg, a.scale, a.shift, hw)
         moved = augment2d._corner_displacement(K_aff, a.persp_axis, np.tan(np.radians(a.persp_deg))[:, None], hw)
         assert moved.max() <= params.perspective_distortion + 1e-3
+
+
+@pytest.mark.parametrize("case", ["image_to_clips", "clips_to_clips"])
+def test_rotation_candidates_scored_on_host_equal_the_kernel(device, monkeypatch, case):
+    """A batch's rotation candidates are scored on the host (HOST_COVERAGE_PAIRS) with the coverage
+    kernel's scores exactly, so the clips equal those of the kernel path; and planning then makes
+    no launch at all on the device (its only wait for the GPU is gone)."""
+    import warp as wp
+
+    from puzzles_warp import pipeline as pl
+
+    aug = Augmentor(device)
+    frames = sample_frames(3, 96, 128, seed=8, kind="orbit")
+    params = ClipParams(num_views=6, resolution=(40, 56), rotation_prob=0.9, fixed_intrinsics_prob=0.6)
+    scene = aug.scene(frames[0] if case == "image_to_clips" else frames)
+    make = aug.image_to_clips if case == "image_to_clips" else aug.clips_to_clips_many
+    seeds = list(range(6))
+    monkeypatch.setattr(pl, "HOST_COVERAGE_PAIRS", 0)
+    want = _all_arrays_and_meta(make(scene, params, seeds))
+    monkeypatch.setattr(pl, "HOST_COVERAGE_PAIRS", 1 << 18)
+    launches = []
+    launch, build = wp.launch, pl._Plan.build.__func__
+
+    def counted_build(cls, *a, **k):
+        def counted(kernel, *la, **lk):
+            if wp.get_device(lk.get("device")).is_cuda:
+                launches.append(kernel.key)
+            return launch(kernel, *la, **lk)
+        monkeypatch.setattr(wp, "launch", counted)
+        try:
+            return build(cls, *a, **k)
+        finally:
+            monkeypatch.setattr(wp, "launch", launch)
+
+    monkeypatch.setattr(pl._Plan, "build", classmethod(counted_build))
+    got = _all_arrays_and_meta(make(scene, params, seeds))
+    assert len(got) == len(want) == 36
+    rotated = sum(1 for g in got if g[5].get("rotation_status") == "applied")
+    assert rotated > 0  # (the case scores candidates)
+    for g, w in zip(got, want):
+        for a, b in zip(g[:5], w[:5]):
+            np.testing.assert_array_equal(a, b)
+        assert g[5] == w[5]
+    assert launches == []
