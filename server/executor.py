@@ -69,11 +69,14 @@ class ClipJob:
     cache: bool = True
     encoding: ClipEncoding | None = None
     stored: bool = False
+    params_json: str | None = None
+    """``params`` as :meth:`ClipParams.model_dump_json` writes it, when the caller has it already (a
+    pipeline worker receives it so: dumping the params again costs the link loop ~20 us a job)."""
     key: tuple = field(init=False)
 
     def __post_init__(self) -> None:
         # Jobs with equal keys share one pipeline call; the JSON dump is a canonical form of params.
-        self.key = (self.scene_id, self.params.model_dump_json())
+        self.key = (self.scene_id, self.params.model_dump_json() if self.params_json is None else self.params_json)
 
 
 @dataclass(eq=False)
@@ -279,22 +282,37 @@ async def await_answer(it: _Pending, on_expired: Callable[[], None],
     handed to ``drop``.
     """
     fut = it.future
+    # One timer and a plain await: asyncio.wait and shield made two futures, a set and callbacks a
+    # job, on the event loop that every job of a pipeline worker passes through.
+    remaining = it.job.deadline - time.monotonic()
+    timer = it.loop.call_later(remaining, _expire, it, on_expired) if remaining > 0 else None
+    if timer is None:
+        _expire(it, on_expired)
     try:
-        remaining = it.job.deadline - time.monotonic()
-        if remaining > 0:
-            await asyncio.wait((fut,), timeout=remaining)
-        if not fut.done() and not it.taken:
-            it.expired = True
-            fut.cancel()
-            on_expired()
-            raise DeadlineExceeded(time.monotonic() - it.enqueued)
-        return await asyncio.shield(fut)
+        return await fut
     except asyncio.CancelledError:
+        task = asyncio.current_task()
+        if it.expired and fut.cancelled() and not (task is not None and task.cancelling()):
+            raise DeadlineExceeded(time.monotonic() - it.enqueued) from None
+        # The request went away: a job still queued is skipped (awaiting it cancelled it), a
+        # result that came just before is handed to drop.
         if not fut.done():
             fut.cancel()
         elif drop is not None and not fut.cancelled() and fut.exception() is None:
             drop(fut.result())
         raise
+    finally:
+        if timer is not None:
+            timer.cancel()
+
+
+def _expire(it: _Pending, on_expired: Callable[[], None]) -> None:
+    """At a job's deadline: one that no worker has taken yet is cancelled (the worker skips it)
+    and its awaiting request answered :class:`DeadlineExceeded`."""
+    if not it.future.done() and not it.taken:
+        it.expired = True
+        it.future.cancel()
+        on_expired()
 
 
 def answer(it: _Pending, value: Any = None, error: BaseException | None = None,

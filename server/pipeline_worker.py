@@ -336,8 +336,9 @@ class PipelineWorker:
                 frames = None
                 if doc.get("frames"):
                     frames = await asyncio.to_thread(self._frames_file, doc["frames"])
-                job = ClipJob(scene_id, self._clip_params(doc["params"]), int(doc["seed"]), deadline, frames=frames,
-                              cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]))
+                text = doc["params"]  # (the HTTP process's job.key[1]: the canonical dump)
+                job = ClipJob(scene_id, self._clip_params(text), int(doc["seed"]), deadline, frames=frames,
+                              cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]), params_json=text)
                 result = await self.executor.submit(job)
                 if job.encoding.kind == "png":  # a contact sheet: encoded here, off the worker thread
                     result.clip.meta["scene_id"] = scene_id

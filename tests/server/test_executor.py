@@ -142,6 +142,47 @@ def test_expired_and_cancelled_jobs_are_not_computed(scenes, h):
     assert _sample(ex, "puzzles_warp_jobs_total", outcome="cancelled") == 1
 
 
+def test_await_answer_deadlines_taken_jobs_and_late_results():
+    """await_answer alone: a job past its deadline before it was awaited is answered at once; a
+    job a worker took is awaited past its deadline; a result that came just before the request went
+    away is handed to drop; a request that goes away cancels its queued job."""
+    from puzzles_warp.server.executor import _Pending, answer, await_answer
+
+    async def go():
+        loop = asyncio.get_running_loop()
+        job = lambda dt: ClipJob("a" * 32, P2, 0, time.monotonic() + dt)  # noqa: E731
+        expired = []
+        late = _Pending(job(-1.0), loop.create_future(), loop, time.monotonic())
+        with pytest.raises(DeadlineExceeded):
+            await await_answer(late, lambda: expired.append(1))
+        assert late.expired and late.future.cancelled() and expired == [1]
+
+        taken = _Pending(job(0.02), loop.create_future(), loop, time.monotonic())
+        taken.taken = True
+        loop.call_later(0.1, answer, taken, "result")
+        assert await await_answer(taken, lambda: expired.append(2)) == "result" and expired == [1]
+
+        dropped = []
+        done = _Pending(job(60.0), loop.create_future(), loop, time.monotonic())
+        waiter = asyncio.ensure_future(await_answer(done, lambda: None, dropped.append))
+        await asyncio.sleep(0)
+        done.future.set_result("body")
+        waiter.cancel()  # (before the waiter resumed with the result)
+        with pytest.raises(asyncio.CancelledError):
+            await waiter
+        assert dropped == ["body"]
+
+        queued = _Pending(job(60.0), loop.create_future(), loop, time.monotonic())
+        waiter = asyncio.ensure_future(await_answer(queued, lambda: expired.append(3)))
+        await asyncio.sleep(0)
+        waiter.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await waiter
+        assert queued.future.cancelled() and not queued.expired and expired == [1]
+
+    asyncio.run(go())
+
+
 def test_a_full_queue_of_cancelled_jobs_makes_room_for_a_live_one(scenes, h):
     ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, queue_size=1)
     a = "a" * 32
