@@ -20,6 +20,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,7 +90,10 @@ def sample(view_keys: np.ndarray, params: ClipParams, K_views: np.ndarray | None
     scale = lo + (hi - lo) * u_scale
     perspective = u_persp < params.perspective_prob
     beta = 2 * np.pi * pu[:, 0]
-    axis = np.stack([np.cos(beta), np.sin(beta), np.zeros(V)], axis=-1)
+    axis = np.empty((V, 3))  # (np.stack([cos, sin, 0], -1), without np.stack's wrapper)
+    axis[:, 0] = np.cos(beta)
+    axis[:, 1] = np.sin(beta)
+    axis[:, 2] = 0.0
     out = Aug2D(
         affine=affine,
         roll_deg=np.where(affine, roll, 0.0),
@@ -134,18 +138,21 @@ def _tilt_for(K: np.ndarray, axis: np.ndarray, distortion: np.ndarray, out_hw: t
     """
     grid = _TILT_GRID
     n, G = len(K), len(grid)
-    d = _corner_displacement(K, axis, np.broadcast_to(grid, (n, G)), out_hw)
+    # (The grid as one row, its rotation terms computed once: broadcast over the views, the same numbers.)
+    d = _corner_displacement_of(K, axis, _TILT_GRID_TERMS, out_hw)
     target = np.asarray(distortion, np.float64)
     reached = d >= target[:, None]
-    hi = np.where(reached.any(axis=1), np.argmax(reached, axis=1), G - 1)
+    any_reached = reached.any(axis=1)
+    hi = np.where(any_reached, reached.argmax(axis=1), G - 1)
     rows = np.arange(n)
     t_hi, d_hi = grid[hi], d[rows, hi]
-    t_lo = np.where(hi > 0, grid[np.maximum(hi - 1, 0)], 0.0)
-    d_lo = np.where(hi > 0, d[rows, np.maximum(hi - 1, 0)], 0.0)
+    below, above = np.maximum(hi - 1, 0), hi > 0
+    t_lo = np.where(above, grid[below], 0.0)
+    d_lo = np.where(above, d[rows, below], 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        w = np.clip((target - d_lo) / (d_hi - d_lo), 0.0, 1.0)
+        w = ((target - d_lo) / (d_hi - d_lo)).clip(0.0, 1.0)
     t = np.where(np.isfinite(w), t_lo + w * (t_hi - t_lo), 0.0)
-    return np.where(reached.any(axis=1), t, _MAX_TILT_TAN)
+    return np.where(any_reached, t, _MAX_TILT_TAN)
 
 
 # Tilts (tan phi) at which the corner displacement is measured, spacing 1/128: the displacement is
@@ -161,45 +168,95 @@ def _corner_displacement(K: np.ndarray, axis: np.ndarray, tan_phi: np.ndarray, o
     ``homography(K, I, _tilted_intrinsics(K, Rp), Rp)`` with ``Rp = rodrigues(axis, phi)``, written
     out elementwise and broadcast over the tilts: it runs on every candidate tilt, and the matrix
     form over ``N * G`` copies took 1.6 ms for 11 views where this takes 0.43 (dev box)."""
-    Hout, Wout = out_hw
-    K = np.asarray(K, np.float64)
-    fx, fy, cx, cy = (np.ascontiguousarray(K[:, i, j])[:, None, None] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
-    a1, a2 = (np.ascontiguousarray(axis[:, i], dtype=np.float64)[:, None, None] for i in (0, 1))
-    t = np.asarray(tan_phi, np.float64)[..., None]
+    return _corner_displacement_of(K, axis, _tilt_terms(tan_phi), out_hw)
+
+
+def _tilt_terms(tan_phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(cos, sin, 1 - cos, -sin)`` of tilts ``tan_phi`` (Rodrigues' terms of :func:`_corner_displacement`)."""
+    t = np.asarray(tan_phi, np.float64)
     c = 1.0 / np.sqrt(1.0 + t * t)
     s = t * c
-    k = 1.0 - c
+    return c, s, 1.0 - c, -s
+
+
+def _corner_displacement_of(K: np.ndarray, axis: np.ndarray, terms: tuple, out_hw: tuple[int, int]) -> np.ndarray:
+    """:func:`_corner_displacement` from the tilts' ``_tilt_terms`` (``[N, G]``, or ``[1, G]`` for all views)."""
+    Hout, Wout = out_hw
+    K = np.asarray(K, np.float64)
+    fx, fy, cx, cy = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 2, None], K[:, 1, 2, None]  # [N, 1]
+    axis = np.asarray(axis, np.float64)
+    a1, a2 = axis[:, 0, None], axis[:, 1, None]
+    c, s, k, minus_s = terms
     # Rodrigues' rotation about (a1, a2, 0), as camera.rodrigues builds it.
     R00, R01, R02 = c + k * (a1 * a1), k * (a1 * a2), s * a2
-    R10, R11, R12 = R01, c + k * (a2 * a2), -s * a1
-    R20, R21, R22 = -s * a2, s * a1, c
+    R10, R11, R12 = R01, c + k * (a2 * a2), minus_s * a1
+    R20, R21, R22 = minus_s * a2, s * a1, c
     x0, y0 = (Wout - 1) / 2, (Hout - 1) / 2
     p, q = (x0 - cx) / fx, (y0 - cy) / fy
     n0, n1, n2 = R00 * p + R10 * q + R20, R01 * p + R11 * q + R21, R02 * p + R12 * q + R22  # R^T r0
+    # The four corners on a leading axis ([4, N, G] below): every operation then runs over the
+    # contiguous N x G tilts, not over a trailing axis of 4 (the same numbers, several times faster).
+    corner_u, corner_v = _corner_centres(Hout, Wout)
     with np.errstate(divide="ignore", invalid="ignore"):
         cxn = x0 - fx * n0 / n2  # the recentred principal point (see _tilted_intrinsics)
         cyn = y0 - fy * n1 / n2
-        X = (_CORNER_U * Wout - 0.5 - cxn) / fx  # the corners' rays after the tilt
-        Y = (_CORNER_V * Hout - 0.5 - cyn) / fy
+        X = (corner_u - cxn) / fx  # the corners' rays after the tilt
+        Y = (corner_v - cyn) / fy
         r0, r1, r2 = R00 * X + R01 * Y + R02, R10 * X + R11 * Y + R12, R20 * X + R21 * Y + R22
-        dx = np.abs(fx * r0 / r2 + cx - (_CORNER_U * Wout - 0.5)) / (0.5 * Wout)
-        dy = np.abs(fy * r1 / r2 + cy - (_CORNER_V * Hout - 0.5)) / (0.5 * Hout)
-        d = np.where(r2 > 0, np.maximum(dx, dy), np.inf).max(axis=-1)
+        dx = np.abs(fx * r0 / r2 + cx - corner_u) / (0.5 * Wout)
+        dy = np.abs(fy * r1 / r2 + cy - corner_v) / (0.5 * Hout)
+        d = np.where(r2 > 0, np.maximum(dx, dy), np.inf).max(axis=0)
     return np.where(np.isfinite(d), d, np.inf)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a``, made read-only (module constants and per-size caches are shared by every call)."""
+    a.flags.writeable = False
+    return a
 
 
 _CORNER_U = np.array([0.0, 1.0, 0.0, 1.0])  # (corner + 0.5) / size of the four image corners
 _CORNER_V = np.array([0.0, 0.0, 1.0, 1.0])
+_TILT_GRID_TERMS = tuple(_frozen(a) for a in _tilt_terms(_TILT_GRID[None]))
+
+
+@functools.lru_cache(maxsize=64)
+def _corner_centres(Hout: int, Wout: int) -> tuple[np.ndarray, np.ndarray]:
+    """The four corners' pixel centres ``(u [4, 1, 1], v [4, 1, 1])`` of an output size (built once a
+    size, read-only)."""
+    return (_frozen((_CORNER_U * Wout - 0.5)[:, None, None]), _frozen((_CORNER_V * Hout - 0.5)[:, None, None]))
 
 
 def _affine_intrinsics(K: np.ndarray, roll_deg: np.ndarray, scale: np.ndarray, shift: np.ndarray,
                        out_hw: tuple[int, int]) -> np.ndarray:
     """Intrinsics after the affine stage of :func:`apply` (roll about the image centre, zoom, shift)."""
-    Hout, Wout = out_hw
+    return _affine_with_roll(K, _rolls(roll_deg), scale, shift, out_hw)
+
+
+_Z_AXIS = _frozen(np.array([0.0, 0.0, 1.0]))
+
+
+def _rolls(roll_deg: np.ndarray) -> np.ndarray:
+    """Rotations ``[V, 3, 3]`` about the optical axis by ``roll_deg [V]``: ``rodrigues`` of the z axis
+    given once (it broadcasts against the angles: the same matrices as from ``V`` copies of it)."""
+    return rodrigues(_Z_AXIS, np.radians(roll_deg))
+
+
+def _centre(out_hw: tuple[int, int]) -> np.ndarray:
+    """Image centre ``((W'-1)/2, (H'-1)/2)`` of an output size (read-only, built once a size)."""
+    return _centre_of(*out_hw)
+
+
+@functools.lru_cache(maxsize=64)
+def _centre_of(Hout: int, Wout: int) -> np.ndarray:
+    return _frozen(np.array([(Wout - 1) / 2, (Hout - 1) / 2]))
+
+
+def _affine_with_roll(K: np.ndarray, Rz: np.ndarray, scale: np.ndarray, shift: np.ndarray,
+                      out_hw: tuple[int, int]) -> np.ndarray:
+    """:func:`_affine_intrinsics` with the roll rotations ``Rz = _rolls(roll_deg)`` given."""
     K = np.array(K, np.float64)
-    c0 = np.array([(Wout - 1) / 2, (Hout - 1) / 2])
-    a = np.radians(roll_deg)
-    Rz = rodrigues(np.broadcast_to([0.0, 0.0, 1.0], (len(a), 3)), a)
+    c0 = _centre(out_hw)
     R2t = np.swapaxes(Rz[:, :2, :2], -1, -2)
     s = np.asarray(scale, np.float64)[:, None]
     K[:, :2, 2] = s * np.einsum("vij,vj->vi", R2t, K[:, :2, 2] - c0) + c0 + shift
@@ -211,10 +268,12 @@ def _affine_intrinsics(K: np.ndarray, roll_deg: np.ndarray, scale: np.ndarray, s
 def _tilted_intrinsics(K: np.ndarray, Rp: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     """``K`` with the principal point moved so that the ray through the image centre before the
     tilt ``Rp`` still lands on the image centre after it."""
-    Hout, Wout = out_hw
     K = np.array(K, np.float64)
-    c0 = np.array([(Wout - 1) / 2, (Hout - 1) / 2])
-    r0 = np.stack([(c0[0] - K[:, 0, 2]) / K[:, 0, 0], (c0[1] - K[:, 1, 2]) / K[:, 1, 1], np.ones(len(K))], -1)
+    c0 = _centre(out_hw)
+    r0 = np.empty((len(K), 3))  # (np.stack of the three coordinates, without its wrapper)
+    r0[:, 0] = (c0[0] - K[:, 0, 2]) / K[:, 0, 0]
+    r0[:, 1] = (c0[1] - K[:, 1, 2]) / K[:, 1, 1]
+    r0[:, 2] = 1.0
     r0_new = np.einsum("vji,vj->vi", Rp, r0)  # Rp^T r0: the old ray in the new camera frame
     with np.errstate(divide="ignore", invalid="ignore"):
         x_new = K[:, 0, 0] * r0_new[:, 0] / r0_new[:, 2] + K[:, 0, 2]
@@ -228,9 +287,8 @@ def apply(K: np.ndarray, pose: np.ndarray, aug: Aug2D, out_hw: tuple[int, int]) 
     """New ``(K [V, 3, 3], pose [V, 4, 4])`` realising ``aug`` on views ``(K, pose)`` (camera-to-world)."""
     pose = np.asarray(pose, np.float64).copy()
     # Roll about the optical axis: new camera axes = old axes rotated by Rz(alpha).
-    a = np.radians(aug.roll_deg)
-    Rz = rodrigues(np.broadcast_to([0.0, 0.0, 1.0], (len(a), 3)), a)
-    K = _affine_intrinsics(K, aug.roll_deg, aug.scale, aug.shift, out_hw)
+    Rz = _rolls(aug.roll_deg)
+    K = _affine_with_roll(K, Rz, aug.scale, aug.shift, out_hw)
     pose[:, :3, :3] = pose[:, :3, :3] @ Rz
     # Perspective: rotate about an in-plane axis, then move the principal point so that the ray
     # through the image centre before the rotation still lands on the image centre.

@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import crop_intrinsics, make_pose, masked_median, pixel_rays, rotation_between
+from .camera import make_pose, masked_median, pixel_rays, rotation_between
 from .params import ClipParams
 
 MIN_POSE_POINTS = 6
 """Fewest valid patch samples for a fixed-intrinsics pose or a rotation (median depth, centroid)."""
+
+_Z_AXIS = np.array([0.0, 0.0, 1.0])
+_Z_AXIS.flags.writeable = False
 
 
 def focal_scale(params: ClipParams, ref_box_width: np.ndarray) -> np.ndarray:
@@ -78,17 +81,21 @@ def fixed_pose(
         ``z`` along the axis keeps its image scale when the camera moves by ``z (1 - f_k / f_c)``;
         ``z`` is the median depth of the patch's valid samples along the new axis.
     """
-    Kc = crop_intrinsics(K_src, boxes, out_hw)
+    # The crop focal fx' = crop_intrinsics(K_src, boxes, out_hw)[:, 0, 0], computed as it computes it
+    # (the one entry of the crop used here).
+    b = np.asarray(boxes, np.float64)
+    fc = np.asarray(K_src, np.float64)[..., 0, 0] * (out_hw[1] / (b[..., 2] - b[..., 0]))
     uc = 0.5 * (boxes[:, 0] + boxes[:, 2])
     vc = 0.5 * (boxes[:, 1] + boxes[:, 3])
     centre_ray = pixel_rays(K_src, uc, vc)
-    R_face = rotation_between(np.broadcast_to([0.0, 0.0, 1.0], centre_ray.shape), centre_ray)
+    # (The optical axis given once: rotation_between broadcasts it against the rays.)
+    R_face = rotation_between(_Z_AXIS, centre_ray)
     axis_cam = R_face[:, :, 2]  # new optical axis in the source camera frame
     X = sample_rays * sample_depth[..., None]
     along = np.matmul(X, axis_cam[:, :, None])[..., 0]
     z_med = masked_median(along, sample_valid)
     z_med = np.where(np.isfinite(z_med), z_med, 1.0)
-    dolly = z_med * (1.0 - K_fixed[:, 0, 0] / Kc[:, 0, 0])
+    dolly = z_med * (1.0 - K_fixed[:, 0, 0] / fc)
     R_src = pose_src[:, :3, :3]
     R_new = R_src @ R_face
     t_new = pose_src[:, :3, 3] + R_new[:, :, 2] * dolly[:, None]

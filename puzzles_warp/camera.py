@@ -68,7 +68,14 @@ def pixel_rays(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
     x = (u - cx) / fx
     y = (v - cy) / fy
-    return np.stack([x, y, np.ones_like(x)], axis=-1)
+    if np.shape(x) != np.shape(y):
+        return np.stack([x, y, np.ones_like(x)], axis=-1)  # (raises, as stacking unequal shapes does)
+    # np.stack's result, filled in place (np.stack's wrapper costs more than the arithmetic here).
+    out = np.empty(np.shape(x) + (3,), np.result_type(x, y))
+    out[..., 0] = x
+    out[..., 1] = y
+    out[..., 2] = 1
+    return out
 
 
 def unproject_depth(depth: np.ndarray, K: np.ndarray, pose: np.ndarray | None = None) -> np.ndarray:
@@ -104,34 +111,63 @@ def project(points: np.ndarray, K: np.ndarray, pose: np.ndarray | None = None) -
     return np.stack([u, v], axis=-1), z
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+_EYE3 = _frozen(np.eye(3))
+_ONE = _frozen(np.array(1.0))
+# The entries of skew(n) = [[0, -nz, ny], [nz, 0, -nx], [-ny, nx, 0]] as indices into (n, -n, 0).
+_SKEW_IDX = _frozen(np.array([6, 5, 1, 2, 6, 3, 4, 0, 6]))
+
+
 def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation matrices ``[..., 3, 3]`` from unit axes ``[..., 3]`` and angles in radians (paper eq. 4)."""
     n = np.asarray(axis, np.float64)
     theta = np.asarray(angle, np.float64)[..., None, None]
-    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
-    skew = np.zeros(n.shape[:-1] + (3, 3))
-    skew[..., 0, 1], skew[..., 0, 2] = -nz, ny
-    skew[..., 1, 0], skew[..., 1, 2] = nz, -nx
-    skew[..., 2, 0], skew[..., 2, 1] = -ny, nx
+    lead = n.shape[:-1]
+    # The skew matrix gathered in one take (its zeros +0.0, its entries n's or their negations).
+    skew = np.concatenate((n, -n, np.zeros(lead + (1,))), axis=-1).take(_SKEW_IDX, axis=-1).reshape(lead + (3, 3))
     outer = n[..., :, None] * n[..., None, :]
     ct = np.cos(theta)
-    return ct * np.eye(3) + np.sin(theta) * skew + (1 - ct) * outer
+    return ct * _EYE3 + np.sin(theta) * skew + (_ONE - ct) * outer
+
+
+# Cyclic index shifts: cross(a, b)[k] = a[k + 1] b[k + 2] - a[k + 2] b[k + 1].
+_NEXT1 = _frozen(np.array([1, 2, 0]))
+_NEXT2 = _frozen(np.array([2, 0, 1]))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of float64 3-vectors (last axis), with its arithmetic (each component one
+    difference of two products) and none of its wrapper's cost (~60 us a call on the dev box)."""
+    return a.take(_NEXT1, axis=-1) * b.take(_NEXT2, axis=-1) - a.take(_NEXT2, axis=-1) * b.take(_NEXT1, axis=-1)
+
+
+def _norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1, keepdims=keepdims)`` of a real float array, as it computes it."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Smallest rotation taking unit vectors ``a`` to ``b`` (``[..., 3]`` each), about ``a x b``."""
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
-    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis, axis=-1)
-    c = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
-    # Parallel vectors: any axis works (angle 0); antiparallel never occurs for our look-at use
-    # (box centres are in front of the camera), but pick a perpendicular axis to stay defined.
-    fallback = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
-    axis = np.where(s[..., None] > 1e-12, axis, fallback)
-    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    a = a / _norm(a, keepdims=True)
+    b = b / _norm(b, keepdims=True)
+    axis = _cross(a, b)
+    s = _norm(axis)
+    c = np.add.reduce(a * b, axis=-1).clip(-1.0, 1.0)
+    ok = s > 1e-12
+    if ok.all():
+        axis = axis / s[..., None]  # (s is the norm the general case below divides by)
+    else:
+        # Parallel vectors: any axis works (angle 0); antiparallel never occurs for our look-at use
+        # (box centres are in front of the camera), but pick a perpendicular axis to stay defined.
+        fallback = _cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+        axis = np.where(ok[..., None], axis, fallback)
+        axis = axis / _norm(axis, keepdims=True)
     return rodrigues(axis, np.arctan2(s, c))
 
 
@@ -149,13 +185,20 @@ def masked_quantile(x: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
     unlike a masked array or ``nanquantile`` over rows.
     """
     x = np.asarray(x, np.float64)
-    s = np.sort(np.where(mask, x, np.inf), axis=-1)
+    s = np.where(mask, x, np.inf)
+    s.sort(axis=-1)
     n = mask.sum(axis=-1)
-    pos = q * np.clip(n - 1, 0, None)
+    last = np.maximum(n - 1, 0)  # (integers: np.clip(n - 1, 0, None), without its wrapper)
+    pos = q * last
     lo = np.floor(pos).astype(np.int64)
-    hi = np.minimum(lo + 1, np.clip(n - 1, 0, None))
-    a = np.take_along_axis(s, lo[..., None], -1)[..., 0]
-    b = np.take_along_axis(s, hi[..., None], -1)[..., 0]
+    hi = np.minimum(lo + 1, last)
+    if s.ndim == 2:  # (rows of samples, the callers' case: plain indexing, no take_along_axis wrapper)
+        rows = np.arange(len(s))
+        a = s[rows, lo]
+        b = s[rows, hi]
+    else:
+        a = np.take_along_axis(s, lo[..., None], -1)[..., 0]
+        b = np.take_along_axis(s, hi[..., None], -1)[..., 0]
     with np.errstate(invalid="ignore"):
         val = a + (pos - lo) * (b - a)
     val = np.where(pos == lo, a, val)

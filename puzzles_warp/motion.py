@@ -23,10 +23,13 @@ def sample_rotations(view_keys: np.ndarray, params: ClipParams) -> tuple[np.ndar
     """
     C = params.rotation_candidates
     lo, hi = params.theta_range_deg
-    u = rng.uniform(view_keys, rng.ROT_ANGLE_U, C)
-    g = rng.normal(view_keys, rng.ROT_ANGLE_N1, C)
-    theta = lo + (hi - lo) * u + params.theta_sigma_deg * g
-    axes = rng.unit_vectors(view_keys, rng.ROT_AXIS, C)
+    # The streams of rng.uniform(ROT_ANGLE_U), rng.normal(ROT_ANGLE_N1) and rng.unit_vectors(ROT_AXIS)
+    # drawn in one call (the same numbers: a stream's numbers do not depend on what else is drawn).
+    u = rng.uniforms(view_keys, (rng.ROT_ANGLE_U, *rng._normal_streams(rng.ROT_ANGLE_N1),
+                                 *rng._unit_vector_streams(rng.ROT_AXIS)), C)
+    g = rng._box_muller(u[1], u[2])
+    theta = lo + (hi - lo) * u[0] + params.theta_sigma_deg * g
+    axes = rng._unit_vectors_from(u[3:])
     return axes, np.radians(theta)
 
 
@@ -54,6 +57,9 @@ def choose_candidate(front: np.ndarray, img: np.ndarray, params: ClipParams) -> 
     """
     passes = (front >= params.min_front_cov) & (img >= params.min_img_cov)
     score = np.where(passes, np.minimum(front, img), -1.0)
-    best = np.argmax(score, axis=-1)
-    any_pass = np.take_along_axis(passes, best[..., None], axis=-1)[..., 0]
+    best = score.argmax(axis=-1)
+    if passes.ndim == 2:  # (views x candidates, the pipeline's case: plain indexing)
+        any_pass = passes[np.arange(len(passes)), best]
+    else:
+        any_pass = np.take_along_axis(passes, best[..., None], axis=-1)[..., 0]
     return np.where(any_pass, best, -1), passes

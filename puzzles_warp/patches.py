@@ -55,8 +55,25 @@ def valid_sat(valid: np.ndarray) -> np.ndarray:
     return sat
 
 
+_SCHEDULES: dict[tuple, np.ndarray] = {}
+
+
 def iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
     """Scheduled IoU range ``[M, 2]`` per view (row 0 unused: view 0 has no earlier box)."""
+    # Built once per (ranges, views) and copied out: its loop costs ~60 us (dev box), a copy ~1.
+    key = (params.iou_first, params.iou_last, num_views, type(num_views))
+    try:
+        out = _SCHEDULES.get(key)
+    except TypeError:  # (unhashable ranges: no cache)
+        return _iou_schedule(params, num_views)
+    if out is None:
+        out = _iou_schedule(params, num_views)
+        if len(_SCHEDULES) < 256:
+            _SCHEDULES[key] = out
+    return out.copy()
+
+
+def _iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
     out = np.zeros((num_views, 2))
     lo = np.array(params.iou_first, dtype=np.float64)
     hi = np.array(params.iou_last, dtype=np.float64)
