@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import struct
 from typing import Any, Callable, Sequence
 
@@ -46,8 +47,14 @@ _ST_DTYPES = {np.dtype(np.uint8): "U8", np.dtype(np.float16): "F16", np.dtype(np
               np.dtype(np.bool_): "BOOL", np.dtype(np.int32): "I32", np.dtype(np.uint16): "U16", np.dtype(np.float64): "F64"}
 
 
+DEFER_COPY_BYTES = 64 << 10
+"""Smallest tensor whose copy :func:`write_safetensors` hands to its ``copy`` (the images; not K or
+poses)."""
+
+
 def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
-                      alloc: Callable[[int], memoryview] | None = None) -> memoryview:
+                      alloc: Callable[[int], memoryview] | None = None,
+                      copy: Callable[[list[tuple[np.ndarray, np.ndarray]]], None] | None = None) -> memoryview:
     """safetensors bytes built with one copy of each tensor, straight from the (possibly strided)
     source arrays into one preallocated buffer; keys and metadata in the given order, so equal
     inputs give equal bytes (the safetensors library writes its metadata in hash order).
@@ -57,6 +64,9 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
         metadata: string metadata of the header.
         alloc: ``alloc(nbytes)`` returns the writable buffer to build the body in (a memory map
             of the file it is sent from, say); default: fresh uninitialised memory.
+        copy: given, the tensors of :data:`DEFER_COPY_BYTES` or more are not copied here:
+            ``copy(pairs)`` gets their ``(destination, source)`` arrays (``np.copyto`` with unsafe
+            casting writes them), and the body is complete once it did.
     """
     header: dict[str, Any] = {"__metadata__": metadata}
     items = []
@@ -64,7 +74,7 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
     for name, t in tensors.items():
         a, dt = (t if isinstance(t, tuple) else (t, t.dtype))
         dt = np.dtype(dt)
-        nbytes = int(np.prod(a.shape, dtype=np.int64)) * dt.itemsize
+        nbytes = math.prod(a.shape) * dt.itemsize  # (Python ints: np.prod of a tuple costs ~13 us)
         header[name] = {"dtype": _ST_DTYPES[dt], "shape": list(a.shape), "data_offsets": [offset, offset + nbytes]}
         items.append((a, dt, nbytes))
         offset += nbytes
@@ -76,21 +86,29 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
     mv[:8] = struct.pack("<Q", len(head))
     mv[8:8 + len(head)] = head
     pos = 8 + len(head)
+    deferred = []
     for a, dt, nbytes in items:
         if nbytes:
-            np.frombuffer(mv[pos:pos + nbytes], dtype=dt).reshape(a.shape)[...] = a
+            dst = np.frombuffer(mv[pos:pos + nbytes], dtype=dt).reshape(a.shape)
+            if copy is not None and nbytes >= DEFER_COPY_BYTES:
+                deferred.append((dst, a))
+            else:
+                dst[...] = a
         pos += nbytes
+    if deferred:
+        copy(deferred)
     return mv
 
 
 def encode_clip_buffer(
     clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False,
     alloc: Callable[[int], memoryview] | None = None,
+    copy: Callable[[list[tuple[np.ndarray, np.ndarray]]], None] | None = None,
 ) -> memoryview:
     """Serialise a clip into a buffer with one copy of its arrays (the service's hot path);
-    ``alloc`` as in :func:`write_safetensors`."""
+    ``alloc`` and ``copy`` as in :func:`write_safetensors`."""
     tensors, metadata = _clip_tensors(clip, depth_dtype, include_valid, include_pts3d)
-    return write_safetensors(tensors, metadata, alloc)
+    return write_safetensors(tensors, metadata, alloc, copy)
 
 
 def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> bytes:

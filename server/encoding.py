@@ -44,9 +44,11 @@ class ClipEncoding:
 
 
 def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
-                alloc: Callable[[int], memoryview] | None = None) -> bytes | memoryview:
+                alloc: Callable[[int], memoryview] | None = None,
+                copy: Callable[[list], None] | None = None) -> bytes | memoryview:
     """The response body (blocking: run it off the event loop). ``alloc`` gives the buffer a
-    safetensors body is built in (see :func:`puzzles_warp.codec.write_safetensors`).
+    safetensors body is built in, ``copy`` takes over the copies of its images (see
+    :func:`puzzles_warp.codec.write_safetensors`).
 
     Raises:
         InputError: float16 depth asked for a clip whose depth does not fit it.
@@ -54,7 +56,7 @@ def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
     if enc.kind == "png":
         return encode_png(contact_sheet(clip, list(sources) if len(sources) <= MAX_SHEET_SOURCES else None))
     return codec.encode_clip_buffer(clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
-                                    include_pts3d=enc.include_pts3d, alloc=alloc)
+                                    include_pts3d=enc.include_pts3d, alloc=alloc, copy=copy)
 
 
 def encode_on_worker(encode_metric=None, write: Callable | None = None) -> Callable:

@@ -13,6 +13,7 @@ once every HTTP process has exited, or the loss of the supervisor, stops it afte
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import itertools
 import logging
 import os
@@ -23,6 +24,8 @@ import threading
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
+
+import numpy as np
 
 from puzzles_warp import ClipParams, codec
 from puzzles_warp.errors import InputError
@@ -43,6 +46,10 @@ UNCLAIMED_S = 10.0
 """A body not picked up by its job this long after it was written is removed (its job was cancelled)."""
 ARENA_FULL_WARN_S = 60.0
 """At most one warning this often that the arena had no room (bodies then go to files)."""
+OFFLOAD_COPIES = True
+"""Copy a body's images into its arena span on a copy thread, not on the worker thread: the copy
+(2.8 MB a clip of 8 views of 224x224) runs without the GIL, beside the next batch's planning, and
+the job is answered once it is done. (Its time is then not in ``encode_s``.)"""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -127,6 +134,7 @@ class PipelineWorker:
         self._arena_full_warned = -ARENA_FULL_WARN_S
         if self.arena is not None:
             self.metrics.bind_arena(lambda: self.arena.used)
+        self._copier = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="puzzles-warp-copy")
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
         self._holding = 0
@@ -163,6 +171,7 @@ class PipelineWorker:
         server.close()
         reporter.cancel()
         await self.executor.close(self.settings.drain_timeout_s)
+        self._copier.shutdown(wait=True)
         # (the arena stays mapped until the process exits: HTTP processes may still copy from it)
         unlink_quietly(path)
         self.metrics.refresh()
@@ -226,8 +235,11 @@ class PipelineWorker:
     def _drop_body(self, result) -> None:
         """The executor's ``drop_result``: a finished clip whose job was cancelled meanwhile."""
         if result.body_span is not None:
-            self.arena.free(*result.body_span[:2])
-            result.body_span = None
+            span, result.body_span = result.body_span, None
+            if result.copy_done is not None:  # (the copy thread may still be writing into it)
+                result.copy_done.add_done_callback(lambda _: self.arena.free(*span[:2]))
+            else:
+                self.arena.free(*span[:2])
         elif result.body_path is not None:
             self._unclaimed.pop(result.body_path, None)
             unlink_quietly(result.body_path)
@@ -340,6 +352,8 @@ class PipelineWorker:
                 job = ClipJob(scene_id, self._clip_params(text), int(doc["seed"]), deadline, frames=frames,
                               cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]), params_json=text)
                 result = await self.executor.submit(job)
+                if result.copy_done is not None:
+                    await self._copied(result)
                 if job.encoding.kind == "png":  # a contact sheet: encoded here, off the worker thread
                     result.clip.meta["scene_id"] = scene_id
                     path = self._body_path("png")
@@ -366,7 +380,7 @@ class PipelineWorker:
         except InputError as e:
             answer = error_doc(job_id, from_input_error(e))
         except asyncio.CancelledError:
-            if body_path is not None:  # (a contact sheet being encoded; a span is never awaited past)
+            if body_path is not None:  # (a contact sheet being encoded; a span's copy: see _copied)
                 unlink_quietly(body_path)
             raise
         except Exception as e:
@@ -381,6 +395,19 @@ class PipelineWorker:
         if body_span is not None:
             spans.add(body_span[:2])
         writer.write(pack(answer))
+
+    async def _copied(self, result) -> None:
+        """Wait for the copy thread to fill a body's arrays (:meth:`_write_span`). If that fails, or
+        the job goes away meanwhile, the span is freed once the copy has stopped writing to it."""
+        done = result.copy_done
+        try:
+            await asyncio.wrap_future(done)
+        except BaseException:
+            span, result.body_span = result.body_span, None
+            if span is not None:
+                done.add_done_callback(lambda _: self.arena.free(*span[:2]))
+            raise
+        result.copy_done = None
 
     @staticmethod
     def _frames_file(path: str):
@@ -414,8 +441,12 @@ class PipelineWorker:
             taken.append(span)
             return self.arena.view(span[0], nbytes)
 
+        def copy(pairs: list) -> None:
+            result.copy_done = self._copier.submit(_copy_arrays, pairs)
+
         try:
-            body = encode_body(result.clip, result.sources, enc, alloc=alloc)
+            body = encode_body(result.clip, result.sources, enc, alloc=alloc,
+                               copy=copy if OFFLOAD_COPIES else None)
         except _NoRoom:
             now = time.monotonic()
             if now - self._arena_full_warned >= ARENA_FULL_WARN_S:
@@ -451,6 +482,13 @@ class PipelineWorker:
             raise
         finally:
             target.close()
+
+
+def _copy_arrays(pairs: list) -> None:
+    """The copy thread's work: a body's large arrays into their places (NumPy copies without the
+    GIL, so the worker thread plans its next batch meanwhile)."""
+    for dst, src in pairs:
+        np.copyto(dst, src, casting="unsafe")
 
 
 class _NoRoom(Exception):

@@ -140,6 +140,24 @@ def test_clip_bytes_are_plain_safetensors(rng):
     assert json.loads(meta["views"])[1]["index"] == 1
 
 
+@pytest.mark.parametrize("depth_dtype", ["float32", "float16"])
+def test_deferred_copies_give_the_same_bytes(rng, monkeypatch, depth_dtype):
+    """With ``copy`` the images are left to the caller (K and poses are written at once): once it
+    copied them, the body is byte for byte the one built in one go (float16 converted on the copy)."""
+    import puzzles_warp.codec as codec_mod
+
+    monkeypatch.setattr(codec_mod, "DEFER_COPY_BYTES", 512)  # (this clip's rgb and depth are ~1-2 KB)
+    clip = make_clip(rng)
+    want = bytes(codec.encode_clip_buffer(clip, depth_dtype=depth_dtype, include_valid=True))
+    handed = []
+    buf = codec.encode_clip_buffer(clip, depth_dtype=depth_dtype, include_valid=True, copy=handed.append)
+    (pairs,) = handed
+    assert sorted(src.nbytes for _, src in pairs) == sorted([H * W * 3 * 3, H * W * 3 * 4, H * W * 3])
+    for dst, src in pairs:
+        np.copyto(dst, src, casting="unsafe")
+    assert bytes(buf) == want
+
+
 def test_encode_clip_bad_depth_dtype(rng):
     with pytest.raises(InputError) as ei:
         encode_clip(make_clip(rng), depth_dtype="int8")

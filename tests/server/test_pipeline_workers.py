@@ -478,3 +478,69 @@ def test_a_pipeline_worker_stuck_in_a_batch_is_killed_and_its_jobs_answered_503_
             assert proc.proc.poll() is None
     finally:
         proc.close()
+
+
+def test_a_body_copied_on_the_copy_thread_is_answered_or_freed_only_after_the_copy():
+    """The copy thread fills a body's arrays (OFFLOAD_COPIES): its job waits for it, and a job that
+    goes away meanwhile (or whose copy fails) frees its span only once the copy stopped writing."""
+    import asyncio
+    import threading
+
+    from puzzles_warp.server.arena import BodyArena
+    from puzzles_warp.server.executor import ClipResult
+    from puzzles_warp.server.pipeline_worker import PipelineWorker, _copy_arrays
+
+    worker = object.__new__(PipelineWorker)  # (only its arena and copy thread are used here)
+    worker.arena = BodyArena(1 << 20)
+    worker._copier = ThreadPoolExecutor(1)
+    gate = threading.Event()
+
+    def slow_copy(pairs):
+        gate.wait(5)
+        _copy_arrays(pairs)
+
+    def result_copying(fill: int):
+        off, length = worker.arena.alloc(4096)
+        dst = np.frombuffer(worker.arena.view(off, 4096), np.uint8)
+        r = ClipResult(clip=None, sources=[], queue_wait_s=0.0, compute_s=0.0, batch_size=1)
+        r.body_span = (off, length, 4096)
+        r.copy_done = worker._copier.submit(slow_copy, [(dst, np.full(4096, fill, np.uint8))])
+        return r, dst
+
+    async def go():
+        # Answered once the copy is done, with the bytes in place.
+        r, dst = result_copying(7)
+        waiter = asyncio.ensure_future(worker._copied(r))
+        await asyncio.sleep(0.05)
+        assert not waiter.done()
+        gate.set()
+        await waiter
+        assert r.copy_done is None and (dst == 7).all()
+        worker.arena.free(*r.body_span[:2])
+        gate.clear()
+        # Cancelled while copying: the span stays taken until the copy ends.
+        r, dst = result_copying(9)
+        waiter = asyncio.ensure_future(worker._copied(r))
+        await asyncio.sleep(0.05)
+        waiter.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await waiter
+        assert r.body_span is None and worker.arena.used == 4096
+        gate.set()
+        await asyncio.sleep(0.1)
+        assert worker.arena.used == 0
+        gate.clear()
+        # Dropped (cancelled after its result came): the same.
+        r, dst = result_copying(3)
+        worker._drop_body(r)
+        assert worker.arena.used == 4096
+        gate.set()
+        await asyncio.sleep(0.1)
+        assert worker.arena.used == 0 and r.body_span is None
+
+    try:
+        asyncio.run(go())
+    finally:
+        gate.set()
+        worker._copier.shutdown(wait=True)
+        worker.arena.close()
