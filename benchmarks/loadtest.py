@@ -363,7 +363,7 @@ async def run_level(client: httpx.AsyncClient, path: str, fields: dict, concurre
         "gc_full_mean_ms": round(grew["gc2_s"] * 1e3 / grew["gc2"], 1) if grew["gc2"] else None,
         "processes": len(pids) or None,
         # Means over the level's answers of the server's own stages (its Server-Timing header).
-        **{f"server_{k}_ms": round(timing[k] / ok, 2) if ok and k in timing else None for k in ("queue", "compute", "encode")},
+        **{f"server_{k}_ms": round(timing[k] / ok, 2) if ok and k in timing else None for k in ("queue", "compute", "encode", "link", "app")},
         # Where the host's cores went: all of them, and the load generator's share (the rest is the
         # server and the kernel's loopback work; on one host they compete for the same cores).
         "host_busy_cores": None if (b := busy_cores(cpu_before, cpu_after)) is None else round(b, 2),
@@ -438,6 +438,8 @@ _COLUMNS = (  # (title, the cell of one level's result): the printed table and -
     ("queue ms", lambda r: _f2(r["server_queue_ms"])),
     ("compute ms", lambda r: _f2(r["server_compute_ms"])),
     ("encode ms", lambda r: _f2(r["server_encode_ms"])),
+    ("link ms", lambda r: _f2(r.get("server_link_ms"))),
+    ("app ms", lambda r: _f2(r.get("server_app_ms"))),
     ("busy cores", lambda r: _f2(r.get("host_busy_cores"))),
     ("client cores", lambda r: _f2(r.get("client_cores"))),
     ("http cores", lambda r: _f2(r.get("http_cores"))),

@@ -109,6 +109,9 @@ class ClipResult:
     body_span: tuple[int, int, int] | None = None
     """Or the span of the body arena it built the body in: offset, span length, body bytes
     (pipeline worker processes, :class:`~puzzles_warp.server.arena.BodyArena`)."""
+    link_s: float | None = None
+    """With pipeline workers: the job's round trip from the HTTP process, less the worker's queue,
+    compute and encode times (the links both ways, the worker's event loop, the copy thread)."""
     copy_done: Any = None
     """A ``concurrent.futures.Future`` while another thread still copies the body's arrays into
     ``body_span`` (the span is read, or freed, only once it is done)."""

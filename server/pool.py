@@ -572,6 +572,7 @@ class PoolExecutor(Executor):
                 link = self._choose()
             fut = asyncio.get_running_loop().create_future()
             link.pending[job_id] = fut
+            sent = time.monotonic()
             link.writer.write(pack(doc))
             try:
                 wait = max(job.deadline - time.monotonic(), 0.0) + ANSWER_GRACE_S
@@ -606,9 +607,12 @@ class PoolExecutor(Executor):
             while len(self._infos) > 4096:
                 self._infos.pop(next(iter(self._infos)))
             return info
-        return ClipResult(clip=None, sources=[], queue_wait_s=float(answer["queue_s"]), compute_s=float(answer["compute_s"]),
+        round_trip = time.monotonic() - sent
+        queue_s, compute_s, encode_s = float(answer["queue_s"]), float(answer["compute_s"]), float(answer["encode_s"])
+        return ClipResult(clip=None, sources=[], queue_wait_s=queue_s, compute_s=compute_s,
                           batch_size=int(answer["batch"]), device=str(answer.get("device", "")),
-                          worker=link.index, body=answer["body"], encode_s=float(answer["encode_s"]))
+                          worker=link.index, body=answer["body"], encode_s=encode_s,
+                          link_s=max(round_trip - queue_s - compute_s - encode_s, 0.0))
 
     def _save(self, scene_id: str, frames) -> bool:
         """Store an upload (True when this wrote its file; 507 when it cannot be written)."""

@@ -166,7 +166,8 @@ async def _disconnected(request: Request) -> None:
         pass
 
 
-async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding) -> Response:
+async def respond(service: Service, scene_id: str, result: ClipResult, enc: ClipEncoding, started: float) -> Response:
+    """The clip's response; ``started``: when its handler began (``time.perf_counter``)."""
     if result.body is not None:
         # Encoded by the worker thread (encoding.encode_on_worker) or a pipeline worker, which timed it.
         body, dt = result.body, result.encode_s
@@ -176,9 +177,12 @@ async def respond(service: Service, scene_id: str, result: ClipResult, enc: Clip
         body = await run_in_threadpool(encode_body, result.clip, result.sources, enc)
         dt = time.perf_counter() - t0
         service.metrics.encode.observe(dt)
+    # (link: with pipeline workers, the round trip to the worker beyond its own stages; app: this
+    # handler from its start, the request's body read included, to its response.)
+    link = "" if result.link_s is None else f", link;dur={result.link_s * 1e3:.2f}"
     headers = {
         "Server-Timing": f"queue;dur={result.queue_wait_s * 1e3:.2f}, compute;dur={result.compute_s * 1e3:.2f}, "
-                         f"encode;dur={dt * 1e3:.2f}",
+                         f"encode;dur={dt * 1e3:.2f}{link}, app;dur={(time.perf_counter() - started) * 1e3:.2f}",
         "X-Batch-Size": str(result.batch_size),
         "X-Scene-Id": scene_id,
     }
@@ -193,6 +197,7 @@ async def respond(service: Service, scene_id: str, result: ClipResult, enc: Clip
              response_class=Response, responses=_CLIP_RESPONSES,
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": _CLIP_REQUEST_SCHEMA}}}})
 async def scene_clip(scene_id: str, request: Request, service: Service = Depends(get_service)) -> Response:
+    started = time.perf_counter()
     settings = service.settings
     check_scene_id(scene_id)
     if service.executor.draining:
@@ -211,7 +216,7 @@ async def scene_clip(scene_id: str, request: Request, service: Service = Depends
     result = await unless_disconnected(request, service.executor.submit(
         ClipJob(scene_id, params, req.seed, deadline, frames=frames, cache=True, encoding=enc,
                 stored=frames is not None)))
-    return await respond(service, scene_id, result, enc)
+    return await respond(service, scene_id, result, enc, started)
 
 
 @router.post("/v1/clips", summary="One-shot: frames and clip request in one multipart request",
@@ -228,6 +233,7 @@ async def one_shot_clip(request: Request, service: Service = Depends(get_service
     """Multipart: a ``request`` JSON part (the clip request) and the frames as in a scene upload
     (a ``frames`` safetensors part, or ``color``/``depth``/``cameras`` parts). The scene is prepared
     for this batch only: it is not cached, not stored (upload it for repeated use)."""
+    started = time.perf_counter()
     settings = service.settings
     if service.executor.draining:
         raise Draining(settings.retry_after_s)
@@ -244,5 +250,5 @@ async def one_shot_clip(request: Request, service: Service = Depends(get_service
     enc = encoding_of(req, kind)
     result = await unless_disconnected(request, service.executor.submit(
         ClipJob(sid, params, req.seed, deadline, frames=frames, cache=False, encoding=enc)))
-    return await respond(service, sid, result, enc)
+    return await respond(service, sid, result, enc, started)
 

@@ -40,8 +40,9 @@ def test_spawned_sweep_reports_every_level(tmp_path):
         assert lvl["p50_ms"] <= lvl["p95_ms"] <= lvl["p99_ms"]
         assert lvl["requests"] == lvl["ok"] and lvl["mean_batch"] >= 1
         # The server's stages, from its Server-Timing header: each took time, none more than the whole.
-        for stage in ("queue", "compute", "encode"):
+        for stage in ("queue", "compute", "encode", "app"):
             assert 0 < lvl[f"server_{stage}_ms"] < lvl["p99_ms"]
+        assert lvl["server_link_ms"] is None  # (own pipelines: no link to a pipeline worker)
         # The host's busy cores include the load generator's own.
         assert 0 < lvl["client_cores"] <= lvl["host_busy_cores"] + 0.25 <= os.cpu_count() + 0.25
         # The collector's pauses of the serving processes, per level.

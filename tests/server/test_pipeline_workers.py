@@ -155,7 +155,10 @@ def test_clips_equal_the_in_process_clip_whatever_worker_and_batch_made_them(ser
         assert h.same_clip(answers[seed].content, _reference(frames1, seed, sid)), seed
         h.views_consistent(codec.decode_clip(answers[seed].content))
     timing = answers[0].headers["server-timing"]
-    assert re.fullmatch(r"queue;dur=[\d.]+, compute;dur=[\d.]+, encode;dur=[\d.]+", timing), timing
+    assert re.fullmatch(r"queue;dur=[\d.]+, compute;dur=[\d.]+, encode;dur=[\d.]+, link;dur=[\d.]+, app;dur=[\d.]+",
+                        timing), timing
+    parts = {k: float(v) for k, v in re.findall(r"(\w+);dur=([\d.]+)", timing)}
+    assert sum(parts[k] for k in ("queue", "compute", "encode", "link")) <= parts["app"]  # (the handler holds them all)
     # The bodies came through the arenas, and every span went back; no body file was needed.
     assert not list(_exchange(server).glob("*.body")) and not list(_exchange(server).glob("*.frames"))
     deadline = time.monotonic() + 10
