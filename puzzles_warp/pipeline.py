@@ -15,6 +15,7 @@ Convention:
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -24,7 +25,7 @@ import warp as wp
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
 from .batch import ClipBatch
-from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
+from .camera import crop_intrinsics, homography, pixel_rays
 from .errors import InputError
 from .kernels._common import to_warp
 from .keyframes import select_keyframes, split_views, subsample_keys
@@ -42,10 +43,14 @@ MAX_AUTO_RADIUS = 4
 CULL_SPLAT = True
 """On the CPU, splat each rendered view's frames only over the rows that can reach it
 (:meth:`_Plan._row_bands`); switching it off changes no output (a test pins that), only the work."""
-HOST_COVERAGE_PAIRS = 1 << 18
-"""Rotation candidates are scored on the host (:func:`~puzzles_warp.kernels.coverage_pairs`, the
-coverage kernel's scores exactly) while candidates x their longest sample set stays within this; beyond
-it, by the coverage kernel on the scene's device. Either way the clips are the same."""
+HOST_COVERAGE_PAIRS = 12_000
+"""On CUDA, rotation candidates are scored on the host (:func:`~puzzles_warp.kernels.coverage_pairs`,
+the coverage kernel's scores exactly) while candidates x their longest sample set stays within this,
+beyond it by the coverage kernel (on the CPU device always on the host: never slower there). Either
+way the clips are the same. Measured planning on an H100 host, ms a batch of 1 / 2 / 5 clips (about
+4.6k / 9.2k / 22k pairs): host 3.41 / 5.55 / 10.16 against kernel 4.34 / 5.98 / 9.70."""
+HOST_COVERAGE: bool | None = None
+"""Score the rotation candidates on the host (True), by the kernel (False), or as above (None)."""
 UPLOAD_FIRST: bool | None = None
 """Upload every host input of a render pass before its first launch (:meth:`_Plan._render`);
 ``None``: on CUDA devices only. The clips are the same either way (a test pins that)."""
@@ -452,7 +457,10 @@ class _Plan:
         starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
         Kc = np.repeat(self.K_base[r_idx], C, axis=0).astype(np.float32)
         Pc = cand.reshape(-1, 4, 4).astype(np.float32)
-        if len(Kc) * int(cnt.max()) <= HOST_COVERAGE_PAIRS:
+        on_host = HOST_COVERAGE
+        if on_host is None:
+            on_host = self.scene.device.is_cpu or len(Kc) * int(cnt.max()) <= HOST_COVERAGE_PAIRS
+        if on_host:
             # A batch's few thousand (candidate, sample) pairs score on the host, exactly as the
             # kernel scores them: a device round trip would be the planning's one wait for the GPU.
             # (Cameras derived from the validated base cameras: no boundary checks.)
@@ -486,21 +494,24 @@ class _Plan:
         shift brings in, which the source may never have seen. ``aug_outside`` is the share of the
         view outside (sampled on a grid; metadata). The perspective angles are solved for ``K``
         first: a view planned again with other intrinsics (its crop) gets its own."""
-        augment2d.retilt(self.aug, idx, K[idx], self.res)
-        sub = augment2d.Aug2D(**{k: getattr(self.aug, k)[idx] for k in vars(self.aug)})
-        Kf, Pf = augment2d.apply(K[idx], pose[idx], sub, self.res)
+        # The views' rows once, by take (fancy indexing's rows at half its cost; none is written to).
+        K_idx, pose_idx = K.take(idx, axis=0), pose.take(idx, axis=0)
+        augment2d.retilt(self.aug, idx, K_idx, self.res)
+        sub = augment2d.Aug2D(**{k: getattr(self.aug, k).take(idx, axis=0) for k in vars(self.aug)})
+        Kf, Pf = augment2d.apply(K_idx, pose_idx, sub, self.res)
         with np.errstate(over="ignore"):  # (an overflow is refused by _require_sound_cameras)
             self.K_final[idx] = Kf.astype(np.float32)
             self.pose_final[idx] = Pf.astype(np.float32)
         Hout, Wout = self.res
         grid = _outside_grid(Hout, Wout)
-        Hm = homography(K[idx], pose[idx, :3, :3], Kf, Pf[:, :3, :3])
+        Hm = homography(K_idx, np.ascontiguousarray(pose_idx[:, :3, :3]), Kf, Pf[:, :3, :3])
         self.to_unaugmented[idx] = Hm
         h = Hm @ grid
         with np.errstate(all="ignore"):
             x, y = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
         inside = (h[:, 2] > 0) & (x >= -0.5) & (x < Wout - 0.5) & (y >= -0.5) & (y < Hout - 0.5)
-        self.aug_outside[idx] = 1.0 - inside.mean(axis=1)
+        # (The mean as np.mean makes it, an exact count over the size, without its float64 sum.)
+        self.aug_outside[idx] = 1.0 - inside.sum(axis=1) / inside.shape[1]
 
     # --- rendering ------------------------------------------------------------------------------
     def render_all(self, device) -> dict[str, Any]:
@@ -570,9 +581,12 @@ class _Plan:
         up = device.is_cuda if UPLOAD_FIRST is None else UPLOAD_FIRST
         if len(hs):
             f = self.frame_of[hs]
-            Hm = homography(scene.K[f], scene.pose[f, :3, :3], K32[hs], P32[hs, :3, :3]).astype(np.float32)
-            ratio = scene.K[f, 0, 0].astype(np.float64) / K32[hs, 0, 0]
-            taps = np.clip(np.round(ratio), 1, MAX_TAPS).astype(np.int32)
+            # The views' rows once, by take (fancy indexing's rows at half its cost; none is written to).
+            K_src, K_hs, P_hs = scene.K.take(f, axis=0), K32.take(hs, axis=0), P32.take(hs, axis=0)
+            Hm = homography(K_src, scene.pose.take(f, axis=0)[:, :3, :3], K_hs, P_hs[:, :3, :3]).astype(np.float32)
+            ratio = K_src[:, 0, 0].astype(np.float64) / K_hs[:, 0, 0]
+            # (np.clip and np.round without their wrappers: rint, then the maximum and the minimum.)
+            taps = np.minimum(np.maximum(np.rint(ratio), 1.0), MAX_TAPS).astype(np.int32)
             # resample checks NumPy inputs only, and these may go up as Warp arrays. (The taps are
             # clipped into range; a NaN ratio, the one escape, comes with a NaN homography.)
             if not np.isfinite(Hm).all():
@@ -582,22 +596,23 @@ class _Plan:
             # them), not once per kernel call.
             if up:
                 h_K, h_P, h_f, h_H, h_taps, h_nb, h_slots = kernels.upload_packed(
-                    [(K32[hs], wp.mat33), (P32[hs], wp.mat44), (f, wp.int32), (Hm, wp.mat33), (taps, wp.int32),
+                    [(K_hs, wp.mat33), (P_hs, wp.mat44), (f, wp.int32), (Hm, wp.mat33), (taps, wp.int32),
                      (np.zeros(len(hs), bool), wp.bool), (hs, wp.int32)], device, pack=True)
             else:
-                h_K, h_P = to_warp(K32[hs], wp.mat33, device, "K"), to_warp(P32[hs], wp.mat44, device, "camera_pose")
+                h_K, h_P = to_warp(K_hs, wp.mat33, device, "K"), to_warp(P_hs, wp.mat44, device, "camera_pose")
                 h_f, h_H, h_taps, h_nb = to_warp(f, wp.int32, device, "frame_index"), Hm, taps, False
                 h_slots = self._slots(hs, device)
         if len(ss):
             radius, coarse = self._footprint(ss)
             ranges = self._splat_ranges(ss, radius, coarse)
+            K_ss, P_ss, ref_ss = K32.take(ss, axis=0), P32.take(ss, axis=0), self.to_unaugmented.take(ss, axis=0)
             if up:
                 s_K, s_P, s_nb, s_ref, s_slots = kernels.upload_packed(
-                    [(K32[ss], wp.mat33), (P32[ss], wp.mat44), (np.ones(len(ss), bool), wp.bool),
-                     (self.to_unaugmented[ss], wp.mat33d), (ss, wp.int32)], device, pack=True)
+                    [(K_ss, wp.mat33), (P_ss, wp.mat44), (np.ones(len(ss), bool), wp.bool),
+                     (ref_ss, wp.mat33d), (ss, wp.int32)], device, pack=True)
             else:
-                s_K, s_P = to_warp(K32[ss], wp.mat33, device, "K"), to_warp(P32[ss], wp.mat44, device, "camera_pose")
-                s_nb, s_ref, s_slots = True, self.to_unaugmented[ss], self._slots(ss, device)
+                s_K, s_P = to_warp(K_ss, wp.mat33, device, "K"), to_warp(P_ss, wp.mat44, device, "camera_pose")
+                s_nb, s_ref, s_slots = True, ref_ss, self._slots(ss, device)
             _, splat_depth, _, index = kernels.splat(
                 scene.d_points, scene.d_colors, s_K, s_P, Hout, Wout, radius=radius,
                 point_ranges=ranges, return_index=True, device=device,
@@ -645,9 +660,8 @@ class _Plan:
                 out["masked"][idx] = 0
             else:
                 # Masked pixels are the valid ones that disagreed; what remains all agrees.
-                post = np.stack([st[:, 1], st[:, 1], st[:, 3]], axis=1)
-                out["stats"][idx] = post
-                out["masked"][idx] = (st[:, 0] - post[:, 0]).astype(np.int64)
+                out["stats"][idx] = st[:, [1, 1, 3]]
+                out["masked"][idx] = (st[:, 0] - st[:, 1]).astype(np.int64)
 
     @staticmethod
     def _slots(idx: np.ndarray, device) -> Any:
@@ -672,12 +686,17 @@ class _Plan:
         if not (CULL_SPLAT and scene.device.is_cpu):
             # Whole frames, one range each. On CUDA the splat is ~5 % of the device time, and the
             # bands' host work (~0.4 ms a batch) would cost more than the points they save.
-            full = np.where(coarse[:, None, None], scene.coarse_range[None], scene.point_range[None])  # [S, N, 2]
-            rows = np.arange(S)
             if not union.any():
-                return np.ascontiguousarray(full[rows, own][:, None, :], dtype=np.int32)
-            ranges = full.copy()
+                # (Each view's own frame only: the where of the frames' ranges it picks.)
+                own_range = np.where(coarse[:, None], scene.coarse_range.take(own, axis=0),
+                                     scene.point_range.take(own, axis=0))  # [S, 2]
+                return np.ascontiguousarray(own_range[:, None, :], dtype=np.int32)
+            full = np.where(coarse[:, None, None], scene.coarse_range[None], scene.point_range[None])  # [S, N, 2]
             alone = ~union
+            if not alone.any():  # (every view splats the union cloud: Clips-to-Clips)
+                return np.ascontiguousarray(full, dtype=np.int32)
+            rows = np.arange(S)
+            ranges = full.copy()
             ranges[alone, :, 1] = ranges[alone, :, 0]  # empty ranges (start, start) ...
             ranges[rows[alone], own[alone]] = full[rows[alone], own[alone]]  # ... but their own frame
             return np.ascontiguousarray(ranges, dtype=np.int32)
@@ -749,30 +768,60 @@ class _Plan:
         closes gaps of up to two pixels (from the neighbours' surfaces), so the half-resolution
         cloud is used when ``2 m <= 2`` and the radius grows only past that.
         """
-        P = self.pose_final[ss].astype(np.float64)
-        Tinv = invert_pose(P)
-        X = self.s_pts[ss]
-        Xc = np.matmul(X, np.swapaxes(Tinv[:, :3, :3], 1, 2)) + Tinv[:, None, :3, 3]
-        z_view = Xc[..., 2]
-        ok = self.s_valid[ss] & (z_view > 1e-6)
-        f_view = self.K_final[ss, 0, 0].astype(np.float64)[:, None]
-        f_src = self.K_src[ss, 0, 0][:, None]
-        mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth[ss], 1.0))
-        n = self.s_nrm[ss].astype(np.float64)
-        has_n = np.sum(n * n, -1) > 0.5
+        # (take, not fancy indexing: the same rows, at half its cost on a batch's few views.)
+        P = self.pose_final.take(ss, axis=0).astype(np.float64)
+        X = self.s_pts.take(ss, axis=0)
+        # View depths: the z column of X R - R^T t, the world-to-camera map of invert_pose (its
+        # einsum's sum in its order, of the one row used; the same matmul, whole: BLAS's sums).
+        R, t = P[:, :3, :3], P[:, :3, 3]
+        tz = -((R[:, 0, 2:3] * t[:, 0:1] + R[:, 1, 2:3] * t[:, 1:2]) + R[:, 2, 2:3] * t[:, 2:3])
+        Rt = np.ascontiguousarray(np.swapaxes(R, 1, 2))
+        z_view = np.matmul(X, np.swapaxes(Rt, 1, 2))[..., 2] + tz
+        ok = self.s_valid.take(ss, axis=0) & (z_view > 1e-6)
+        f_view = self.K_final[:, 0, 0].take(ss).astype(np.float64)[:, None]
+        f_src = self.K_src[:, 0, 0].take(ss)[:, None]
+        mag = (f_view / np.where(ok, z_view, 1.0)) / (f_src / np.where(ok, self.s_depth.take(ss, axis=0), 1.0))
+        # Coordinates first ([3, S, N]): a sum over xyz is then two additions of contiguous rows, in
+        # np.sum's order (a reduction over an axis of three, or a broadcast along it, costs an inner
+        # loop call per sample); norms as np.linalg.norm computes them.
+        Xt = np.ascontiguousarray(X.transpose(2, 0, 1))
+        n = np.ascontiguousarray(self.s_nrm.take(ss, axis=0).transpose(2, 0, 1), dtype=np.float64)
+        nn = n * n
+        has_n = (nn[0] + nn[1]) + nn[2] > 0.5
 
         def cos_to(centre):
-            d = X - centre[:, None, :]
-            return np.abs(np.sum(n * d, -1)) / np.maximum(np.linalg.norm(d, axis=-1), 1e-12)
+            d = Xt - centre.T[:, :, None]
+            nd = n * d
+            dd = d * d
+            return np.abs((nd[0] + nd[1]) + nd[2]) / np.maximum(np.sqrt((dd[0] + dd[1]) + dd[2]), 1e-12)
 
-        cos_s = cos_to(self.pose_src[ss, :3, 3])
-        cos_v = cos_to(P[:, :3, 3])
-        mag = mag * np.where(has_n, np.clip(cos_v / np.maximum(cos_s, 0.05), 1.0, 8.0), 1.0)
-        m = masked_quantile(mag, ok, 0.9)
-        m = np.where(np.isfinite(m), m, 1.0)
-        coarse = 2.0 * m <= 2.0
-        spacing = np.where(coarse, 2.0 * m, m)
-        radius = np.clip(np.ceil(np.maximum(spacing - 2.0, 0.0) / 2.0), 0, MAX_AUTO_RADIUS).astype(np.int32)
+        cos_s = cos_to(self.pose_src[:, :3, 3].take(ss, axis=0))
+        cos_v = cos_to(t)
+        # (np.clip's own order: the maximum, then the minimum; NaN stays NaN.)
+        mag = mag * np.where(has_n, np.minimum(np.maximum(cos_v / np.maximum(cos_s, 0.05), 1.0), 8.0), 1.0)
+        # Each view's 90th percentile m as masked_quantile(mag, ok, 0.9) interpolates it (a sort with
+        # the masked samples pushed to the end, then the row's own valid count), and the radius from
+        # it, per view in Python: on a batch's few views, NumPy's per-call overhead was most of the cost.
+        srt = np.where(ok, mag, np.inf)
+        srt.sort(axis=-1)
+        radius_l, coarse_l = [], []
+        for i, cnt in enumerate(ok.sum(axis=-1).tolist()):
+            m = 1.0  # (no valid sample: masked_quantile's NaN, not finite)
+            if cnt:
+                last = cnt - 1
+                pos = 0.9 * last
+                lo = math.floor(pos)
+                a = float(srt[i, lo])
+                if pos != lo:
+                    a = a + (pos - lo) * (float(srt[i, min(lo + 1, last)]) - a)
+                if math.isfinite(a):
+                    m = a
+            m2 = 2.0 * m
+            coarse_l.append(m2 <= 2.0)
+            spacing = m2 if m2 <= 2.0 else m
+            radius_l.append(min(math.ceil(max(spacing - 2.0, 0.0) / 2.0), MAX_AUTO_RADIUS))
+        coarse = np.array(coarse_l, dtype=bool)
+        radius = np.array(radius_l, dtype=np.int32)
         if self.params.splat_radius is not None:
             radius = np.full(len(ss), self.params.splat_radius, np.int32)
         return radius, coarse
@@ -783,84 +832,92 @@ class _Plan:
         self._settle(out)
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
-        V = self.V
+        # Each view's K and pose its own rows of one copy (pose_out is made afresh), not the plan's.
+        K_out = self.K_final.copy()
         pose_out = self.pose_out
         # Convert every per-view array to Python lists once: a loop of float() calls per field
-        # and view costs more than the rest of the host work on large batches.
-        L = {
-            "index": self.m_of.tolist(), "box": self.boxes.tolist(),
-            "frame": np.where(np.array([s.own_frame for s in self.specs])[self.clip_of], 0, self.frame_of).tolist(),
-            "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(), "iou_range": self.iou_range.tolist(),
-            "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(), "fixed": self.fixed.tolist(),
-            "dolly": self.dolly.tolist(), "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(),
-            "axis": self.rot_axis.tolist(), "centroid": self.scene.point_to_world(self.centroid, self.frame_of).tolist(),
-            "front": np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
-            "img": np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
-            "splat": self.splat.tolist(), "holes": np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
-            "motion_holes": np.where(np.isfinite(self.motion_holes), self.motion_holes, -1.0).tolist(),
-            "outside": self.aug_outside.tolist(), "n_valid": out["stats"][:, 0].astype(np.int64).tolist(),
-            "n_agree": out["stats"][:, 1].astype(np.int64).tolist(), "worst": out["stats"][:, 2].tolist(),
-            "masked": out["masked"].tolist(), "clip": self.clip_of.tolist(),
-        }
-        for v in range(V):
-            n_valid = L["n_valid"][v]
-            splat = L["splat"][v]
+        # and view costs more than the rest of the host work on large batches. (Each view's fields
+        # then come zipped: names, not two subscripts each.)
+        stats = out["stats"]
+        columns = (
+            self.clip_of.tolist(), self.m_of.tolist(),
+            np.where(np.array([s.own_frame for s in self.specs])[self.clip_of], 0, self.frame_of).tolist(),
+            self.boxes.tolist(), self.iou.tolist(), self.iou_ref.tolist(), self.iou_range.tolist(),
+            self.iou_ok.tolist(), self.valid_fraction.tolist(), self.fixed.tolist(), self.calib_note.tolist(),
+            self.dolly.tolist(), self.rotated.tolist(), self.rot_angle.tolist(), self.rot_axis.tolist(),
+            self.scene.point_to_world(self.centroid, self.frame_of).tolist(), self.rot_status.tolist(),
+            np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
+            np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
+            self.splat.tolist(), np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
+            np.where(np.isfinite(self.motion_holes), self.motion_holes, -1.0).tolist(),
+            self.aug_outside.tolist(), stats[:, 0].astype(np.int64).tolist(),
+            stats[:, 1].astype(np.int64).tolist(), stats[:, 2].tolist(), out["masked"].tolist(),
+        )
+        for v, (clip, index, frame, box, iou, iou_ref, iou_range, iou_ok, vf, fixed, calib_note, dolly, rotated, angle,
+                axis, centroid, rot_status, front, img, splat, holes, motion_holes, outside, n_valid, n_agree, worst,
+                masked) in enumerate(zip(*columns)):
             meta = {
-                "index": L["index"][v],
-                "source_frame": L["frame"][v],
-                "box": L["box"][v],
-                "iou": L["iou"][v],
-                "iou_ref": L["iou_ref"][v],
-                "iou_range": L["iou_range"][v],
-                "iou_in_schedule": L["iou_ok"][v],
-                "box_valid_fraction": L["vf"][v],
-                "calibration": "fixed" if L["fixed"][v] else "varying",
-                "calibration_note": self.calib_note[v],
-                "dolly": L["dolly"][v] if L["fixed"][v] else None,
+                "index": index,
+                "source_frame": frame,
+                "box": box,
+                "iou": iou,
+                "iou_ref": iou_ref,
+                "iou_range": iou_range,
+                "iou_in_schedule": iou_ok,
+                "box_valid_fraction": vf,
+                "calibration": "fixed" if fixed else "varying",
+                "calibration_note": calib_note,
+                "dolly": dolly if fixed else None,
                 "rotation": None
-                if not L["rotated"][v]
-                else {"angle_deg": L["angle"][v], "axis": L["axis"][v], "centroid": L["centroid"][v]},
-                "rotation_status": str(self.rot_status[v]),
-                "front_cov": None if L["front"][v] < 0 else L["front"][v],
-                "img_cov": None if L["img"][v] < 0 else L["img"][v],
+                if not rotated
+                else {"angle_deg": angle, "axis": axis, "centroid": centroid},
+                "rotation_status": str(rot_status),
+                "front_cov": None if front < 0 else front,
+                "img_cov": None if img < 0 else img,
                 "render": "splat" if splat else "homography",
-                "hole_fraction": L["holes"][v] if splat and L["holes"][v] >= 0 else None,
-                "motion_hole_fraction": L["motion_holes"][v] if splat and L["motion_holes"][v] >= 0 else None,
-                "outside_fraction_2d": L["outside"][v],
+                "hole_fraction": holes if splat and holes >= 0 else None,
+                "motion_hole_fraction": motion_holes if splat and motion_holes >= 0 else None,
+                "outside_fraction_2d": outside,
                 "augment_2d": self.aug.meta(v),
                 "agreement": {
                     "mode": "sampled" if splat else "exact",
                     "rel_tol": EXACT_TOL,
                     "valid_pixels": n_valid,
-                    "agree_fraction": 1.0 if n_valid == 0 else L["n_agree"][v] / n_valid,
-                    "max_rel_err": L["worst"][v],
-                    "masked_pixels": L["masked"][v],
+                    "agree_fraction": 1.0 if n_valid == 0 else n_agree / n_valid,
+                    "max_rel_err": worst,
+                    "masked_pixels": masked,
                 },
             }
-            clips[L["clip"][v]].views.append(
+            clips[clip].views.append(
                 View(
                     rgb=out["rgb"][v],
                     depth=out["depth"][v],
                     valid=out["valid"][v],
-                    K=self.K_final[v].copy(),
-                    camera_pose=pose_out[v].copy(),
+                    K=K_out[v],
+                    camera_pose=pose_out[v],
                     meta=meta,
                 )
             )
         # Views of a clip are consecutive in the batch: their stacks are slices, no copy.
+        offsets = self.offsets.tolist()
         for c in range(len(self.specs)):
-            s0, s1 = int(self.offsets[c]), int(self.offsets[c + 1])
+            s0, s1 = offsets[c], offsets[c + 1]
             if len(clips[c].views):
                 clips[c]._blocks = {"rgb": out["rgb"][s0:s1], "depth": out["depth"][s0:s1], "valid": out["valid"][s0:s1]}
                 clips[c]._block_views = [(v.rgb, v.depth, v.valid) for v in clips[c].views]
+        list_params = [k for k, v in params_json.items() if isinstance(v, list)]
+        device = str(self.scene.device)
         for c, spec in enumerate(self.specs):
+            # Each clip its own copy (values are scalars or lists of scalars).
+            params_c = params_json.copy()
+            for k in list_params:
+                params_c[k] = params_c[k][:]
             clips[c].meta.update(
                 {
                     "seed": spec.seed,
-                    # Each clip its own copy (values are scalars or lists of scalars).
-                    "params": {k: v[:] if isinstance(v, list) else v for k, v in params_json.items()},
+                    "params": params_c,
                     "version": __version__,
-                    "device": str(self.scene.device),
+                    "device": device,
                     "num_source_frames": self.scene.num_frames,
                     "source_size": [self.scene.height, self.scene.width],
                     **spec.meta,

@@ -413,7 +413,7 @@ def test_a_view_that_falls_back_to_its_crop_keeps_the_perspective_bound(aug, mon
 
 @pytest.mark.parametrize("case", ["image_to_clips", "clips_to_clips"])
 def test_rotation_candidates_scored_on_host_equal_the_kernel(device, monkeypatch, case):
-    """A batch's rotation candidates are scored on the host (HOST_COVERAGE_PAIRS) with the coverage
+    """A batch's rotation candidates are scored on the host (HOST_COVERAGE) with the coverage
     kernel's scores exactly, so the clips equal those of the kernel path; and planning then makes
     no launch at all on the device (its only wait for the GPU is gone)."""
     import warp as wp
@@ -426,9 +426,9 @@ def test_rotation_candidates_scored_on_host_equal_the_kernel(device, monkeypatch
     scene = aug.scene(frames[0] if case == "image_to_clips" else frames)
     make = aug.image_to_clips if case == "image_to_clips" else aug.clips_to_clips_many
     seeds = list(range(6))
-    monkeypatch.setattr(pl, "HOST_COVERAGE_PAIRS", 0)
+    monkeypatch.setattr(pl, "HOST_COVERAGE", False)
     want = _all_arrays_and_meta(make(scene, params, seeds))
-    monkeypatch.setattr(pl, "HOST_COVERAGE_PAIRS", 1 << 18)
+    monkeypatch.setattr(pl, "HOST_COVERAGE", True)
     launches = []
     launch, build = wp.launch, pl._Plan.build.__func__
 
