@@ -249,13 +249,32 @@ def coverage(
 def coverage_pairs(points: np.ndarray, normals: np.ndarray, K: np.ndarray, camera_pose: np.ndarray,
                    start: np.ndarray, lengths: np.ndarray, height: int, width: int,
                    theta_valid_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`coverage` on the host, the twin's body: float32 arrays as :func:`coverage` takes them;
-    candidate c scores points ``start[c] : start[c] + lengths[c]`` (int64, inside the cloud).
+    """:func:`coverage` on the host, the twin's body, vectorised over (candidate, point) pairs.
 
-    No checks: for callers whose inputs are sound by construction. The pipeline scores its
-    rotation candidates here (a batch's few thousand pairs: cheaper than a device round trip, whose
-    wait is, with several processes on one GPU, also a wait for this one's time slice; and checking
-    a hundred candidate cameras costs more than scoring them)."""
+    No shape, range or camera checks: for callers whose inputs are sound by construction. The
+    pipeline scores its rotation candidates here (a batch's few thousand pairs: cheaper than a
+    device round trip, whose wait is, with several processes on one GPU, also a wait for this one's
+    time slice; and checking a hundred candidate cameras costs more than scoring them). Memory
+    grows with candidates x the longest range (~90 bytes a pair).
+
+    Convention: as :func:`coverage`.
+
+    Args:
+        points: [P, 3] float32 world-frame positions.
+        normals: [P, 3] float32 normals (any length; zero = invalid).
+        K: [C, 3, 3] float32 intrinsics of each candidate.
+        camera_pose: [C, 4, 4] float32 camera-to-world poses.
+        start, lengths: [C] int64: candidate c scores points ``start[c] : start[c] + lengths[c]``
+            (inside the cloud).
+        height, width: image size of the candidates.
+        theta_valid_deg: angle threshold in degrees, in [0, 180].
+
+    Returns:
+        ``(front_cov [C], img_cov [C])`` float32, equal to :func:`coverage`'s.
+
+    Raises:
+        ValueError: theta outside [0, 180].
+    """
     f32 = np.float32
     cos_valid = _check_theta(theta_valid_deg)
     num_cands = len(K)

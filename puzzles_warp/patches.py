@@ -61,6 +61,7 @@ _SCHEDULES: dict[tuple, np.ndarray] = {}
 def iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
     """Scheduled IoU range ``[M, 2]`` per view (row 0 unused: view 0 has no earlier box)."""
     # Built once per (ranges, views) and copied out: its loop costs ~60 us (dev box), a copy ~1.
+    # (type(num_views) in the key: a float 8.0 must not hit the entry of 8, and raise as before.)
     key = (params.iou_first, params.iou_last, num_views, type(num_views))
     try:
         out = _SCHEDULES.get(key)

@@ -3,8 +3,9 @@
 Every clip is planned on the host with vectorised NumPy over all views of all clips of a call
 (boxes, calibration, rotation candidates, 2D augmentation), then rendered with a fixed number of
 batched kernel launches for the whole call: every rotation candidate is scored at once (on the host
-for a batch's few thousand pairs, else by one coverage launch), one resample launch makes every view that shares its source's camera centre (exact), one splat
-launch (plus surface resolution and agreement) renders every view from another centre.
+for a batch's few thousand pairs, else by one coverage launch), one resample launch makes every
+view that shares its source's camera centre (exact), one splat launch (plus surface resolution and
+agreement) renders every view from another centre.
 
 Convention:
     OpenCV pinhole; pixel ``(u, v)`` centred at ``(u, v)``; poses camera-to-world; depth z, 0 =
@@ -44,11 +45,12 @@ CULL_SPLAT = True
 """On the CPU, splat each rendered view's frames only over the rows that can reach it
 (:meth:`_Plan._row_bands`); switching it off changes no output (a test pins that), only the work."""
 HOST_COVERAGE_PAIRS = 12_000
-"""On CUDA, rotation candidates are scored on the host (:func:`~puzzles_warp.kernels.coverage_pairs`,
-the coverage kernel's scores exactly) while candidates x their longest sample set stays within this,
-beyond it by the coverage kernel (on the CPU device always on the host: never slower there). Either
-way the clips are the same. Measured planning on an H100 host, ms a batch of 1 / 2 / 5 clips (about
-4.6k / 9.2k / 22k pairs): host 3.41 / 5.55 / 10.16 against kernel 4.34 / 5.98 / 9.70."""
+"""Rotation candidates are scored on the host (:func:`~puzzles_warp.kernels.coverage_pairs`, the
+coverage kernel's scores exactly) while candidates x their longest sample set stays within this,
+beyond it by the coverage kernel on the scene's device (the host path's time and memory, ~90 bytes
+a pair, grow with the pairs). Either way the clips are the same. Measured planning on an H100 host,
+ms a batch of 1 / 2 / 5 clips (about 4.6k / 9.2k / 22k pairs): host 3.41 / 5.55 / 10.16 against
+kernel 4.34 / 5.98 / 9.70; on the dev box's CPU device the two break even near 30k pairs."""
 HOST_COVERAGE: bool | None = None
 """Score the rotation candidates on the host (True), by the kernel (False), or as above (None)."""
 UPLOAD_FIRST: bool | None = None
@@ -459,11 +461,12 @@ class _Plan:
         Pc = cand.reshape(-1, 4, 4).astype(np.float32)
         on_host = HOST_COVERAGE
         if on_host is None:
-            on_host = self.scene.device.is_cpu or len(Kc) * int(cnt.max()) <= HOST_COVERAGE_PAIRS
+            on_host = len(Kc) * int(cnt.max()) <= HOST_COVERAGE_PAIRS
         if on_host:
             # A batch's few thousand (candidate, sample) pairs score on the host, exactly as the
             # kernel scores them: a device round trip would be the planning's one wait for the GPU.
-            # (Cameras derived from the validated base cameras: no boundary checks.)
+            # (Cameras derived from the validated base cameras: no boundary checks. A candidate that
+            # came out non-finite would score 0 here, where the kernel's check would refuse it.)
             front, img = kernels.coverage_pairs(pts, nrm, Kc, Pc, np.repeat(starts, C), np.repeat(cnt, C), self.res[0],
                                                 self.res[1], params.theta_valid_deg)
         else:
@@ -504,7 +507,7 @@ class _Plan:
             self.pose_final[idx] = Pf.astype(np.float32)
         Hout, Wout = self.res
         grid = _outside_grid(Hout, Wout)
-        Hm = homography(K_idx, np.ascontiguousarray(pose_idx[:, :3, :3]), Kf, Pf[:, :3, :3])
+        Hm = homography(K_idx, pose_idx[:, :3, :3], Kf, Pf[:, :3, :3])
         self.to_unaugmented[idx] = Hm
         h = Hm @ grid
         with np.errstate(all="ignore"):

@@ -8,6 +8,8 @@ generator objects.
 
 from __future__ import annotations
 
+import operator
+
 import numpy as np
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -81,6 +83,7 @@ def _stream_consts(streams, ndim: int) -> np.ndarray:
 
 def _counter_consts(n: int) -> np.ndarray:
     """``(arange(n) + 1) * golden`` (uint64, wrapping)."""
+    n = operator.index(n)  # (a 0-d array too, as np.arange takes it; a hashable key)
     c = _COUNTER_CONSTS.get(n)
     if c is None:
         c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN

@@ -111,7 +111,8 @@ class ClipResult:
     (pipeline worker processes, :class:`~puzzles_warp.server.arena.BodyArena`)."""
     link_s: float | None = None
     """With pipeline workers: the job's round trip from the HTTP process, less the worker's queue,
-    compute and encode times (the links both ways, the worker's event loop, the copy thread)."""
+    compute and encode times of this clip: the links both ways, the worker's event loop, the copy
+    thread, and the encoding (and copies) of the clips answered before it in its batch."""
     copy_done: Any = None
     """A ``concurrent.futures.Future`` while another thread still copies the body's arrays into
     ``body_span`` (the span is read, or freed, only once it is done)."""

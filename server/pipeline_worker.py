@@ -46,10 +46,6 @@ UNCLAIMED_S = 10.0
 """A body not picked up by its job this long after it was written is removed (its job was cancelled)."""
 ARENA_FULL_WARN_S = 60.0
 """At most one warning this often that the arena had no room (bodies then go to files)."""
-OFFLOAD_COPIES = True
-"""Copy a body's images into its arena span on a copy thread, not on the worker thread: the copy
-(2.8 MB a clip of 8 views of 224x224) runs without the GIL, beside the next batch's planning, and
-the job is answered once it is done. (Its time is then not in ``encode_s``.)"""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -171,7 +167,7 @@ class PipelineWorker:
         server.close()
         reporter.cancel()
         await self.executor.close(self.settings.drain_timeout_s)
-        self._copier.shutdown(wait=True)
+        await asyncio.to_thread(self._copier.shutdown, wait=True)
         # (the arena stays mapped until the process exits: HTTP processes may still copy from it)
         unlink_quietly(path)
         self.metrics.refresh()
@@ -445,8 +441,9 @@ class PipelineWorker:
             result.copy_done = self._copier.submit(_copy_arrays, pairs)
 
         try:
+            # (With the copy thread, a body's 2.8 MB of images are not in encode_s.)
             body = encode_body(result.clip, result.sources, enc, alloc=alloc,
-                               copy=copy if OFFLOAD_COPIES else None)
+                               copy=copy if self.settings.body_copy_thread else None)
         except _NoRoom:
             now = time.monotonic()
             if now - self._arena_full_warned >= ARENA_FULL_WARN_S:

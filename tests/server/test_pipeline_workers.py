@@ -484,7 +484,7 @@ def test_a_pipeline_worker_stuck_in_a_batch_is_killed_and_its_jobs_answered_503_
 
 
 def test_a_body_copied_on_the_copy_thread_is_answered_or_freed_only_after_the_copy():
-    """The copy thread fills a body's arrays (OFFLOAD_COPIES): its job waits for it, and a job that
+    """The copy thread fills a body's arrays (--body-copy-thread): its job waits for it, and a job that
     goes away meanwhile (or whose copy fails) frees its span only once the copy stopped writing."""
     import asyncio
     import threading
@@ -545,5 +545,37 @@ def test_a_body_copied_on_the_copy_thread_is_answered_or_freed_only_after_the_co
         asyncio.run(go())
     finally:
         gate.set()
+        worker._copier.shutdown(wait=True)
+        worker.arena.close()
+
+
+@pytest.mark.parametrize("copy_thread", [True, False])
+def test_a_body_built_in_the_arena_is_the_clip_whichever_thread_copies_its_images(copy_thread):
+    """_write_span with --body-copy-thread and --no-body-copy-thread: once its copy is done (at once
+    without the thread), the span holds exactly codec.encode_clip's bytes."""
+    from types import SimpleNamespace
+
+    from puzzles_warp.server.arena import BodyArena
+    from puzzles_warp.server.encoding import ClipEncoding
+    from puzzles_warp.server.executor import ClipResult
+    from puzzles_warp.server.pipeline_worker import PipelineWorker
+
+    aug = Augmentor("cpu")
+    clip = aug.image_to_clip(sample_frames(1, 60, 80, seed=3)[0], ClipParams(num_views=3, resolution=(64, 96)), seed=5)
+    want = codec.encode_clip(clip)
+    worker = object.__new__(PipelineWorker)  # (only what _write_span uses)
+    worker.arena = BodyArena(4 << 20)
+    worker._copier = ThreadPoolExecutor(1)
+    worker.settings = Settings(body_copy_thread=copy_thread)
+    worker.metrics = SimpleNamespace(arena_bodies=SimpleNamespace(inc=lambda: None))
+    try:
+        r = ClipResult(clip=clip, sources=[], queue_wait_s=0.0, compute_s=0.0, batch_size=1)
+        assert worker._write_span(r, ClipEncoding())
+        assert (r.copy_done is not None) == copy_thread  # (64x96x3 rgb: over the 64 KiB of a deferred copy)
+        if r.copy_done is not None:
+            r.copy_done.result(timeout=10)
+        off, _, nbytes = r.body_span
+        assert bytes(worker.arena.map[off:off + nbytes]) == want
+    finally:
         worker._copier.shutdown(wait=True)
         worker.arena.close()
