@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import rng
-from .camera import rodrigues
+from .camera import Z_AXIS, readonly, rodrigues
 from .params import ClipParams
 
 
@@ -209,22 +209,16 @@ def _corner_displacement_of(K: np.ndarray, axis: np.ndarray, terms: tuple, out_h
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    """``a``, made read-only (module constants and per-size caches are shared by every call)."""
-    a.flags.writeable = False
-    return a
-
-
 _CORNER_U = np.array([0.0, 1.0, 0.0, 1.0])  # (corner + 0.5) / size of the four image corners
 _CORNER_V = np.array([0.0, 0.0, 1.0, 1.0])
-_TILT_GRID_TERMS = tuple(_frozen(a) for a in _tilt_terms(_TILT_GRID[None]))
+_TILT_GRID_TERMS = tuple(readonly(a) for a in _tilt_terms(_TILT_GRID[None]))
 
 
 @functools.lru_cache(maxsize=64)
 def _corner_centres(Hout: int, Wout: int) -> tuple[np.ndarray, np.ndarray]:
     """The four corners' pixel centres ``(u [4, 1, 1], v [4, 1, 1])`` of an output size (built once a
     size, read-only)."""
-    return (_frozen((_CORNER_U * Wout - 0.5)[:, None, None]), _frozen((_CORNER_V * Hout - 0.5)[:, None, None]))
+    return (readonly((_CORNER_U * Wout - 0.5)[:, None, None]), readonly((_CORNER_V * Hout - 0.5)[:, None, None]))
 
 
 def _affine_intrinsics(K: np.ndarray, roll_deg: np.ndarray, scale: np.ndarray, shift: np.ndarray,
@@ -233,13 +227,10 @@ def _affine_intrinsics(K: np.ndarray, roll_deg: np.ndarray, scale: np.ndarray, s
     return _affine_with_roll(K, _rolls(roll_deg), scale, shift, out_hw)
 
 
-_Z_AXIS = _frozen(np.array([0.0, 0.0, 1.0]))
-
-
 def _rolls(roll_deg: np.ndarray) -> np.ndarray:
     """Rotations ``[V, 3, 3]`` about the optical axis by ``roll_deg [V]``: ``rodrigues`` of the z axis
     given once (it broadcasts against the angles: the same matrices as from ``V`` copies of it)."""
-    return rodrigues(_Z_AXIS, np.radians(roll_deg))
+    return rodrigues(Z_AXIS, np.radians(roll_deg))
 
 
 def _centre(out_hw: tuple[int, int]) -> np.ndarray:
@@ -249,7 +240,7 @@ def _centre(out_hw: tuple[int, int]) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _centre_of(Hout: int, Wout: int) -> np.ndarray:
-    return _frozen(np.array([(Wout - 1) / 2, (Hout - 1) / 2]))
+    return readonly(np.array([(Wout - 1) / 2, (Hout - 1) / 2]))
 
 
 def _affine_with_roll(K: np.ndarray, Rz: np.ndarray, scale: np.ndarray, shift: np.ndarray,

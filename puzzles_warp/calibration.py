@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import make_pose, masked_median, pixel_rays, rotation_between
+from .camera import Z_AXIS, make_pose, masked_median, pixel_rays, rotation_between
 from .params import ClipParams
 
 MIN_POSE_POINTS = 6
 """Fewest valid patch samples for a fixed-intrinsics pose or a rotation (median depth, centroid)."""
-
-_Z_AXIS = np.array([0.0, 0.0, 1.0])
-_Z_AXIS.flags.writeable = False
 
 
 def focal_scale(params: ClipParams, ref_box_width: np.ndarray) -> np.ndarray:
@@ -89,7 +86,7 @@ def fixed_pose(
     vc = 0.5 * (boxes[:, 1] + boxes[:, 3])
     centre_ray = pixel_rays(K_src, uc, vc)
     # (The optical axis given once: rotation_between broadcasts it against the rays.)
-    R_face = rotation_between(_Z_AXIS, centre_ray)
+    R_face = rotation_between(Z_AXIS, centre_ray)
     axis_cam = R_face[:, :, 2]  # new optical axis in the source camera frame
     X = sample_rays * sample_depth[..., None]
     along = np.matmul(X, axis_cam[:, :, None])[..., 0]

@@ -111,15 +111,18 @@ def project(points: np.ndarray, K: np.ndarray, pose: np.ndarray | None = None) -
     return np.stack([u, v], axis=-1), z
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def readonly(a: np.ndarray) -> np.ndarray:
+    """``a``, made read-only: module constants and per-size caches are shared by every call."""
     a.flags.writeable = False
     return a
 
 
-_EYE3 = _frozen(np.eye(3))
-_ONE = _frozen(np.array(1.0))
+Z_AXIS = readonly(np.array([0.0, 0.0, 1.0]))
+"""The optical axis (read-only): rotation_between and rodrigues broadcast it against many views."""
+_EYE3 = readonly(np.eye(3))
+_ONE = readonly(np.array(1.0))
 # The entries of skew(n) = [[0, -nz, ny], [nz, 0, -nx], [-ny, nx, 0]] as indices into (n, -n, 0).
-_SKEW_IDX = _frozen(np.array([6, 5, 1, 2, 6, 3, 4, 0, 6]))
+_SKEW_IDX = readonly(np.array([6, 5, 1, 2, 6, 3, 4, 0, 6]))
 
 
 def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -135,8 +138,8 @@ def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 # Cyclic index shifts: cross(a, b)[k] = a[k + 1] b[k + 2] - a[k + 2] b[k + 1].
-_NEXT1 = _frozen(np.array([1, 2, 0]))
-_NEXT2 = _frozen(np.array([2, 0, 1]))
+_NEXT1 = readonly(np.array([1, 2, 0]))
+_NEXT2 = readonly(np.array([2, 0, 1]))
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -16,9 +16,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
+
 import numpy as np
 
 from . import rng
+from .camera import readonly
 from .kernels.boxes import box_iou_reference as iou
 from .kernels.boxes import box_valid_fraction_reference as box_valid_fraction
 from .kernels.boxes import choose_boxes, choose_boxes_reference
@@ -55,34 +58,22 @@ def valid_sat(valid: np.ndarray) -> np.ndarray:
     return sat
 
 
-_SCHEDULES: dict[tuple, np.ndarray] = {}
-
-
 def iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
     """Scheduled IoU range ``[M, 2]`` per view (row 0 unused: view 0 has no earlier box)."""
     # Built once per (ranges, views) and copied out: its loop costs ~60 us (dev box), a copy ~1.
-    # (type(num_views) in the key: a float 8.0 must not hit the entry of 8, and raise as before.)
-    key = (params.iou_first, params.iou_last, num_views, type(num_views))
-    try:
-        out = _SCHEDULES.get(key)
-    except TypeError:  # (unhashable ranges: no cache)
-        return _iou_schedule(params, num_views)
-    if out is None:
-        out = _iou_schedule(params, num_views)
-        if len(_SCHEDULES) < 256:
-            _SCHEDULES[key] = out
-    return out.copy()
+    return _iou_schedule(tuple(params.iou_first), tuple(params.iou_last), num_views).copy()
 
 
-def _iou_schedule(params: ClipParams, num_views: int) -> np.ndarray:
+@functools.lru_cache(maxsize=256, typed=True)  # (typed: a float 8.0 still raises, not hits 8's entry)
+def _iou_schedule(first: tuple, last: tuple, num_views: int) -> np.ndarray:
     out = np.zeros((num_views, 2))
-    lo = np.array(params.iou_first, dtype=np.float64)
-    hi = np.array(params.iou_last, dtype=np.float64)
+    lo = np.array(first, dtype=np.float64)
+    hi = np.array(last, dtype=np.float64)
     for m in range(1, num_views):
         t = 0.0 if num_views <= 2 else (m - 1) / (num_views - 2)
         out[m] = (1 - t) * lo + t * hi
     out[0] = (1.0, 1.0)
-    return out
+    return readonly(out)
 
 
 def sample_boxes(

@@ -16,7 +16,6 @@ Convention:
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -26,7 +25,7 @@ import warp as wp
 from . import augment2d, calibration, kernels, motion, rng
 from ._version import __version__
 from .batch import ClipBatch
-from .camera import crop_intrinsics, homography, pixel_rays
+from .camera import crop_intrinsics, homography, invert_pose, masked_quantile, pixel_rays
 from .errors import InputError
 from .kernels._common import to_warp
 from .keyframes import select_keyframes, split_views, subsample_keys
@@ -774,12 +773,8 @@ class _Plan:
         # (take, not fancy indexing: the same rows, at half its cost on a batch's few views.)
         P = self.pose_final.take(ss, axis=0).astype(np.float64)
         X = self.s_pts.take(ss, axis=0)
-        # View depths: the z column of X R - R^T t, the world-to-camera map of invert_pose (its
-        # einsum's sum in its order, of the one row used; the same matmul, whole: BLAS's sums).
-        R, t = P[:, :3, :3], P[:, :3, 3]
-        tz = -((R[:, 0, 2:3] * t[:, 0:1] + R[:, 1, 2:3] * t[:, 1:2]) + R[:, 2, 2:3] * t[:, 2:3])
-        Rt = np.ascontiguousarray(np.swapaxes(R, 1, 2))
-        z_view = np.matmul(X, np.swapaxes(Rt, 1, 2))[..., 2] + tz
+        Tinv = invert_pose(P)
+        z_view = (np.matmul(X, np.swapaxes(Tinv[:, :3, :3], 1, 2)) + Tinv[:, None, :3, 3])[..., 2]
         ok = self.s_valid.take(ss, axis=0) & (z_view > 1e-6)
         f_view = self.K_final[:, 0, 0].take(ss).astype(np.float64)[:, None]
         f_src = self.K_src[:, 0, 0].take(ss)[:, None]
@@ -799,32 +794,14 @@ class _Plan:
             return np.abs((nd[0] + nd[1]) + nd[2]) / np.maximum(np.sqrt((dd[0] + dd[1]) + dd[2]), 1e-12)
 
         cos_s = cos_to(self.pose_src[:, :3, 3].take(ss, axis=0))
-        cos_v = cos_to(t)
+        cos_v = cos_to(P[:, :3, 3])
         # (np.clip's own order: the maximum, then the minimum; NaN stays NaN.)
         mag = mag * np.where(has_n, np.minimum(np.maximum(cos_v / np.maximum(cos_s, 0.05), 1.0), 8.0), 1.0)
-        # Each view's 90th percentile m as masked_quantile(mag, ok, 0.9) interpolates it (a sort with
-        # the masked samples pushed to the end, then the row's own valid count), and the radius from
-        # it, per view in Python: on a batch's few views, NumPy's per-call overhead was most of the cost.
-        srt = np.where(ok, mag, np.inf)
-        srt.sort(axis=-1)
-        radius_l, coarse_l = [], []
-        for i, cnt in enumerate(ok.sum(axis=-1).tolist()):
-            m = 1.0  # (no valid sample: masked_quantile's NaN, not finite)
-            if cnt:
-                last = cnt - 1
-                pos = 0.9 * last
-                lo = math.floor(pos)
-                a = float(srt[i, lo])
-                if pos != lo:
-                    a = a + (pos - lo) * (float(srt[i, min(lo + 1, last)]) - a)
-                if math.isfinite(a):
-                    m = a
-            m2 = 2.0 * m
-            coarse_l.append(m2 <= 2.0)
-            spacing = m2 if m2 <= 2.0 else m
-            radius_l.append(min(math.ceil(max(spacing - 2.0, 0.0) / 2.0), MAX_AUTO_RADIUS))
-        coarse = np.array(coarse_l, dtype=bool)
-        radius = np.array(radius_l, dtype=np.int32)
+        m = masked_quantile(mag, ok, 0.9)
+        m = np.where(np.isfinite(m), m, 1.0)
+        coarse = 2.0 * m <= 2.0
+        spacing = np.where(coarse, 2.0 * m, m)
+        radius = np.minimum(np.ceil(np.maximum(spacing - 2.0, 0.0) / 2.0), MAX_AUTO_RADIUS).astype(np.int32)
         if self.params.splat_radius is not None:
             radius = np.full(len(ss), self.params.splat_radius, np.int32)
         return radius, coarse
@@ -839,59 +816,61 @@ class _Plan:
         K_out = self.K_final.copy()
         pose_out = self.pose_out
         # Convert every per-view array to Python lists once: a loop of float() calls per field
-        # and view costs more than the rest of the host work on large batches. (Each view's fields
-        # then come zipped: names, not two subscripts each.)
+        # and view costs more than the rest of the host work on large batches.
         stats = out["stats"]
-        columns = (
-            self.clip_of.tolist(), self.m_of.tolist(),
-            np.where(np.array([s.own_frame for s in self.specs])[self.clip_of], 0, self.frame_of).tolist(),
-            self.boxes.tolist(), self.iou.tolist(), self.iou_ref.tolist(), self.iou_range.tolist(),
-            self.iou_ok.tolist(), self.valid_fraction.tolist(), self.fixed.tolist(), self.calib_note.tolist(),
-            self.dolly.tolist(), self.rotated.tolist(), self.rot_angle.tolist(), self.rot_axis.tolist(),
-            self.scene.point_to_world(self.centroid, self.frame_of).tolist(), self.rot_status.tolist(),
-            np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
-            np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(),
-            self.splat.tolist(), np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
-            np.where(np.isfinite(self.motion_holes), self.motion_holes, -1.0).tolist(),
-            self.aug_outside.tolist(), stats[:, 0].astype(np.int64).tolist(),
-            stats[:, 1].astype(np.int64).tolist(), stats[:, 2].tolist(), out["masked"].tolist(),
-        )
-        for v, (clip, index, frame, box, iou, iou_ref, iou_range, iou_ok, vf, fixed, calib_note, dolly, rotated, angle,
-                axis, centroid, rot_status, front, img, splat, holes, motion_holes, outside, n_valid, n_agree, worst,
-                masked) in enumerate(zip(*columns)):
+        L = {
+            "clip": self.clip_of.tolist(), "index": self.m_of.tolist(),
+            "frame": np.where(np.array([s.own_frame for s in self.specs])[self.clip_of], 0, self.frame_of).tolist(),
+            "box": self.boxes.tolist(), "iou": self.iou.tolist(), "iou_ref": self.iou_ref.tolist(),
+            "iou_range": self.iou_range.tolist(), "iou_ok": self.iou_ok.tolist(), "vf": self.valid_fraction.tolist(),
+            "fixed": self.fixed.tolist(), "calib_note": self.calib_note.tolist(), "dolly": self.dolly.tolist(),
+            "rotated": self.rotated.tolist(), "angle": self.rot_angle.tolist(), "axis": self.rot_axis.tolist(),
+            "centroid": self.scene.point_to_world(self.centroid, self.frame_of).tolist(),
+            "rot_status": self.rot_status.tolist(),
+            "front": np.where(np.isfinite(self.front_cov), self.front_cov, -1.0).tolist(),
+            "img": np.where(np.isfinite(self.img_cov), self.img_cov, -1.0).tolist(), "splat": self.splat.tolist(),
+            "holes": np.where(np.isfinite(self.hole_fraction), self.hole_fraction, -1.0).tolist(),
+            "motion_holes": np.where(np.isfinite(self.motion_holes), self.motion_holes, -1.0).tolist(),
+            "outside": self.aug_outside.tolist(), "n_valid": stats[:, 0].astype(np.int64).tolist(),
+            "n_agree": stats[:, 1].astype(np.int64).tolist(), "worst": stats[:, 2].tolist(),
+            "masked": out["masked"].tolist(),
+        }
+        for v in range(self.V):
+            n_valid, splat, fixed = L["n_valid"][v], L["splat"][v], L["fixed"][v]
+            holes, motion_holes, front, img = L["holes"][v], L["motion_holes"][v], L["front"][v], L["img"][v]
             meta = {
-                "index": index,
-                "source_frame": frame,
-                "box": box,
-                "iou": iou,
-                "iou_ref": iou_ref,
-                "iou_range": iou_range,
-                "iou_in_schedule": iou_ok,
-                "box_valid_fraction": vf,
+                "index": L["index"][v],
+                "source_frame": L["frame"][v],
+                "box": L["box"][v],
+                "iou": L["iou"][v],
+                "iou_ref": L["iou_ref"][v],
+                "iou_range": L["iou_range"][v],
+                "iou_in_schedule": L["iou_ok"][v],
+                "box_valid_fraction": L["vf"][v],
                 "calibration": "fixed" if fixed else "varying",
-                "calibration_note": calib_note,
-                "dolly": dolly if fixed else None,
+                "calibration_note": L["calib_note"][v],
+                "dolly": L["dolly"][v] if fixed else None,
                 "rotation": None
-                if not rotated
-                else {"angle_deg": angle, "axis": axis, "centroid": centroid},
-                "rotation_status": str(rot_status),
+                if not L["rotated"][v]
+                else {"angle_deg": L["angle"][v], "axis": L["axis"][v], "centroid": L["centroid"][v]},
+                "rotation_status": str(L["rot_status"][v]),
                 "front_cov": None if front < 0 else front,
                 "img_cov": None if img < 0 else img,
                 "render": "splat" if splat else "homography",
                 "hole_fraction": holes if splat and holes >= 0 else None,
                 "motion_hole_fraction": motion_holes if splat and motion_holes >= 0 else None,
-                "outside_fraction_2d": outside,
+                "outside_fraction_2d": L["outside"][v],
                 "augment_2d": self.aug.meta(v),
                 "agreement": {
                     "mode": "sampled" if splat else "exact",
                     "rel_tol": EXACT_TOL,
                     "valid_pixels": n_valid,
-                    "agree_fraction": 1.0 if n_valid == 0 else n_agree / n_valid,
-                    "max_rel_err": worst,
-                    "masked_pixels": masked,
+                    "agree_fraction": 1.0 if n_valid == 0 else L["n_agree"][v] / n_valid,
+                    "max_rel_err": L["worst"][v],
+                    "masked_pixels": L["masked"][v],
                 },
             }
-            clips[clip].views.append(
+            clips[L["clip"][v]].views.append(
                 View(
                     rgb=out["rgb"][v],
                     depth=out["depth"][v],

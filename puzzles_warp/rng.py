@@ -12,6 +12,8 @@ import operator
 
 import numpy as np
 
+from .camera import readonly
+
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -65,11 +67,6 @@ _STREAM_CONSTS: dict[tuple, np.ndarray] = {}
 _COUNTER_CONSTS: dict[int, np.ndarray] = {}
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
-
-
 def _stream_consts(streams, ndim: int) -> np.ndarray:
     """The streams' key offsets ``[S, 1 (x ndim)]``."""
     key = (tuple(streams), ndim)
@@ -77,7 +74,7 @@ def _stream_consts(streams, ndim: int) -> np.ndarray:
     if c is None:
         c = np.array([_const(int(s) * int(_M2)) for s in key[0]], np.uint64).reshape((-1,) + (1,) * ndim)
         if len(_STREAM_CONSTS) < 1024:  # (the stream tuples in use are few; never grow unbounded)
-            _STREAM_CONSTS[key] = _frozen(c)
+            _STREAM_CONSTS[key] = readonly(c)
     return c
 
 
@@ -88,7 +85,7 @@ def _counter_consts(n: int) -> np.ndarray:
     if c is None:
         c = (np.arange(n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
         if len(_COUNTER_CONSTS) < 1024:
-            _COUNTER_CONSTS[n] = _frozen(c)
+            _COUNTER_CONSTS[n] = readonly(c)
     return c
 
 

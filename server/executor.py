@@ -292,8 +292,10 @@ async def await_answer(it: _Pending, on_expired: Callable[[], None],
     # One timer and a plain await: asyncio.wait and shield made two futures, a set and callbacks a
     # job, on the event loop that every job of a pipeline worker passes through.
     remaining = it.job.deadline - time.monotonic()
-    timer = it.loop.call_later(remaining, _expire, it, on_expired) if remaining > 0 else None
-    if timer is None:
+    timer = None
+    if remaining > 0:
+        timer = it.loop.call_later(remaining, _expire, it, on_expired)
+    else:
         _expire(it, on_expired)
     try:
         return await fut

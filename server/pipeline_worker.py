@@ -231,11 +231,7 @@ class PipelineWorker:
     def _drop_body(self, result) -> None:
         """The executor's ``drop_result``: a finished clip whose job was cancelled meanwhile."""
         if result.body_span is not None:
-            span, result.body_span = result.body_span, None
-            if result.copy_done is not None:  # (the copy thread may still be writing into it)
-                result.copy_done.add_done_callback(lambda _: self.arena.free(*span[:2]))
-            else:
-                self.arena.free(*span[:2])
+            self._free_span(result)
         elif result.body_path is not None:
             self._unclaimed.pop(result.body_path, None)
             unlink_quietly(result.body_path)
@@ -395,15 +391,22 @@ class PipelineWorker:
     async def _copied(self, result) -> None:
         """Wait for the copy thread to fill a body's arrays (:meth:`_write_span`). If that fails, or
         the job goes away meanwhile, the span is freed once the copy has stopped writing to it."""
-        done = result.copy_done
         try:
-            await asyncio.wrap_future(done)
+            await asyncio.wrap_future(result.copy_done)
         except BaseException:
-            span, result.body_span = result.body_span, None
-            if span is not None:
-                done.add_done_callback(lambda _: self.arena.free(*span[:2]))
+            self._free_span(result)
             raise
         result.copy_done = None
+
+    def _free_span(self, result) -> None:
+        """Give a result's body span back: at once, or once its copy thread stopped writing to it."""
+        span, result.body_span = result.body_span, None
+        if span is None:
+            return
+        if result.copy_done is not None:
+            result.copy_done.add_done_callback(lambda _: self.arena.free(*span[:2]))
+        else:
+            self.arena.free(*span[:2])
 
     @staticmethod
     def _frames_file(path: str):
