@@ -25,11 +25,11 @@ def sample_rotations(view_keys: np.ndarray, params: ClipParams) -> tuple[np.ndar
     lo, hi = params.theta_range_deg
     # The streams of rng.uniform(ROT_ANGLE_U), rng.normal(ROT_ANGLE_N1) and rng.unit_vectors(ROT_AXIS)
     # drawn in one call (the same numbers: a stream's numbers do not depend on what else is drawn).
-    u = rng.uniforms(view_keys, (rng.ROT_ANGLE_U, *rng._normal_streams(rng.ROT_ANGLE_N1),
-                                 *rng._unit_vector_streams(rng.ROT_AXIS)), C)
-    g = rng._box_muller(u[1], u[2])
+    u = rng.uniforms(view_keys, (rng.ROT_ANGLE_U, *rng.normal_streams(rng.ROT_ANGLE_N1),
+                                 *rng.unit_vector_streams(rng.ROT_AXIS)), C)
+    g = rng.box_muller(u[1], u[2])
     theta = lo + (hi - lo) * u[0] + params.theta_sigma_deg * g
-    axes = rng._unit_vectors_from(u[3:])
+    axes = rng.unit_vectors_from(u[3:])
     return axes, np.radians(theta)
 
 

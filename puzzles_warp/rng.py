@@ -124,24 +124,27 @@ _A_MINUS_2 = np.array(-2.0)
 _A_2_PI = np.array(2.0 * np.pi)
 
 
-def _box_muller(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+# The pieces of normal() and unit_vectors(), for callers that draw their streams together with
+# others in one uniforms() call (motion.sample_rotations): the same numbers as the two functions.
+def box_muller(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    """Standard normal floats from two uniform draws in [0, 1)."""
     return np.sqrt(_A_MINUS_2 * np.log1p(-u1)) * np.cos(_A_2_PI * u2)
 
 
-def _normal_streams(stream: int) -> tuple[int, int]:
+def normal_streams(stream: int) -> tuple[int, int]:
     """The two uniform streams of ``normal(keys, stream)`` (its Box-Muller's ``u1``, ``u2``)."""
     return (stream * 2 + 1000, stream * 2 + 1001)
 
 
 def normal(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Standard normal floats (Box-Muller on two streams derived from ``stream``)."""
-    u1, u2 = uniforms(keys, _normal_streams(stream), n)
-    return _box_muller(u1, u2)
+    u1, u2 = uniforms(keys, normal_streams(stream), n)
+    return box_muller(u1, u2)
 
 
-def _unit_vector_streams(stream: int) -> tuple[int, ...]:
+def unit_vector_streams(stream: int) -> tuple[int, ...]:
     """The six uniform streams of ``unit_vectors(keys, stream)``, in the order of
-    :func:`_unit_vectors_from`: the ``u1`` of its three coordinates, then their ``u2``."""
+    :func:`unit_vectors_from`: the ``u1`` of its three coordinates, then their ``u2``."""
     # Coordinate k is normal(keys, 3 * stream + k, n).
     base = stream * 6 + 1000
     return (base, base + 2, base + 4, base + 1, base + 3, base + 5)
@@ -155,12 +158,12 @@ _A_ONE_F = np.array(1.0)
 def unit_vectors(keys: np.ndarray, stream: int, n: int | None = None) -> np.ndarray:
     """Uniform random unit 3-vectors (normalised Gaussian, paper: n ~ N(0, I), |n| = 1)."""
     # The six uniform streams drawn at once, then one Box-Muller for the three coordinates.
-    return _unit_vectors_from(uniforms(keys, _unit_vector_streams(stream), n))
+    return unit_vectors_from(uniforms(keys, unit_vector_streams(stream), n))
 
 
-def _unit_vectors_from(u: np.ndarray) -> np.ndarray:
-    """:func:`unit_vectors` from its uniforms ``u [6, ...]`` (streams :func:`_unit_vector_streams`)."""
-    g = _box_muller(u[:3], u[3:])  # [3, *shape]
+def unit_vectors_from(u: np.ndarray) -> np.ndarray:
+    """:func:`unit_vectors` from its uniforms ``u [6, ...]`` (streams :func:`unit_vector_streams`)."""
+    g = box_muller(u[:3], u[3:])  # [3, *shape]
     g0, g1, g2 = g
     # |g| as np.linalg.norm sums it (in order, over 3 entries), per coordinate plane.
     norm = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
