@@ -256,11 +256,31 @@ def warmup(aug: Augmentor) -> None:
         aug.scene_clips(aug.scene(frames), params, [0])
 
 
+class Cancellable:
+    """The future of a job answered through its ``reply`` (:func:`direct_pending`): no event loop
+    awaits it, so all it holds is whether the job was cancelled (then the worker skips it)."""
+
+    __slots__ = ("_cancelled",)
+
+    def __init__(self) -> None:
+        self._cancelled = False
+
+    def cancel(self) -> bool:
+        self._cancelled = True
+        return True
+
+    def cancelled(self) -> bool:
+        return self._cancelled
+
+    def done(self) -> bool:
+        return self._cancelled
+
+
 @dataclass(eq=False)
 class _Pending:
     job: ClipJob | PrepareJob
-    future: asyncio.Future
-    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future | Cancellable
+    loop: asyncio.AbstractEventLoop | None
     enqueued: float
     answered: bool = False
     """Set (on the worker's thread) once a result or error was sent: a worker that loses its
@@ -270,7 +290,20 @@ class _Pending:
     taken: bool = False
     """A worker took it into a batch (never reset: a job past that point is not expired early)."""
     expired: bool = False
-    """Answered 504 at its deadline while still queued (:func:`await_answer`); the worker skips it."""
+    """Answered 504 at its deadline while still queued (:func:`await_answer`,
+    :meth:`ThreadExecutor.expire`); the worker skips it."""
+    reply: Callable[[Any, BaseException | None], None] | None = None
+    """``reply(value, error)``: called on the thread that answers the job (the worker's, mostly),
+    instead of settling ``future`` on ``loop`` (:func:`direct_pending`)."""
+
+
+def direct_pending(job: ClipJob | PrepareJob, reply: Callable[[Any, BaseException | None], None]) -> _Pending:
+    """A job that no event loop awaits: its answer goes straight to ``reply(value, error)`` on the
+    thread that has it, and it is cancelled through ``.future.cancel()`` (any thread). A pipeline
+    worker queues its links' clip jobs so (:meth:`ThreadExecutor.offer`): the worker thread then
+    writes each answer to its link the moment the clip is made, instead of handing it to the event
+    loop, which must first win the GIL from the next batch's planning."""
+    return _Pending(job, Cancellable(), None, time.monotonic(), reply=reply)
 
 
 def _pixels(job: ClipJob | PrepareJob) -> int:
@@ -329,6 +362,9 @@ def answer(it: _Pending, value: Any = None, error: BaseException | None = None,
     """Send a job's result or error to the event loop that awaits it (any thread); ``drop(value)``
     runs there instead if nobody awaits it any more."""
     it.answered = True
+    if it.reply is not None:
+        it.reply(value, error)
+        return
     try:
         it.loop.call_soon_threadsafe(_settle, it.future, value, error, drop)
     except RuntimeError:  # the event loop is closed: nobody waits any more
@@ -521,16 +557,39 @@ class ThreadExecutor(Executor):
 
     # --- submission ---------------------------------------------------------------------------
     async def submit(self, job: ClipJob | PrepareJob) -> ClipResult | SceneInfo:
-        if self._draining:
-            raise Draining(self.retry_after_s)
         loop = asyncio.get_running_loop()
         item = _Pending(job, loop.create_future(), loop, time.monotonic())
+        self.offer(item)
+        return await await_answer(item, self.metrics.jobs.labels("expired").inc, self._drop_result)
+
+    def offer(self, item: _Pending) -> None:
+        """Queue a job, bounded by ``queue_size`` (any thread; :meth:`submit` without the waiting,
+        for a :func:`direct_pending` job).
+
+        Raises:
+            ApiError: 503 while draining or once the worker has stopped, 429 when the queue is full.
+        """
+        if self._draining:
+            raise Draining(self.retry_after_s)
         try:
             self.enqueue(item, bounded=True)
         except WorkerGone:
             raise ApiError(503, f"the worker on {self.device} has stopped: {self._failure or 'shut down'}",
                            code="unavailable", headers={"Retry-After": str(self.retry_after_s)}) from None
-        return await await_answer(item, self.metrics.jobs.labels("expired").inc, self._drop_result)
+
+    def expire(self, item: _Pending) -> bool:
+        """Answer a queued job :class:`DeadlineExceeded` now, at its deadline, rather than once the
+        worker reaches it behind a long batch (any thread; for :func:`direct_pending` jobs, whose
+        owner keeps the deadlines). A job already taken into a batch, answered or cancelled is left
+        alone (False)."""
+        with self._cond:
+            if item.taken or item.answered or item.future.cancelled():
+                return False
+            item.expired = True
+            item.future.cancel()  # the worker skips it
+        self.metrics.jobs.labels("expired").inc()
+        answer(item, None, DeadlineExceeded(time.monotonic() - item.enqueued))
+        return True
 
     def enqueue(self, item: _Pending, *, bounded: bool) -> None:
         """Queue a pending job (any thread).

@@ -5,7 +5,9 @@ the resident scene LRU, device-fault handling: all as in one serving process) an
 the HTTP processes over a Unix socket: one connection per HTTP process, length-prefixed JSON frames
 both ways. It encodes each clip as its request asked, builds the body in a span of its shared body
 arena (:mod:`~puzzles_warp.server.arena`; a file of the exchange directory when the arena has no
-room, and for contact sheets) and answers with where the body is. It ignores SIGINT (a terminal's Ctrl+C reaches the whole
+room, and for contact sheets) and answers with where the body is: the worker thread writes a
+clip's answer to its link itself, the moment the clip is made (:mod:`~puzzles_warp.server.worker_links`);
+preparations, clips with frames and contact sheets are served on the event loop. It ignores SIGINT (a terminal's Ctrl+C reaches the whole
 process group, and the HTTP processes still draining need it); SIGTERM, which the supervisor sends
 once every HTTP process has exited, or the loss of the supervisor, stops it after its queue.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import functools
 import itertools
 import logging
 import os
@@ -35,9 +38,11 @@ from . import heap
 from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, StoreUnavailable, from_input_error
+from .executor import ClipJob, PrepareJob, ThreadExecutor, direct_pending
 from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, labels_workers, no_room,
-                   pack, read_doc, take_file, unlink_quietly, write_file)
+                   take_file, unlink_quietly, write_file)
 from .settings import Settings
+from .worker_links import Link
 
 log = logging.getLogger("puzzles_warp.server")
 
@@ -89,7 +94,6 @@ def _run(coro):
 class PipelineWorker:
     def __init__(self, settings: Settings, index: int, handles: PoolHandles, conn: Connection):
         from .app import multiprocess_metrics
-        from .executor import ThreadExecutor
         from .metrics import Metrics
         from .store import SceneStore
 
@@ -133,7 +137,13 @@ class PipelineWorker:
         self._copier = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="puzzles-warp-copy")
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._links: set[Link] = set()
+        self._expiry: asyncio.TimerHandle | None = None
+        self._expiry_at: float | None = None
+        """When :meth:`_expire_due` next runs (the earliest deadline of a queued job, or later)."""
         self._holding = 0
+        self._holding_lock = threading.Lock()
         handles.load[index] = 0  # (a dead predecessor in this slot may have left a count)
         self.exit_code = 0
 
@@ -159,12 +169,12 @@ class PipelineWorker:
         self._remove_leftovers()
         path = self.handles.socket_path(self.index)
         unlink_quietly(path)  # a dead predecessor's socket
-        server = await asyncio.start_unix_server(self._connection, path)
+        listener = self.listen(path)
         self.conn.send(("started", None))
         reporter = asyncio.ensure_future(self._report())
         await self._stop.wait()
         log.info("pipeline worker %d: stopping after its queue", self.index)
-        server.close()
+        self.stop_listening(listener)
         reporter.cancel()
         await self.executor.close(self.settings.drain_timeout_s)
         await asyncio.to_thread(self._copier.shutdown, wait=True)
@@ -244,47 +254,135 @@ class PipelineWorker:
         else:
             unlink_quietly(where)
 
-    # --- one HTTP process's link ----------------------------------------------------------------
-    async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        tasks: dict[int, asyncio.Task] = {}
-        spans: set[tuple[int, int]] = set()
-        """Spans of the arena answered on this link and not yet given back."""
+    # --- the links of the HTTP processes -------------------------------------------------------
+    def listen(self, path: str) -> socket.socket:
+        """Accept links at ``path`` on the running event loop (each served by :meth:`_readable`)."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            self._hello(writer)
-            while True:
-                doc = await read_doc(reader)
-                op = doc.get("op")
-                if op == "free":  # the HTTP process copied a body out of the arena
-                    span = (int(doc["span"][0]), int(doc["span"][1]))
-                    if span in spans:
-                        spans.discard(span)
-                        self.arena.free(*span)
-                    continue
-                job_id = int(doc["id"])
-                if op == "cancel":  # its request went away: skip it if still queued
-                    task = tasks.get(job_id)
-                    if task is not None:
-                        task.cancel()
-                    continue
-                if op == "info":  # a scene summary: is it resident here?
-                    info = self.executor.scene_info(str(doc["scene"]))
-                    writer.write(pack({"id": job_id, "ok": True, "resident": info is not None,
-                                       "device_bytes": None if info is None else info.device_bytes}))
-                    continue
-                task = asyncio.ensure_future(self._job(doc, writer, spans))
-                tasks[job_id] = task
-                self._held(+1)
-                task.add_done_callback(lambda _, job_id=job_id: (tasks.pop(job_id, None), self._held(-1)))
-        except (asyncio.IncompleteReadError, ConnectionResetError, BrokenPipeError):
-            peer_closed = True  # the HTTP process closed its link (or died): nobody waits for its jobs any more
+            listener.bind(path)
+            listener.listen(64)
+            listener.setblocking(False)
+            loop.add_reader(listener.fileno(), self._accept, listener)
+        except BaseException:
+            listener.close()
+            raise
+        return listener
+
+    def stop_listening(self, listener: socket.socket) -> None:
+        """Accept no more links (those open stay: HTTP processes still draining read their answers)."""
+        self._loop.remove_reader(listener.fileno())
+        listener.close()
+
+    def _accept(self, listener: socket.socket) -> None:
+        while True:
+            try:
+                sock, _ = listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # (EMFILE: the HTTP process retries)
+                log.error("pipeline worker %d: cannot accept a link: %s", self.index, e)
+                return
+            try:
+                self._hello(sock)
+            except OSError:
+                sock.close()
+                continue
+            link = Link(sock, self._loop)
+            self._links.add(link)
+            self._loop.add_reader(link.fd, self._readable, link)
+
+    def _hello(self, sock: socket.socket) -> None:
+        """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""
+        if self.arena is not None:
+            self.arena.send(sock)
+        else:
+            send_no_arena(sock)
+
+    def _readable(self, link: Link) -> None:
+        try:
+            for doc in link.receive():
+                self._dispatch(link, doc)
+        except (EOFError, ConnectionResetError, BrokenPipeError):
+            self._drop_link(link, peer_closed=True)  # the HTTP process closed its link (or died)
         except (ProtocolError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
             log.error("pipeline worker %d: dropping a link that sent a bad frame (%s: %s)", self.index,
                       type(e).__name__, e)
-            peer_closed = False
-        finally:
-            for task in list(tasks.values()):
-                task.cancel()
-            writer.close()
+            self._drop_link(link, peer_closed=False)
+        except Exception:  # never leave a link half-served: its HTTP process relinks
+            log.exception("pipeline worker %d: serving a link failed; dropping it", self.index)
+            self._drop_link(link, peer_closed=False)
+
+    def _dispatch(self, link: Link, doc: dict) -> None:
+        op = doc.get("op")
+        if op == "free":  # the HTTP process copied a body out of the arena
+            span = (int(doc["span"][0]), int(doc["span"][1]))
+            if link.take_span(span):
+                self.arena.free(*span)
+            return
+        job_id = int(doc["id"])
+        if op == "cancel":  # its request went away: skip it if still queued
+            self._cancel(link, job_id)
+            return
+        if op == "info":  # a scene summary: is it resident here?
+            info = self.executor.scene_info(str(doc["scene"]))
+            link.send({"id": job_id, "ok": True, "resident": info is not None,
+                       "device_bytes": None if info is None else info.device_bytes})
+            return
+        if op == "clip" and not doc.get("frames"):
+            encoding = ClipEncoding.from_wire(doc["enc"])
+            if encoding.kind != "png":
+                self._queue_clip(link, job_id, doc, encoding)
+                return
+        # Preparations, clips with frames and contact sheets: served on this loop.
+        task = asyncio.ensure_future(self._job(doc, link))
+        link.tasks[job_id] = task
+        self._held(+1)
+        task.add_done_callback(lambda _, job_id=job_id: (link.tasks.pop(job_id, None), self._held(-1)))
+
+    def _queue_clip(self, link: Link, job_id: int, doc: dict, encoding: ClipEncoding) -> None:
+        """A clip of a resident or stored scene: queued for the worker thread, which answers it on
+        the link itself (:meth:`_reply`)."""
+        try:
+            text = doc["params"]  # (the HTTP process's job.key[1]: the canonical dump)
+            job = ClipJob(str(doc["scene"]), self._clip_params(text), int(doc["seed"]), float(doc["deadline"]),
+                          cache=bool(doc["cache"]), encoding=encoding, params_json=text)
+        except (KeyError, TypeError, ValueError) as e:  # (pydantic's ValidationError is a ValueError)
+            link.send(error_doc(job_id, ApiError(400, f"a job the pipeline worker cannot read: {e}", code="malformed")))
+            return
+        item = direct_pending(job, functools.partial(self._reply, link, job_id))
+        link.add_job(job_id, item)  # before it is queued: the worker thread may answer it at once
+        self._held(+1)
+        try:
+            self.executor.offer(item)
+        except ApiError as e:
+            link.pop_job(job_id)
+            self._held(-1)
+            link.send(error_doc(job_id, e))
+            return
+        if self._expiry_at is None or job.deadline < self._expiry_at:
+            self._expire_at(job.deadline)
+
+    def _cancel(self, link: Link, job_id: int) -> None:
+        task = link.tasks.get(job_id)
+        if task is not None:
+            task.cancel()
+            return
+        item = link.pop_job(job_id)
+        if item is not None:  # queued: the worker skips it; in a batch: its result is dropped (_reply)
+            item.future.cancel()
+            self._held(-1)
+
+    def _drop_link(self, link: Link, peer_closed: bool) -> None:
+        self._links.discard(link)
+        self._loop.remove_reader(link.fd)
+        jobs, spans = link.close()
+        for item in jobs:
+            item.future.cancel()
+            self._held(-1)
+        for task in list(link.tasks.values()):
+            task.cancel()
         if peer_closed:  # its reads are over (it copies a body out before it reads the next answer)
             for span in spans:
                 self.arena.free(*span)
@@ -292,26 +390,75 @@ class PipelineWorker:
             now = time.monotonic()
             for span in spans:
                 self._unclaimed[span] = now
-        spans.clear()
+
+    def _expire_at(self, deadline: float) -> None:
+        """Look for queued jobs past their deadline at ``deadline`` (event loop; one timer for all
+        the links' jobs, moved only when a job with an earlier deadline comes)."""
+        if self._expiry is not None:
+            self._expiry.cancel()
+        self._expiry_at = deadline
+        self._expiry = self._loop.call_later(max(deadline - time.monotonic(), 0.0), self._expire_due)
+
+    def _expire_due(self) -> None:
+        self._expiry = self._expiry_at = None
+        now = time.monotonic()
+        soonest = None
+        for link in list(self._links):
+            late, next_at = link.due(now)
+            for item in late:
+                self.executor.expire(item)  # (answered through _reply if still queued)
+            if next_at is not None and (soonest is None or next_at < soonest):
+                soonest = next_at
+        if soonest is not None:
+            self._expire_at(soonest)
+
+    def _reply(self, link: Link, job_id: int, value, error: BaseException | None) -> None:
+        """The answer to a clip job queued by :meth:`_queue_clip` (on the thread that has it)."""
+        if link.pop_job(job_id) is None:  # cancelled, or its link dropped: nobody reads this answer
+            if error is None and value is not None:
+                self._drop_body(value)
+            return
+        self._held(-1)
+        if error is not None:
+            if not isinstance(error, ApiError):
+                error = ApiError(500, f"the pipeline worker failed: {type(error).__name__}", code="internal")
+            link.send(error_doc(job_id, error))
+        elif value.copy_done is not None:  # answered by the copy thread once the images are in place
+            value.copy_done.add_done_callback(lambda done: self._answer_copied(link, job_id, value, done))
+        else:
+            self._answer(link, job_id, value)
+
+    def _answer_copied(self, link: Link, job_id: int, result, done) -> None:
+        if done.cancelled() or done.exception() is not None:
+            log.error("pipeline worker %d: copying a body failed: %r", self.index,
+                      None if done.cancelled() else done.exception())
+            self._free_span(result)
+            link.send(error_doc(job_id, ApiError(500, "the pipeline worker failed to copy the body", code="internal")))
+            return
+        result.copy_done = None
+        self._answer(link, job_id, result)
+
+    def _answer(self, link: Link, job_id: int, result) -> None:
+        """Send a made clip's answer: where its body is (any thread)."""
+        answer = {"id": job_id, "ok": True, "queue_s": result.queue_wait_s, "compute_s": result.compute_s,
+                  "encode_s": result.encode_s, "batch": result.batch_size, "device": result.device}
+        span, path = result.body_span, result.body_path
+        if span is not None:
+            answer["arena"] = list(span)
+            if not link.send(answer, span[:2]):
+                self.arena.free(*span[:2])
+        else:
+            self._unclaimed.pop(path, None)
+            answer["path"] = path
+            if not link.send(answer):
+                unlink_quietly(path)
 
     def _held(self, change: int) -> None:
         """Count a job received (+1) or answered or dropped (-1) in the shared load the HTTP processes
-        route by (only this loop writes this worker's entry)."""
-        self._holding += change
-        self.handles.load[self.index] = self._holding
-
-    def _hello(self, writer: asyncio.StreamWriter) -> None:
-        """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""
-        # The transport's socket does not expose sendmsg: send on a duplicate of it, before the
-        # transport writes anything (a few bytes into an empty socket buffer: it does not block).
-        sock = socket.socket(fileno=os.dup(writer.get_extra_info("socket").fileno()))
-        try:
-            if self.arena is not None:
-                self.arena.send(sock)
-            else:
-                send_no_arena(sock)
-        finally:
-            sock.close()
+        route by (the loop, the worker thread and the copy thread all count)."""
+        with self._holding_lock:
+            self._holding += change
+            self.handles.load[self.index] = self._holding
 
     def _clip_params(self, text: str) -> ClipParams:
         params = self._params.get(text)
@@ -322,11 +469,9 @@ class PipelineWorker:
             self._params[text] = params
         return params
 
-    async def _job(self, doc: dict, writer: asyncio.StreamWriter, spans: set) -> None:
-        from .executor import ClipJob, PrepareJob
-
+    async def _job(self, doc: dict, link: Link) -> None:
+        """A job served on the event loop: a preparation, a clip with its frames, a contact sheet."""
         job_id = int(doc["id"])
-        body_path = body_span = None
         try:
             scene_id, deadline = str(doc["scene"]), float(doc["deadline"])
             if doc["op"] == "prepare":
@@ -334,59 +479,41 @@ class PipelineWorker:
                 if frames is None:
                     raise SceneNotFound(scene_id)
                 info = await self.executor.submit(PrepareJob(scene_id, frames, deadline))
-                answer = {"id": job_id, "ok": True, "num_frames": info.num_frames, "height": info.height,
-                          "width": info.width, "device_bytes": info.device_bytes}
-            else:
-                frames = None
-                if doc.get("frames"):
-                    frames = await asyncio.to_thread(self._frames_file, doc["frames"])
-                text = doc["params"]  # (the HTTP process's job.key[1]: the canonical dump)
-                job = ClipJob(scene_id, self._clip_params(text), int(doc["seed"]), deadline, frames=frames,
-                              cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]), params_json=text)
-                result = await self.executor.submit(job)
-                if result.copy_done is not None:
-                    await self._copied(result)
-                if job.encoding.kind == "png":  # a contact sheet: encoded here, off the worker thread
-                    result.clip.meta["scene_id"] = scene_id
-                    path = self._body_path("png")
-                    self._unclaimed[path] = time.monotonic()  # swept if this job is cancelled
-                    t0 = time.perf_counter()
-                    try:
-                        await asyncio.to_thread(self._encode_to, result, job.encoding, path)
-                    except OSError as e:
-                        raise no_room(e, "the contact sheet", self.settings.retry_after_s) from None
-                    result.encode_s = time.perf_counter() - t0
-                    result.body_path = path
-                    self.metrics.encode.observe(result.encode_s)
-                answer = {"id": job_id, "ok": True, "queue_s": result.queue_wait_s, "compute_s": result.compute_s,
-                          "encode_s": result.encode_s, "batch": result.batch_size, "device": result.device}
-                if result.body_span is not None:
-                    body_span = result.body_span
-                    answer["arena"] = list(body_span)
-                else:
-                    body_path = result.body_path
-                    self._unclaimed.pop(body_path, None)
-                    answer["path"] = body_path
+                link.send({"id": job_id, "ok": True, "num_frames": info.num_frames, "height": info.height,
+                           "width": info.width, "device_bytes": info.device_bytes})
+                return
+            frames = None
+            if doc.get("frames"):
+                frames = await asyncio.to_thread(self._frames_file, doc["frames"])
+            text = doc["params"]  # (the HTTP process's job.key[1]: the canonical dump)
+            job = ClipJob(scene_id, self._clip_params(text), int(doc["seed"]), deadline, frames=frames,
+                          cache=bool(doc["cache"]), encoding=ClipEncoding.from_wire(doc["enc"]), params_json=text)
+            result = await self.executor.submit(job)
+            if result.copy_done is not None:
+                await self._copied(result)
+            if job.encoding.kind == "png":  # a contact sheet: encoded here, off the worker thread
+                result.clip.meta["scene_id"] = scene_id
+                path = self._body_path("png")
+                self._unclaimed[path] = time.monotonic()  # swept if this job is cancelled
+                t0 = time.perf_counter()
+                try:
+                    await asyncio.to_thread(self._encode_to, result, job.encoding, path)
+                except OSError as e:
+                    raise no_room(e, "the contact sheet", self.settings.retry_after_s) from None
+                result.encode_s = time.perf_counter() - t0
+                result.body_path = path
+                self.metrics.encode.observe(result.encode_s)
         except ApiError as e:
-            answer = error_doc(job_id, e)
+            link.send(error_doc(job_id, e))
+            return
         except InputError as e:
-            answer = error_doc(job_id, from_input_error(e))
-        except asyncio.CancelledError:
-            if body_path is not None:  # (a contact sheet being encoded; a span's copy: see _copied)
-                unlink_quietly(body_path)
-            raise
+            link.send(error_doc(job_id, from_input_error(e)))
+            return
         except Exception as e:
             log.exception("pipeline worker %d: job %s failed", self.index, doc.get("op"))
-            answer = error_doc(job_id, ApiError(500, f"the pipeline worker failed: {type(e).__name__}", code="internal"))
-        if writer.is_closing():
-            if body_path is not None:
-                unlink_quietly(body_path)
-            if body_span is not None:
-                self.arena.free(*body_span[:2])
+            link.send(error_doc(job_id, ApiError(500, f"the pipeline worker failed: {type(e).__name__}", code="internal")))
             return
-        if body_span is not None:
-            spans.add(body_span[:2])
-        writer.write(pack(answer))
+        self._answer(link, job_id, result)
 
     async def _copied(self, result) -> None:
         """Wait for the copy thread to fill a body's arrays (:meth:`_write_span`). If that fails, or

@@ -86,10 +86,12 @@ class Settings(BaseSettings):
     every contact sheet, goes through a file of the exchange directory instead; 0: always files,
     about 2 ms slower a body of 2.8 MB). It is reserved at start and counts against the
     container's memory limit, P times; a body is held from its batch until it is copied out."""
-    body_copy_thread: bool = True
+    body_copy_thread: bool = False
     """With --pipeline-workers: each worker copies its bodies' images into the arena on a thread of
     its own (NumPy copies without the GIL, beside its next batch's planning) and answers a job
-    once that copy is done; off: on the worker thread, as it encodes each body."""
+    once that copy is done; off (the default): on the worker thread, as it encodes each body. Off
+    measured as fast or faster on two GPU hosts, with ~2.5 ms less of a clip's round trip: each
+    hand-over to the copy thread waits for the GIL (benchmarks/RESULTS.md, session 17)."""
 
     http_reuse_port: bool = True
     """With several HTTP workers: the supervisor binds one listening socket per child on the port

@@ -156,14 +156,14 @@ def test_device_budget_layout_runs_set_workers_load_processes_and_mps(tmp_path):
     stub.write_text('echo "$1 P=$PIPELINE_WORKERS C=$CLIENT_PROCS MPS=${SERVER_ARGS:-} TAG=$TAG" >> "$OUT/calls.txt"\n')
     env = {"PATH": "/usr/bin:/bin", "OUT": str(tmp_path), "DEVICE_RUN": str(stub), "BUDGET": "600"}
     proc = subprocess.run(["bash", str(BENCH / "device_budget.sh"), "p5c5", "p7mps", "p8mps", "p9mps", "contention",
-                           "p6mps", "p5nocopy"],
+                           "p6mps", "p5nocopy", "ab"],
                           capture_output=True, text=True, timeout=60, cwd=BENCH.parent, env=env)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "calls.txt").read_text().splitlines() == [
         "loadtest-mp P=5 C=5 MPS= TAG=_p5c5", "loadtest-mp P=7 C=5 MPS=--cuda-mps TAG=_p7mps",
         "loadtest-mp P=8 C=5 MPS=--cuda-mps TAG=_p8mps", "loadtest-mp P=9 C=5 MPS=--cuda-mps TAG=_p9mps",
         "contention P= C= MPS= TAG=", "loadtest-mp P=6 C=5 MPS=--cuda-mps TAG=_p6mps",
-        "loadtest-mp P=5 C=5 MPS=--no-body-copy-thread TAG=_p5nocopy"]
+        "loadtest-mp P=5 C=5 MPS=--no-body-copy-thread TAG=_p5nocopy", "loadtest-ab P=5 C=5 MPS= TAG="]
 
 
 def test_contention_probe_reports_each_background(tmp_path):

@@ -24,6 +24,15 @@ def _enospc(*_args, **_kwargs):
     raise OSError(errno.ENOSPC, "No space left on device")
 
 
+async def _open_link(worker, path: str):
+    """Start ``worker``'s thread, listen at ``path`` and link to it as an HTTP process does."""
+    worker.executor.start()
+    listener = worker.listen(path)
+    sock, arena = await asyncio.to_thread(pool._connect, path)
+    reader, writer = await asyncio.open_unix_connection(sock=sock)
+    return listener, arena, reader, writer
+
+
 def test_frames_round_trip_and_oversized_frames_are_refused():
     async def go():
         reader = asyncio.StreamReader()
@@ -104,10 +113,7 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
                           "enc": ClipEncoding().to_wire()})
 
     async def go():
-        worker.executor.start()
-        server = await asyncio.start_unix_server(worker._connection, path)
-        sock, arena = await asyncio.to_thread(pool._connect, path)
-        reader, writer = await asyncio.open_unix_connection(sock=sock)
+        listener, arena, reader, writer = await _open_link(worker, path)
         writer.write(job(1, 0))
         await asyncio.sleep(0.15)  # job 1 is in the worker's first batch, which sleeps 0.4 s
         writer.write(job(2, 1))
@@ -135,7 +141,7 @@ def test_a_cancel_frame_skips_a_queued_job(tmp_path):
                 break
             await asyncio.sleep(0.01)
         assert worker.arena.used == 0
-        server.close()
+        worker.stop_listening(listener)
         await worker.executor.close(10)
         return answers, held, worker.handles.load[0]
 
@@ -243,10 +249,7 @@ def test_a_link_that_sends_a_bad_frame_keeps_its_spans_until_the_sweep(tmp_path,
     path = str(exchange / "link.sock")
 
     async def go():
-        worker.executor.start()
-        server = await asyncio.start_unix_server(worker._connection, path)
-        sock, arena = await asyncio.to_thread(pool._connect, path)
-        reader, writer = await asyncio.open_unix_connection(sock=sock)
+        listener, arena, reader, writer = await _open_link(worker, path)
         writer.write(pool.pack({"id": 1, "op": "clip", "scene": sid, "deadline": time.monotonic() + 60,
                                 "enqueued": time.monotonic(), "params": ClipParams(num_views=2, resolution=(32, 32))
                                 .model_dump_json(), "seed": 4, "cache": True, "enc": ClipEncoding().to_wire()}))
@@ -257,7 +260,7 @@ def test_a_link_that_sends_a_bad_frame_keeps_its_spans_until_the_sweep(tmp_path,
         body = arena[answer["arena"][0]:answer["arena"][0] + answer["arena"][2]]  # still readable
         arena.close()
         writer.close()
-        server.close()
+        worker.stop_listening(listener)
         await worker.executor.close(10)
         return held, body
 
@@ -364,7 +367,7 @@ def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_pa
 
     async def go():
         worker.executor.start()
-        server = await asyncio.start_unix_server(worker._connection, handles.socket_path(0))
+        listener = worker.listen(handles.socket_path(0))
         handles.status[0] = pool.READY
         executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
         executor.start()
@@ -380,7 +383,7 @@ def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_pa
             await asyncio.sleep(0.01)
         used = worker.arena.used
         await executor.close(1)
-        server.close()
+        worker.stop_listening(listener)
         await worker.executor.close(10)
         return results, used
 
@@ -392,3 +395,153 @@ def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_pa
         assert isinstance(r.body, (memoryview, bytes)) and bytes(r.body) == codec.encode_clip(w)
         assert isinstance(r.body, memoryview) != inline
     assert used == 0
+
+
+def _read_frame(sock) -> dict:
+    """One answer frame from a blocking link socket."""
+    import json
+
+    def exactly(n):
+        data = b""
+        while len(data) < n:
+            more = sock.recv(n - len(data))
+            assert more, "the link closed"
+            data += more
+        return data
+
+    (n,) = pool._LEN.unpack(exactly(pool._LEN.size))
+    return json.loads(exactly(n))
+
+
+def _direct_worker(tmp_path, **settings):
+    exchange = tmp_path / "exchange"
+    exchange.mkdir()
+    worker = PipelineWorker(Settings(store=tmp_path / "store", pipeline_workers=1, device="cpu", warmup=False, **settings),
+                            0, pool.make_handles(multiprocessing.get_context("spawn"), 1, str(exchange)), None)
+    frames = sample_frames(1, 48, 64)
+    sid = codec.scene_id(frames)
+    worker.store.save(sid, frames)
+    params = ClipParams(num_views=2, resolution=(32, 32)).model_dump_json()
+
+    def job(job_id: int, seed: int, timeout_s: float = 60.0) -> bytes:
+        import time
+
+        return pool.pack({"id": job_id, "op": "clip", "scene": sid, "deadline": time.monotonic() + timeout_s,
+                          "enqueued": time.monotonic(), "params": params, "seed": seed, "cache": True,
+                          "enc": ClipEncoding().to_wire()})
+
+    return worker, exchange, job
+
+
+@pytest.mark.parametrize("copy_thread", [True, False])
+def test_the_worker_thread_answers_a_clip_on_its_link_while_the_event_loop_is_blocked(tmp_path, copy_thread):
+    # The point of answering on the worker thread: an answer does not wait for the event loop. The
+    # loop reads the job, then is held for 1.5 s; the batch (0.3 s of delay, then the clip) ends
+    # well before that, and its answer must arrive meanwhile.
+    import threading
+    import time
+
+    worker, exchange, job = _direct_worker(tmp_path, worker_delay_ms=300, body_copy_thread=copy_thread)
+    got: dict = {}
+
+    def client():
+        sock, arena = pool._connect(path)
+        sock.settimeout(30)
+        sock.sendall(job(1, 5))
+        answer = _read_frame(sock)
+        got["at"] = time.monotonic()
+        off, _, nbytes = answer["arena"]
+        got["seed"] = codec.decode_clip(arena[off:off + nbytes]).meta["seed"]
+        sock.sendall(pool.pack({"op": "free", "span": answer["arena"][:2]}))
+        got["answer"] = answer
+        sock.close()
+        arena.close()
+
+    path = str(exchange / "link.sock")
+
+    async def go():
+        worker.executor.start()
+        listener = worker.listen(path)
+        thread = threading.Thread(target=client)
+        thread.start()
+        while not worker.handles.load[0]:  # the loop has read the job
+            await asyncio.sleep(0.005)
+        held = time.monotonic()
+        time.sleep(1.5)  # the event loop is blocked: no callback of it runs
+        released = time.monotonic()
+        await asyncio.to_thread(thread.join, 30)
+        for _ in range(200):
+            if worker.arena.used == 0 and worker.handles.load[0] == 0:
+                break
+            await asyncio.sleep(0.01)
+        worker.stop_listening(listener)
+        await worker.executor.close(10)
+        return held, released
+
+    held, released = asyncio.run(go())
+    assert got["answer"]["ok"] and got["seed"] == 5
+    assert held < got["at"] < released - 0.5, (held, got["at"], released)
+    assert worker.arena.used == 0 and worker.handles.load[0] == 0
+
+
+def test_a_clip_still_queued_at_its_deadline_is_answered_504_then(tmp_path):
+    # Job 1 holds the worker for its 0.6 s of delay; job 2, queued behind it with a 0.2 s deadline,
+    # is answered 504 at that deadline (by the worker's one expiry timer), not once the worker
+    # reaches it, and is never computed.
+    import time
+
+    worker, exchange, job = _direct_worker(tmp_path, worker_delay_ms=600, batch_window_ms=0)
+    path = str(exchange / "link.sock")
+
+    async def go():
+        listener, arena, reader, writer = await _open_link(worker, path)
+        writer.write(job(1, 0))
+        await asyncio.sleep(0.1)  # job 1 is in the worker's batch
+        sent = time.monotonic()
+        writer.write(job(2, 1, timeout_s=0.2))
+        first = await asyncio.wait_for(pool.read_doc(reader), 30)
+        first_at = time.monotonic() - sent
+        second = await asyncio.wait_for(pool.read_doc(reader), 30)
+        writer.write(pool.pack({"op": "free", "span": second["arena"][:2]}))
+        await writer.drain()
+        for _ in range(100):
+            if worker.arena.used == 0:
+                break
+            await asyncio.sleep(0.01)
+        used, load = worker.arena.used, worker.handles.load[0]
+        writer.close()
+        arena.close()
+        worker.stop_listening(listener)
+        await worker.executor.close(10)
+        return first, first_at, second, used, load
+
+    first, first_at, second, used, load = asyncio.run(go())
+    assert (first["id"], first["ok"], first["status"], first["code"]) == (2, False, 504, "deadline_exceeded")
+    assert 0.15 < first_at < 0.45, first_at
+    assert second["id"] == 1 and second["ok"]
+    assert (used, load) == (0, 0)
+    sample = worker.metrics.registry.get_sample_value
+    assert sample("puzzles_warp_jobs_total", {"outcome": "expired"}) == 1
+    assert sample("puzzles_warp_compute_seconds_count") == 1  # job 2 was skipped, not computed
+    assert not sample("puzzles_warp_jobs_total", {"outcome": "cancelled"})
+
+
+def test_a_job_the_worker_cannot_read_is_answered_400_and_the_link_stays(tmp_path):
+    worker, exchange, job = _direct_worker(tmp_path)
+    path = str(exchange / "link.sock")
+    bad = pool.pack({"id": 7, "op": "clip", "scene": "x", "deadline": 1e18, "params": '{"num_views": -3}',
+                     "seed": 0, "cache": True, "enc": ClipEncoding().to_wire()})
+
+    async def go():
+        listener, arena, reader, writer = await _open_link(worker, path)
+        writer.write(bad + job(8, 2))
+        answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(2)]
+        writer.close()
+        arena.close()
+        worker.stop_listening(listener)
+        await worker.executor.close(10)
+        return answers
+
+    refused, made = asyncio.run(go())
+    assert (refused["id"], refused["ok"], refused["status"], refused["code"]) == (7, False, 400, "malformed")
+    assert made["id"] == 8 and made["ok"]
