@@ -431,6 +431,9 @@ class ThreadExecutor(Executor):
         drop_result: ``drop_result(result)``, run on the event loop for a finished result that
             nobody awaits any more (its job was cancelled meanwhile): it releases what
             ``finish_clip`` made for it (a pipeline worker's body).
+        forecast: told on the worker thread as each batch starts (``started(jobs, now)``) and
+            ends (``finished(jobs, seconds)``; a :class:`~puzzles_warp.server.forecast.Forecast`,
+            which a pipeline worker publishes to route by).
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -443,8 +446,9 @@ class ThreadExecutor(Executor):
                  still_stored: Callable[[str], bool] | None = None,
                  is_stored: Callable[[str], bool] | None = None,
                  finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None,
-                 drop_result: Callable[[ClipResult], None] | None = None):
+                 drop_result: Callable[[ClipResult], None] | None = None, forecast: Any = None):
         self._device_arg = device
+        self._forecast = forecast
         self._drop_result = drop_result
         self._still_stored = still_stored
         self._is_stored = is_stored
@@ -804,7 +808,10 @@ class ThreadExecutor(Executor):
                     if not batch:
                         continue
                     batches += 1
-                    self._mark_step(time.monotonic())
+                    began = time.monotonic()
+                    self._mark_step(began)
+                    if self._forecast is not None:
+                        self._forecast.started(len(batch), began)
                     try:
                         # (the stand-in for compute time: none for a batch of cancelled jobs only)
                         if self._delay_s > 0 and not all(it.future.cancelled() for it in batch):
@@ -823,6 +830,8 @@ class ThreadExecutor(Executor):
                                 self._fail(it, ApiError(500, f"worker failure: {type(e).__name__}", code="internal"))
                     finally:
                         self._mark_step(0.0)
+                        if self._forecast is not None:
+                            self._forecast.finished(len(batch), time.monotonic() - began)
                         with self._cond:
                             self._in_flight = 0
                             self._batch = []

@@ -39,6 +39,7 @@ from .arena import BodyArena, send_no_arena
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, StoreUnavailable, from_input_error
 from .executor import ClipJob, PrepareJob, ThreadExecutor, direct_pending
+from .forecast import Forecast
 from .pool import (EXITED, FAILED, READY, MappedFile, PoolHandles, ProtocolError, error_doc, labels_workers, no_room,
                    take_file, unlink_quietly, write_file)
 from .settings import Settings
@@ -116,7 +117,8 @@ class PipelineWorker:
             batch_window_s=settings.batch_window_ms / 1000.0,
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
-            finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body)
+            finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body,
+            forecast=Forecast(handles.forecast, index))
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         if self.metrics.per_device:
             self.metrics.bind_worker(index, self.executor.queue_depth, self.executor.resident,

@@ -13,9 +13,10 @@ each owning one device's Warp pipeline, and the N HTTP processes only parse, rou
   fails the jobs sent on it at once with 503 ``unavailable`` and ``Retry-After`` (a clip is a pure
   function of scene, params and seed, so the retry gives the same clip), and the HTTP process
   connects again when the supervisor's replacement listens.
-* **Routing.** A job goes to the ready worker holding the fewest jobs (round robin among equals):
-  each worker publishes how many it holds from all HTTP processes in a shared array, and an HTTP
-  process counts its own jobs still on their way as well. Every HTTP process spreads its jobs over
+* **Routing.** A job goes to the ready worker that would answer it soonest (round robin among
+  equals; :mod:`~puzzles_warp.server.forecast`): each worker publishes in shared arrays how many
+  jobs it holds from all HTTP processes, when its running batch should end and what its batches
+  cost, and an HTTP process counts its own jobs still on their way as well. Every HTTP process spreads its jobs over
   all the workers, so a worker batches requests of every HTTP process: what queues while it
   computes one batch is its next batch.
 * **Bodies.** A worker encodes each clip as the request asked. It builds a safetensors body in a
@@ -51,6 +52,7 @@ import numpy as np
 
 from puzzles_warp import codec
 
+from . import forecast
 from .arena import receive_arena
 from .encoding import ClipEncoding
 from .errors import ApiError, Draining, QueueFull
@@ -78,6 +80,8 @@ INLINE_COPY_BYTES = 8 << 20
 """Arena bodies up to this size are copied out on the event loop (~0.2 ms for a 2.82 MB clip,
 less than a thread hop); larger ones (many views of large resolutions: up to hundreds of MB) in a
 thread, whose NumPy copy releases the GIL, so the loop serves other requests meanwhile."""
+TIE_S = 1e-4
+"""Workers whose expected waits are this close count as equal: they take turns."""
 ANSWER_GRACE_S = 30.0
 """After a job's deadline, how long an HTTP process still waits for a worker's answer before it
 gives up with 503 (a worker answers 504 itself for a job still queued at its deadline; this bounds
@@ -95,12 +99,15 @@ class PoolHandles:
         devices: each worker's device name (:data:`DEVICE_CHARS` bytes each, NUL-padded).
         load: jobs each worker holds (received and not yet answered, from every HTTP process),
             written by that worker alone; the HTTP processes route by it.
+        forecast: when each worker's running batch is expected to end, and its learned batch
+            costs (:mod:`~puzzles_warp.server.forecast`), written by that worker alone.
     """
 
     exchange: str
     status: Any
     devices: Any
     load: Any
+    forecast: Any
 
     @property
     def count(self) -> int:
@@ -125,7 +132,7 @@ def _copy_out(arena: mmap.mmap, off: int, nbytes: int) -> np.ndarray:
 def make_handles(ctx, count: int, exchange: str) -> PoolHandles:
     """Shared state for ``count`` workers (``ctx``: the multiprocessing context the children use)."""
     return PoolHandles(exchange=exchange, status=ctx.RawArray("b", count), devices=ctx.RawArray("c", count * DEVICE_CHARS),
-                       load=ctx.RawArray("i", count))
+                       load=ctx.RawArray("i", count), forecast=forecast.make_shared(ctx, count))
 
 
 def labels_workers(settings) -> bool:
@@ -519,6 +526,7 @@ class PoolExecutor(Executor):
         received; this process's outstanding jobs also cover those still on their way to it."""
         return max(self.handles.load[link.index], len(link.pending))
 
+
     def _choose(self) -> _Link:
         usable = self._usable()
         if not usable:
@@ -527,9 +535,14 @@ class PoolExecutor(Executor):
         if not usable:
             raise ApiError(503, "no pipeline worker is available", None, code="unavailable",
                            headers={"Retry-After": str(self.retry_after_s)})
-        score = {link.index: self._load(link) for link in usable}
+        # Seconds until each worker would answer one more job (:func:`.forecast.expected_wait`).
+        now, shared = time.monotonic(), self.handles.forecast
+        fixed, per_clip = forecast.mean_costs(shared, [link.index for link in usable])
+        score = {link.index: forecast.expected_wait(shared, link.index, self._load(link), now, fixed, per_clip)
+                 for link in usable}
         least = min(score.values())
-        tied = [link for link in usable if score[link.index] == least]
+        # (workers within a tenth of a millisecond of each other take turns: idle ones, mostly)
+        tied = [link for link in usable if score[link.index] <= least + TIE_S]
         self._turn += 1
         return tied[self._turn % len(tied)]
 

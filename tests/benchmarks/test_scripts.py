@@ -178,3 +178,13 @@ def test_contention_probe_reports_each_background(tmp_path):
         assert r["wait ms"] == 0.0  # (the CPU device has no device reads to wait on)
     assert rows[2]["peer calls/s"] > 0 and rows[0]["peer calls/s"] is None
     assert "A small batch on a shared host (`bench_contention.py`)" in res.read_text()
+
+
+def test_routing_simulation_reports_both_policies_and_routing_by_wait_answers_sooner():
+    proc = _run("sim_routing.py", "--levels", "16,32", "--seconds", "10", "--seeds", "1")
+    rows = [line.split("|")[1:-1] for line in proc.stdout.splitlines()[2:]]
+    table = {(int(c), p.strip()): (float(r), float(p50), float(p99)) for c, p, r, p50, p99 in rows}
+    assert set(table) == {(16, "jobs"), (16, "wait"), (32, "jobs"), (32, "wait")}
+    for conc in (16, 32):  # (seeded: the same events every run)
+        jobs, wait = table[(conc, "jobs")], table[(conc, "wait")]
+        assert wait[0] > jobs[0] and wait[1] < jobs[1], (conc, jobs, wait)

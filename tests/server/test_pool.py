@@ -467,6 +467,10 @@ def test_the_worker_thread_answers_a_clip_on_its_link_while_the_event_loop_is_bl
         while not worker.handles.load[0]:  # the loop has read the job
             await asyncio.sleep(0.005)
         held = time.monotonic()
+        # Meanwhile the worker thread publishes its running batch for the HTTP processes' routing.
+        while not worker.handles.forecast[1]:
+            time.sleep(0.005)
+        got["forecast"] = (worker.handles.forecast[0] - held, worker.handles.forecast[1])
         time.sleep(1.5)  # the event loop is blocked: no callback of it runs
         released = time.monotonic()
         await asyncio.to_thread(thread.join, 30)
@@ -481,6 +485,9 @@ def test_the_worker_thread_answers_a_clip_on_its_link_while_the_event_loop_is_bl
     held, released = asyncio.run(go())
     assert got["answer"]["ok"] and got["seed"] == 5
     assert held < got["at"] < released - 0.5, (held, got["at"], released)
+    ends_in, running = got["forecast"]
+    assert running == 1 and 0 < ends_in < 1.0, got["forecast"]  # (a batch of one, ending soon)
+    assert worker.handles.forecast[1] == 0 and worker.handles.forecast[2] > 0  # idle again; its cost learned
     assert worker.arena.used == 0 and worker.handles.load[0] == 0
 
 
@@ -545,3 +552,53 @@ def test_a_job_the_worker_cannot_read_is_answered_400_and_the_link_stays(tmp_pat
     refused, made = asyncio.run(go())
     assert (refused["id"], refused["ok"], refused["status"], refused["code"]) == (7, False, 400, "malformed")
     assert made["id"] == 8 and made["ok"]
+
+
+def test_a_job_goes_to_the_worker_that_answers_it_soonest_not_the_one_holding_fewest_jobs(tmp_path):
+    # Worker 0 is about to finish a batch of 4; worker 1 has just begun a batch of 1. By jobs held,
+    # worker 1 would win; by expected wait (1 ms left, then a batch of one) worker 0 does.
+    import time
+
+    from puzzles_warp.server.forecast import CostModel, Forecast
+    from puzzles_warp.server.store import SceneStore
+
+    class Open:
+        def is_closing(self):
+            return False
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 2, str(tmp_path))
+    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+    for link in executor.links:
+        handles.status[link.index] = pool.READY
+        link.writer = Open()
+    forecasts = [Forecast(handles.forecast, i, CostModel(fixed_s=0.010, per_clip_s=0.003)) for i in range(2)]
+    now = time.monotonic()
+    forecasts[0].started(4, now - 0.021)  # expected to end at now + 1 ms
+    forecasts[1].started(1, now)  # expected to end at now + 13 ms
+    handles.load[0], handles.load[1] = 4, 1
+    assert {executor._choose().index for _ in range(4)} == {0}
+    # Five jobs queued at worker 0 make its next batch longer (1 + 10 + 6 x 3 = 29 ms) than
+    # waiting for worker 1 (13 + 10 + 3 = 26 ms).
+    handles.load[0] = 9
+    assert {executor._choose().index for _ in range(4)} == {1}
+
+
+def test_idle_workers_take_turns_whatever_costs_they_have_learned(tmp_path):
+    # A quiet service's jobs are spread over its idle workers: their expected waits use the mean
+    # cost model, so a worker that learned a cheaper model (noise, or its scene's preparation in
+    # another's first batch) does not take every job.
+    from puzzles_warp.server.forecast import CostModel, Forecast
+    from puzzles_warp.server.store import SceneStore
+
+    class Open:
+        def is_closing(self):
+            return False
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), 3, str(tmp_path))
+    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+    for link in executor.links:
+        handles.status[link.index] = pool.READY
+        link.writer = Open()
+    Forecast(handles.forecast, 0, CostModel(fixed_s=0.004, per_clip_s=0.001))
+    Forecast(handles.forecast, 1, CostModel(fixed_s=0.030, per_clip_s=0.009))  # (2 never published)
+    assert {executor._choose().index for _ in range(6)} == {0, 1, 2}

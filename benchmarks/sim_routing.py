@@ -1,0 +1,112 @@
+"""A discrete-event model of the service's pipeline workers, to compare routing policies.
+
+P workers each run one batch at a time: a batch takes every job queued when it starts and costs
+``fixed + per_clip * b`` ms (times a uniform factor within +-``noise``). ``conc`` closed-loop clients
+each send a job, wait for its answer plus ``overhead`` ms (the HTTP process, the transfer, the
+client: ~0.7-1.3x of it), then send the next. Policies:
+
+* ``jobs``: the worker holding the fewest jobs (running or queued), ties at random: join the
+  shortest queue, the service's routing up to session 17;
+* ``wait``: the worker expected to answer soonest (:func:`puzzles_warp.server.forecast.expected_wait`:
+  what is left of its batch, then one batch of its queue and the new job), from the router's own
+  estimates of the costs (``--est-fixed``, ``--est-per-clip``; default: the true ones).
+
+    python benchmarks/sim_routing.py [--workers 5] [--levels 24,32,40] [--fixed 7 --per-clip 2.3]
+
+Prints clips/s, p50 and p99 ms per policy and concurrency (latency includes the overhead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import random
+
+
+def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: float, overhead: float,
+             noise: float, est_fixed: float, est_per_clip: float, seconds: float, seed: int) -> tuple[float, float, float]:
+    rnd = random.Random(seed)
+    queued: list[list[float]] = [[] for _ in range(workers)]
+    running = [0] * workers
+    end_est = [0.0] * workers
+    events: list[tuple[float, int, int, list[float]]] = []  # (time, order, worker or -1 for a send, jobs)
+    order = 0
+    warm, horizon = 2000.0, seconds * 1000.0
+    latencies: list[float] = []
+
+    def start(w: int, now: float) -> None:
+        nonlocal order
+        batch, queued[w] = queued[w], []
+        running[w] = len(batch)
+        end_est[w] = now + est_fixed + est_per_clip * len(batch)
+        cost = (fixed + per_clip * len(batch)) * (1.0 + noise * (2.0 * rnd.random() - 1.0))
+        order += 1
+        heapq.heappush(events, (now + cost, order, w, batch))
+
+    def wait(w: int, now: float) -> float:
+        if running[w]:
+            return max(end_est[w] - now, 0.0) + est_fixed + est_per_clip * (len(queued[w]) + 1)
+        return est_fixed + est_per_clip * (len(queued[w]) + 1)
+
+    def route(now: float) -> int:
+        if policy == "jobs":
+            held = [len(queued[w]) + running[w] for w in range(workers)]
+            least = min(held)
+            return rnd.choice([w for w in range(workers) if held[w] == least])
+        scores = [wait(w, now) for w in range(workers)]
+        return scores.index(min(scores))
+
+    for _ in range(conc):
+        order += 1
+        heapq.heappush(events, (rnd.random() * overhead, order, -1, []))
+    while events:
+        now, _, w, batch = heapq.heappop(events)
+        if now > horizon:
+            break
+        if w < 0:  # a client sends a job
+            target = route(now)
+            queued[target].append(now)
+            if not running[target]:
+                start(target, now)
+            continue
+        for sent in batch:  # a batch ends: its clients get their answers, then send again
+            if now > warm:
+                latencies.append(now - sent + overhead)
+            order += 1
+            heapq.heappush(events, (now + overhead * (0.7 + 0.6 * rnd.random()), order, -1, []))
+        running[w] = 0
+        if queued[w]:
+            start(w, now)
+    latencies.sort()
+    n = len(latencies)
+    return n / ((horizon - warm) / 1000.0), latencies[n // 2], latencies[int(n * 0.99)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workers", type=int, default=5)
+    ap.add_argument("--levels", default="24,32,40")
+    ap.add_argument("--fixed", type=float, default=7.0, help="a batch's fixed cost, ms")
+    ap.add_argument("--per-clip", type=float, default=2.3, help="a batch's cost per clip, ms")
+    ap.add_argument("--overhead", type=float, default=9.0, help="a request's time outside the workers, ms")
+    ap.add_argument("--noise", type=float, default=0.15)
+    ap.add_argument("--est-fixed", type=float, default=None)
+    ap.add_argument("--est-per-clip", type=float, default=None)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--seeds", type=int, default=3)
+    args = ap.parse_args(argv)
+    est_fixed = args.fixed if args.est_fixed is None else args.est_fixed
+    est_per_clip = args.per_clip if args.est_per_clip is None else args.est_per_clip
+    print("| conc | policy | clips/s | p50 ms | p99 ms |\n|---|---|---|---|---|")
+    for conc in (int(x) for x in args.levels.split(",")):
+        for policy in ("jobs", "wait"):
+            runs = [simulate(policy, workers=args.workers, conc=conc, fixed=args.fixed, per_clip=args.per_clip,
+                             overhead=args.overhead, noise=args.noise, est_fixed=est_fixed, est_per_clip=est_per_clip,
+                             seconds=args.seconds, seed=s) for s in range(args.seeds)]
+            mean = [sum(r[k] for r in runs) / len(runs) for k in range(3)]
+            print(f"| {conc} | {policy} | {mean[0]:.0f} | {mean[1]:.1f} | {mean[2]:.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

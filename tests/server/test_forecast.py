@@ -1,0 +1,66 @@
+"""The pipeline workers' forecasts: the cost model fitted to a worker's batches, and the expected
+wait that the HTTP processes route by."""
+
+from __future__ import annotations
+
+import multiprocessing
+import random
+
+import pytest
+
+from puzzles_warp.server import forecast
+from puzzles_warp.server.forecast import CostModel, Forecast, expected_wait
+
+
+def test_the_cost_model_recovers_a_batch_cost_from_batches_of_several_sizes():
+    model = CostModel()
+    for b in [1, 3, 2, 5, 4, 2, 1, 6, 3] * 4:
+        model.observe(b, 0.007 + 0.0023 * b)
+    # (exact data: the weighted least squares fit is the line itself, up to rounding)
+    assert model.fixed_s == pytest.approx(0.007, abs=1e-9) and model.per_clip_s == pytest.approx(0.0023, abs=1e-9)
+    assert model.predict(10) == pytest.approx(0.030, abs=1e-8)
+
+
+def test_the_cost_model_follows_a_host_that_slows_down():
+    model = CostModel()
+    for b in [1, 2, 3, 4] * 10:
+        model.observe(b, 0.005 + 0.002 * b)
+    for b in [1, 2, 3, 4] * 40:  # the host is now twice as slow: the old batches' weight decays
+        model.observe(b, 0.010 + 0.004 * b)
+    assert model.predict(3) == pytest.approx(0.022, rel=0.02)
+
+
+def test_batches_of_one_size_keep_the_split_and_match_their_mean():
+    model = CostModel(fixed_s=0.010, per_clip_s=0.002)
+    for _ in range(30):
+        model.observe(3, 0.032)  # a slope cannot be told from one size
+    assert model.predict(3) == pytest.approx(0.032, rel=1e-3)
+    assert model.fixed_s / model.per_clip_s == pytest.approx(5.0, rel=1e-3)  # the defaults' ratio
+
+
+def test_noisy_batches_never_give_a_negative_cost():
+    rnd = random.Random(3)
+    model = CostModel()
+    for _ in range(300):
+        b = rnd.choice([1, 2])
+        model.observe(b, max(0.0, rnd.gauss(0.012, 0.006)))  # pure noise, no slope at all
+        assert model.fixed_s >= 0.0 and model.per_clip_s >= 0.0
+
+
+def test_the_expected_wait_is_the_rest_of_the_batch_then_one_batch_of_the_queue():
+    shared = forecast.make_shared(multiprocessing.get_context("spawn"), 2)
+    # Never published (a worker still starting): the defaults.
+    assert forecast.costs(shared, 1) == (forecast.DEFAULT_FIXED_S, forecast.DEFAULT_PER_CLIP_S)
+    f = Forecast(shared, 0, CostModel(fixed_s=0.008, per_clip_s=0.002))
+    assert forecast.costs(shared, 0) == (0.008, 0.002)
+    assert forecast.mean_costs(shared, [0, 1]) == pytest.approx((0.009, 0.0025))
+    cost = (0.008, 0.002)
+    assert expected_wait(shared, 0, 0, 100.0, *cost) == pytest.approx(0.010)  # idle: one batch of one
+    f.started(4, 100.0)  # a batch of 4: expected to end at 100.016
+    assert expected_wait(shared, 0, 4, 100.004, *cost) == pytest.approx(0.012 + 0.010)
+    # Two jobs queued behind it: they and this one make the next batch.
+    assert expected_wait(shared, 0, 6, 100.004, *cost) == pytest.approx(0.012 + 0.008 + 3 * 0.002)
+    assert expected_wait(shared, 0, 4, 100.030, *cost) == pytest.approx(0.010)  # overdue: it ends any moment
+    f.finished(4, 0.016)
+    assert expected_wait(shared, 0, 0, 100.030, *cost) == pytest.approx(0.010)
+    assert shared[1] == 0.0 and shared[0] == 0.0  # (idle again: no end, no running batch)
