@@ -24,6 +24,25 @@ def _enospc(*_args, **_kwargs):
     raise OSError(errno.ENOSPC, "No space left on device")
 
 
+class _Open:
+    """A link's writer that is connected (for routing alone: nothing is written)."""
+
+    def is_closing(self):
+        return False
+
+
+def _routing_pool(tmp_path, count: int):
+    """An HTTP process's pool executor over ``count`` ready workers, linked in name only."""
+    from puzzles_warp.server.store import SceneStore
+
+    handles = pool.make_handles(multiprocessing.get_context("spawn"), count, str(tmp_path))
+    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
+    for link in executor.links:
+        handles.status[link.index] = pool.READY
+        link.writer = _Open()
+    return handles, executor
+
+
 async def _open_link(worker, path: str):
     """Start ``worker``'s thread, listen at ``path`` and link to it as an HTTP process does."""
     worker.executor.start()
@@ -297,17 +316,7 @@ def test_http_processes_publish_each_pipeline_workers_health_from_its_slot(tmp_p
 
 def test_jobs_go_to_the_worker_holding_fewest_jobs_of_all_http_processes(tmp_path):
     # Worker 0 holds many jobs of other HTTP processes, which this process's own count cannot see.
-    from puzzles_warp.server.store import SceneStore
-
-    class Open:  # a link's writer that is connected
-        def is_closing(self):
-            return False
-
-    handles = pool.make_handles(multiprocessing.get_context("spawn"), 3, str(tmp_path))
-    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
-    for link in executor.links:
-        handles.status[link.index] = pool.READY
-        link.writer = Open()
+    handles, executor = _routing_pool(tmp_path, 3)
     handles.load[0], handles.load[1], handles.load[2] = 9, 2, 4
     assert {executor._choose().index for _ in range(6)} == {1}
     # Its own jobs on their way count too: five sent to worker 1, which has counted two so far.
@@ -322,10 +331,6 @@ def test_http_processes_start_their_turns_among_idle_workers_at_different_worker
     # pid), so that idle workers are not herded.
     from puzzles_warp.server.store import SceneStore
 
-    class Open:
-        def is_closing(self):
-            return False
-
     handles = pool.make_handles(multiprocessing.get_context("spawn"), 4, str(tmp_path))
     for i in range(4):
         handles.status[i] = pool.READY
@@ -333,7 +338,7 @@ def test_http_processes_start_their_turns_among_idle_workers_at_different_worker
     def first_choice(**kw) -> int:
         executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"), **kw)
         for link in executor.links:
-            link.writer = Open()
+            link.writer = _Open()
         return executor._choose().index
 
     assert {first_choice(first_turn=i) for i in range(4)} == {0, 1, 2, 3}
@@ -560,17 +565,8 @@ def test_a_job_goes_to_the_worker_that_answers_it_soonest_not_the_one_holding_fe
     import time
 
     from puzzles_warp.server.forecast import CostModel, Forecast
-    from puzzles_warp.server.store import SceneStore
 
-    class Open:
-        def is_closing(self):
-            return False
-
-    handles = pool.make_handles(multiprocessing.get_context("spawn"), 2, str(tmp_path))
-    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
-    for link in executor.links:
-        handles.status[link.index] = pool.READY
-        link.writer = Open()
+    handles, executor = _routing_pool(tmp_path, 2)
     forecasts = [Forecast(handles.forecast, i, CostModel(fixed_s=0.010, per_clip_s=0.003)) for i in range(2)]
     now = time.monotonic()
     forecasts[0].started(4, now - 0.021)  # expected to end at now + 1 ms
@@ -588,17 +584,8 @@ def test_idle_workers_take_turns_whatever_costs_they_have_learned(tmp_path):
     # cost model, so a worker that learned a cheaper model (noise, or its scene's preparation in
     # another's first batch) does not take every job.
     from puzzles_warp.server.forecast import CostModel, Forecast
-    from puzzles_warp.server.store import SceneStore
 
-    class Open:
-        def is_closing(self):
-            return False
-
-    handles = pool.make_handles(multiprocessing.get_context("spawn"), 3, str(tmp_path))
-    executor = pool.PoolExecutor(handles, SceneStore(tmp_path / "store"))
-    for link in executor.links:
-        handles.status[link.index] = pool.READY
-        link.writer = Open()
+    handles, executor = _routing_pool(tmp_path, 3)
     Forecast(handles.forecast, 0, CostModel(fixed_s=0.004, per_clip_s=0.001))
     Forecast(handles.forecast, 1, CostModel(fixed_s=0.030, per_clip_s=0.009))  # (2 never published)
     assert {executor._choose().index for _ in range(6)} == {0, 1, 2}
