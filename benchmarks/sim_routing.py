@@ -1,15 +1,18 @@
 """A discrete-event model of the service's pipeline workers, to compare routing policies.
 
 P workers each run one batch at a time: a batch takes every job queued when it starts and costs
-``fixed + per_clip * b`` ms (times a uniform factor within +-``noise``). ``conc`` closed-loop clients
+``fixed + per_clip * b`` ms (times a uniform factor within +-``noise``; a share ``--tail-share`` of
+batches takes longer still, by an exponential factor of mean ``--tail-mean``: the service's second
+render passes and turns on a shared GPU). ``conc`` closed-loop clients
 each send a job, wait for its answer plus ``overhead`` ms (the HTTP process, the transfer, the
 client: ~0.7-1.3x of it), then send the next. Policies:
 
 * ``jobs``: the worker holding the fewest jobs (running or queued), ties at random: join the
   shortest queue, the service's routing up to session 17;
 * ``wait``: the worker expected to answer soonest (:func:`puzzles_warp.server.forecast.expected_wait`:
-  what is left of its batch, then one batch of its queue and the new job), from the router's own
-  estimates of the costs (``--est-fixed``, ``--est-per-clip``; default: the true ones).
+  what is left of its batch, then one batch of its queue and the new job; a batch past its expected
+  end is expected to run ``--overdue`` of its lateness more), from the router's own estimates of the
+  costs (``--est-fixed``, ``--est-per-clip``; default: the mean batch's, tails included).
 
     python benchmarks/sim_routing.py [--workers 5] [--levels 24,32,40] [--fixed 7 --per-clip 2.3]
 
@@ -24,7 +27,8 @@ import random
 
 
 def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: float, overhead: float,
-             noise: float, est_fixed: float, est_per_clip: float, seconds: float, seed: int) -> tuple[float, float, float]:
+             noise: float, est_fixed: float, est_per_clip: float, seconds: float, seed: int,
+             tail_share: float = 0.0, tail_mean: float = 0.0, overdue: float = 0.5) -> tuple[float, float, float]:
     rnd = random.Random(seed)
     queued: list[list[float]] = [[] for _ in range(workers)]
     running = [0] * workers
@@ -40,12 +44,15 @@ def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: fl
         running[w] = len(batch)
         end_est[w] = now + est_fixed + est_per_clip * len(batch)
         cost = (fixed + per_clip * len(batch)) * (1.0 + noise * (2.0 * rnd.random() - 1.0))
+        if tail_share and rnd.random() < tail_share:
+            cost *= 1.0 + rnd.expovariate(1.0 / tail_mean)
         order += 1
         heapq.heappush(events, (now + cost, order, w, batch))
 
     def wait(w: int, now: float) -> float:
         if running[w]:
-            return max(end_est[w] - now, 0.0) + est_fixed + est_per_clip * (len(queued[w]) + 1)
+            left = end_est[w] - now
+            return (left if left >= 0 else -overdue * left) + est_fixed + est_per_clip * (len(queued[w]) + 1)
         return est_fixed + est_per_clip * (len(queued[w]) + 1)
 
     def route(now: float) -> int:
@@ -90,19 +97,24 @@ def main(argv=None) -> int:
     ap.add_argument("--per-clip", type=float, default=2.3, help="a batch's cost per clip, ms")
     ap.add_argument("--overhead", type=float, default=9.0, help="a request's time outside the workers, ms")
     ap.add_argument("--noise", type=float, default=0.15)
+    ap.add_argument("--tail-share", type=float, default=0.0, help="share of batches with a long tail")
+    ap.add_argument("--tail-mean", type=float, default=0.8, help="their mean extra, a fraction of the batch")
+    ap.add_argument("--overdue", type=float, default=0.5, help="forecast.OVERDUE_FACTOR")
     ap.add_argument("--est-fixed", type=float, default=None)
     ap.add_argument("--est-per-clip", type=float, default=None)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seeds", type=int, default=3)
     args = ap.parse_args(argv)
-    est_fixed = args.fixed if args.est_fixed is None else args.est_fixed
-    est_per_clip = args.per_clip if args.est_per_clip is None else args.est_per_clip
+    mean = 1.0 + args.tail_share * args.tail_mean  # (the batches a worker's fitted model averages)
+    est_fixed = args.fixed * mean if args.est_fixed is None else args.est_fixed
+    est_per_clip = args.per_clip * mean if args.est_per_clip is None else args.est_per_clip
     print("| conc | policy | clips/s | p50 ms | p99 ms |\n|---|---|---|---|---|")
     for conc in (int(x) for x in args.levels.split(",")):
         for policy in ("jobs", "wait"):
             runs = [simulate(policy, workers=args.workers, conc=conc, fixed=args.fixed, per_clip=args.per_clip,
                              overhead=args.overhead, noise=args.noise, est_fixed=est_fixed, est_per_clip=est_per_clip,
-                             seconds=args.seconds, seed=s) for s in range(args.seeds)]
+                             seconds=args.seconds, seed=s, tail_share=args.tail_share, tail_mean=args.tail_mean,
+                             overdue=args.overdue) for s in range(args.seeds)]
             mean = [sum(r[k] for r in runs) / len(runs) for k in range(3)]
             print(f"| {conc} | {policy} | {mean[0]:.0f} | {mean[1]:.1f} | {mean[2]:.1f} |")
     return 0

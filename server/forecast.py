@@ -11,9 +11,10 @@ turns rather than one of them taking every job of a quiet service).
 
 Counting jobs alone (join the shortest queue) sends a job to a worker that has just begun a batch
 rather than to one about to finish a larger one, and each batch's fixed host cost makes that wait
-long. In a simulation of the service (5 workers, batches of ``7 + 2.3 b`` ms, 32 closed-loop
-clients) routing by expected wait made 7-12 % more clips a second at 3 ms lower median and p99
-latency, and stayed ahead with the model's costs off by a factor of two (benchmarks/NOTES.md).
+long. In a model of the service (``benchmarks/sim_routing.py``: 5 workers, batches of
+``7 + 2.3 b`` ms, 24-40 closed-loop clients) routing by expected wait made 7-12 % more clips a
+second at 3 ms lower median and p99 latency, and stayed ahead with the model's costs off by a
+factor of two; with heavy-tailed batch times, 5-8 % more at a little more p99 (:data:`OVERDUE_FACTOR`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,13 @@ SLOTS = 4
 idle), jobs in that batch, the fixed and the per-clip cost of a batch (seconds)."""
 _END, _RUNNING, _FIXED, _PER_CLIP = range(SLOTS)
 
+OVERDUE_FACTOR = 0.5
+"""A batch this much of its lateness from its end: batch times are heavy-tailed (a second render
+pass, a third, another process's turn on the GPU), so one already late is likely to run on, and
+counting it as ending any moment sends it every new job meanwhile. (``benchmarks/sim_routing.py
+--tail-share 0.2``, a fifth of the batches 80 % longer on average: routing by wait then made 5-8 %
+more clips a second than by jobs held, at 0.4-2 ms more p99 at the same concurrency; 3-4.4 ms
+more with 0.)"""
 DEFAULT_FIXED_S = 0.010
 """The fixed cost of a batch assumed until a worker has measured its own (a batch of 8 views of
 224x224 on an H100 host: 7-10 ms)."""
@@ -121,5 +129,8 @@ def expected_wait(shared: Any, index: int, held: int, now: float, fixed: float, 
     base = index * SLOTS
     end, running = shared[base + _END], shared[base + _RUNNING]
     if end > 0.0:
-        return max(end - now, 0.0) + fixed + per_clip * (max(held - int(running), 0) + 1)
+        left = end - now
+        if left < 0.0:  # overdue: the late batches are the long ones (see OVERDUE_FACTOR)
+            left *= -OVERDUE_FACTOR
+        return left + fixed + per_clip * (max(held - int(running), 0) + 1)
     return fixed + per_clip * (held + 1)

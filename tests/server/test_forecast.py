@@ -60,7 +60,8 @@ def test_the_expected_wait_is_the_rest_of_the_batch_then_one_batch_of_the_queue(
     assert expected_wait(shared, 0, 4, 100.004, *cost) == pytest.approx(0.012 + 0.010)
     # Two jobs queued behind it: they and this one make the next batch.
     assert expected_wait(shared, 0, 6, 100.004, *cost) == pytest.approx(0.012 + 0.008 + 3 * 0.002)
-    assert expected_wait(shared, 0, 4, 100.030, *cost) == pytest.approx(0.010)  # overdue: it ends any moment
+    # 14 ms overdue: expected to run half as long again.
+    assert expected_wait(shared, 0, 4, 100.030, *cost) == pytest.approx(0.007 + 0.010)
     f.finished(4, 0.016)
     assert expected_wait(shared, 0, 0, 100.030, *cost) == pytest.approx(0.010)
     assert shared[1] == 0.0 and shared[0] == 0.0  # (idle again: no end, no running batch)
