@@ -432,8 +432,9 @@ class ThreadExecutor(Executor):
             nobody awaits any more (its job was cancelled meanwhile): it releases what
             ``finish_clip`` made for it (a pipeline worker's body).
         forecast: told on the worker thread as each batch starts (``started(jobs, now)``) and
-            ends (``finished(jobs, seconds)``; a :class:`~puzzles_warp.server.forecast.Forecast`,
-            which a pipeline worker publishes to route by).
+            ends (``finished(jobs, seconds, typical)``, ``typical`` False when it prepared a scene;
+            a :class:`~puzzles_warp.server.forecast.Forecast`, which a pipeline worker publishes
+            to route by).
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -449,6 +450,7 @@ class ThreadExecutor(Executor):
                  drop_result: Callable[[ClipResult], None] | None = None, forecast: Any = None):
         self._device_arg = device
         self._forecast = forecast
+        self._prepared_in_batch = False
         self._drop_result = drop_result
         self._still_stored = still_stored
         self._is_stored = is_stored
@@ -714,6 +716,7 @@ class ThreadExecutor(Executor):
         if frames is None:
             raise SceneNotFound(scene_id)
         t0 = time.perf_counter()
+        self._prepared_in_batch = True
         try:
             scene = self.aug.scene(frames)
         except (InputError, ApiError):
@@ -810,6 +813,7 @@ class ThreadExecutor(Executor):
                     batches += 1
                     began = time.monotonic()
                     self._mark_step(began)
+                    self._prepared_in_batch = False
                     if self._forecast is not None:
                         self._forecast.started(len(batch), began)
                     try:
@@ -831,7 +835,8 @@ class ThreadExecutor(Executor):
                     finally:
                         self._mark_step(0.0)
                         if self._forecast is not None:
-                            self._forecast.finished(len(batch), time.monotonic() - began)
+                            self._forecast.finished(len(batch), time.monotonic() - began,
+                                                    typical=not self._prepared_in_batch)
                         with self._cond:
                             self._in_flight = 0
                             self._batch = []

@@ -95,12 +95,15 @@ class Forecast:
         self.shared[self.base + _RUNNING] = float(jobs)
         self.shared[self.base + _END] = now + self.model.predict(jobs)
 
-    def finished(self, jobs: int, seconds: float) -> None:
-        """That batch is over (every job answered), after ``seconds``."""
+    def finished(self, jobs: int, seconds: float, typical: bool = True) -> None:
+        """That batch is over (every job answered), after ``seconds``; ``typical``: False for a batch
+        that also prepared a scene on the device (tens of ms: a worker's first batches for a scene),
+        which does not train the model (one would make the worker look slow for its next hundred)."""
         self.shared[self.base + _END] = 0.0
         self.shared[self.base + _RUNNING] = 0.0
-        self.model.observe(jobs, seconds)
-        self._publish_model()
+        if typical:
+            self.model.observe(jobs, seconds)
+            self._publish_model()
 
     def _publish_model(self) -> None:
         self.shared[self.base + _FIXED] = self.model.fixed_s

@@ -360,8 +360,10 @@ def test_clips_are_encoded_on_the_worker_thread_when_asked(scenes, h):
 
 
 def test_the_batch_clock_restarts_at_each_step_and_stops_at_the_end_of_the_batch(scenes, h):
-    # The delay holds each batch before its first step, long enough to look at it meanwhile.
-    ex = ThreadExecutor("cpu", warm=False, delay_s=1.0, batch_window_s=0.0)
+    # The delay holds each batch before its first step, long enough to look at it meanwhile. (The
+    # window makes the idle worker wait for the second clip job: without it, the worker thread could
+    # take the first alone before the event loop queued the second.)
+    ex = ThreadExecutor("cpu", warm=False, delay_s=1.0, batch_window_s=0.2)
     a = "a" * 32
     marks: list[tuple[float, bool]] = []
     ex.watch_batches(lambda started, warming: marks.append((started, warming)))
@@ -372,7 +374,7 @@ def test_the_batch_clock_restarts_at_each_step_and_stops_at_the_end_of_the_batch
         before = time.monotonic()
         # Two groups (two params): two steps in one batch.
         jobs = [asyncio.ensure_future(ex.submit(ClipJob(a, p, 1, _far()))) for p in (P2, P4)]
-        await asyncio.sleep(0.3)
+        await asyncio.sleep(0.5)  # (the window, then 0.3 s into the batch's delay)
         during = ex.busy()
         await asyncio.gather(*jobs)  # (answered from inside their batch: the batch ends just after)
         return idle, before, during
@@ -400,3 +402,27 @@ def test_the_warm_up_is_a_step_of_its_own(h):
 
     h.run_executor(ex, go)
     assert len(marks) == 2 and marks[0][0] > 0 and marks[0][1] and marks[1] == (0.0, False), marks
+
+
+def test_the_forecast_hears_of_each_batch_and_whether_it_prepared_a_scene(scenes, h):
+    # The first clip of a scene not resident prepares it (the loader's frames): that batch is not
+    # typical of the worker's costs; the next one is.
+    calls = []
+
+    class Recorder:
+        def started(self, jobs, now):
+            calls.append(("started", jobs))
+
+        def finished(self, jobs, seconds, typical=True):
+            calls.append(("finished", jobs, typical))
+            assert seconds > 0
+
+    a = "a" * 32
+    ex = ThreadExecutor("cpu", warm=False, batch_window_s=0.0, loader=scenes.get, forecast=Recorder())
+
+    async def go():
+        await ex.submit(ClipJob(a, P2, 1, _far()))
+        await ex.submit(ClipJob(a, P2, 2, _far()))
+
+    h.run_executor(ex, go)
+    assert calls == [("started", 1), ("finished", 1, False), ("started", 1), ("finished", 1, True)]

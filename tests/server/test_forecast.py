@@ -47,6 +47,15 @@ def test_noisy_batches_never_give_a_negative_cost():
         assert model.fixed_s >= 0.0 and model.per_clip_s >= 0.0
 
 
+def test_a_batch_that_prepared_a_scene_does_not_train_the_model():
+    shared = forecast.make_shared(multiprocessing.get_context("spawn"), 1)
+    f = Forecast(shared, 0, CostModel(fixed_s=0.008, per_clip_s=0.002))
+    f.started(2, 10.0)
+    f.finished(2, 0.150, typical=False)  # the scene's first batch on this worker
+    assert f.model.predict(2) == pytest.approx(0.012) and forecast.costs(shared, 0) == (0.008, 0.002)
+    assert shared[0] == 0.0  # (idle again all the same)
+
+
 def test_the_expected_wait_is_the_rest_of_the_batch_then_one_batch_of_the_queue():
     shared = forecast.make_shared(multiprocessing.get_context("spawn"), 2)
     # Never published (a worker still starting): the defaults.
