@@ -9,8 +9,8 @@ client: ~0.7-1.3x of it), then send the next. Policies:
 
 * ``jobs``: the worker holding the fewest jobs (running or queued), ties at random: join the
   shortest queue, the service's routing up to session 17;
-* ``wait``: the worker expected to answer soonest (:func:`puzzles_warp.server.forecast.expected_wait`:
-  what is left of its batch, then one batch of its queue and the new job; a batch past its expected
+* ``wait``: the worker expected to answer soonest (the formula of
+  :func:`puzzles_warp.server.forecast.expected_wait`, with exact queue lengths: what is left of its batch, then one batch of its queue and the new job; a batch past its expected
   end is expected to run ``--overdue`` of its lateness more), from the router's own estimates of the
   costs (``--est-fixed``, ``--est-per-clip``; default: the mean batch's, tails included).
 

@@ -431,8 +431,10 @@ class ThreadExecutor(Executor):
         drop_result: ``drop_result(result)``, run on the event loop for a finished result that
             nobody awaits any more (its job was cancelled meanwhile): it releases what
             ``finish_clip`` made for it (a pipeline worker's body).
-        forecast: told on the worker thread as each batch starts (``started(jobs, now)``) and
-            ends (``finished(jobs, seconds, typical)``, ``typical`` False when it prepared a scene;
+        forecast: told on the worker thread as each batch starts (``started(jobs, now)``, the
+            jobs it will compute), as its jobs are answered (``unanswered(jobs)``, those left) and
+            as it ends (``finished(jobs, seconds, typical)``, ``typical`` False when it prepared a
+            scene or computed nothing;
             a :class:`~puzzles_warp.server.forecast.Forecast`, which a pipeline worker publishes
             to route by).
     """
@@ -814,8 +816,10 @@ class ThreadExecutor(Executor):
                     began = time.monotonic()
                     self._mark_step(began)
                     self._prepared_in_batch = False
+                    # The jobs the batch will compute (cancelled and expired ones cost nothing).
+                    live = sum(not it.future.cancelled() and it.job.deadline >= began for it in batch)
                     if self._forecast is not None:
-                        self._forecast.started(len(batch), began)
+                        self._forecast.started(live, began)
                     try:
                         # (the stand-in for compute time: none for a batch of cancelled jobs only)
                         if self._delay_s > 0 and not all(it.future.cancelled() for it in batch):
@@ -835,8 +839,8 @@ class ThreadExecutor(Executor):
                     finally:
                         self._mark_step(0.0)
                         if self._forecast is not None:
-                            self._forecast.finished(len(batch), time.monotonic() - began,
-                                                    typical=not self._prepared_in_batch)
+                            self._forecast.finished(live, time.monotonic() - began,
+                                                    typical=live > 0 and not self._prepared_in_batch)
                         with self._cond:
                             self._in_flight = 0
                             self._batch = []
@@ -1023,6 +1027,8 @@ class ThreadExecutor(Executor):
             if it.running:
                 it.running = False
                 self._in_flight -= 1
+                if self._forecast is not None:
+                    self._forecast.unanswered(self._in_flight)
 
     def _resolve(self, it: _Pending, value: Any) -> None:
         self._finish(it)

@@ -23,7 +23,7 @@ from typing import Any
 
 SLOTS = 4
 """Entries a worker has in the shared array: batch end expected (``time.monotonic()``, 0 while
-idle), jobs in that batch, the fixed and the per-clip cost of a batch (seconds)."""
+idle), the jobs of that batch not answered yet, the fixed and the per-clip cost of a batch (seconds)."""
 _END, _RUNNING, _FIXED, _PER_CLIP = range(SLOTS)
 
 OVERDUE_FACTOR = 0.5
@@ -43,6 +43,11 @@ DEFAULT_PER_CLIP_S = 0.003
 def make_shared(ctx: Any, count: int) -> Any:
     """The shared array of ``count`` workers (``ctx``: the multiprocessing context of the children)."""
     return ctx.RawArray("d", count * SLOTS)
+
+
+SHARE_BOUNDS = (0.1, 0.9)
+"""The per-clip part of a batch's mean cost that a model of batches of one size keeps, at least and
+at most (the defaults: 0.23 for a batch of 1, 0.6 for 5)."""
 
 
 class CostModel:
@@ -72,6 +77,9 @@ class CostModel:
             self.per_clip_s, self.fixed_s = slope, mean_t - slope * mean_b
         else:
             share = self.per_clip_s * mean_b / max(self.fixed_s + self.per_clip_s * mean_b, 1e-12)
+            # (kept off 0 and 1: a split that lost one of its costs to noise would keep it lost
+            # for as long as the batches stay of one size)
+            share = min(max(share, SHARE_BOUNDS[0]), SHARE_BOUNDS[1])
             self.per_clip_s = share * mean_t / max(mean_b, 1.0)
             self.fixed_s = mean_t - self.per_clip_s * mean_b
 
@@ -94,6 +102,11 @@ class Forecast:
         """A batch of ``jobs`` began at ``now`` (``time.monotonic()``)."""
         self.shared[self.base + _RUNNING] = float(jobs)
         self.shared[self.base + _END] = now + self.model.predict(jobs)
+
+    def unanswered(self, jobs: int) -> None:
+        """``jobs`` of the running batch are not answered yet (the HTTP processes' count of the jobs
+        this worker holds drops as each is answered: the rest of what it holds is queued)."""
+        self.shared[self.base + _RUNNING] = float(jobs)
 
     def finished(self, jobs: int, seconds: float, typical: bool = True) -> None:
         """That batch is over (every job answered), after ``seconds``; ``typical``: False for a batch

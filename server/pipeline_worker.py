@@ -52,6 +52,8 @@ UNCLAIMED_S = 10.0
 """A body not picked up by its job this long after it was written is removed (its job was cancelled)."""
 ARENA_FULL_WARN_S = 60.0
 """At most one warning this often that the arena had no room (bodies then go to files)."""
+ACCEPT_RETRY_S = 1.0
+"""How long the worker stops accepting links after an accept failed for want of descriptors."""
 _PARAMS_CACHE = 1024
 """Distinct params documents whose parsed ClipParams are kept (trainers send a handful)."""
 
@@ -283,8 +285,13 @@ class PipelineWorker:
                 sock, _ = listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError as e:  # (EMFILE: the HTTP process retries)
-                log.error("pipeline worker %d: cannot accept a link: %s", self.index, e)
+            except OSError as e:  # EMFILE, ENFILE, ENOBUFS: the HTTP process retries
+                log.error("pipeline worker %d: cannot accept a link (%s); accepting again in %.0f s", self.index, e,
+                          ACCEPT_RETRY_S)
+                # (the listener stays readable while the connection waits: without a pause, this
+                # callback would run again at once, for ever)
+                self._loop.remove_reader(listener.fileno())
+                self._loop.call_later(ACCEPT_RETRY_S, self._accept_again, listener)
                 return
             try:
                 self._hello(sock)
@@ -294,6 +301,10 @@ class PipelineWorker:
             link = Link(sock, self._loop)
             self._links.add(link)
             self._loop.add_reader(link.fd, self._readable, link)
+
+    def _accept_again(self, listener: socket.socket) -> None:
+        if listener.fileno() >= 0:  # (not closed by stop_listening meanwhile)
+            self._loop.add_reader(listener.fileno(), self._accept, listener)
 
     def _hello(self, sock: socket.socket) -> None:
         """The link's first bytes: the arena's size, with its descriptor (see :mod:`.arena`)."""
@@ -333,7 +344,11 @@ class PipelineWorker:
                        "device_bytes": None if info is None else info.device_bytes})
             return
         if op == "clip" and not doc.get("frames"):
-            encoding = ClipEncoding.from_wire(doc["enc"])
+            try:
+                encoding = ClipEncoding.from_wire(doc["enc"])
+            except (KeyError, TypeError, ValueError) as e:  # one bad job, not a bad link
+                link.send(error_doc(job_id, ApiError(400, f"a job the pipeline worker cannot read: {e!r}", code="malformed")))
+                return
             if encoding.kind != "png":
                 self._queue_clip(link, job_id, doc, encoding)
                 return

@@ -109,7 +109,10 @@ class Link:
             self._outbox += data
             if not self._flushing:
                 self._flushing = True
-                self.loop.call_soon_threadsafe(self._watch_writable)
+                try:
+                    self.loop.call_soon_threadsafe(self._watch_writable)
+                except RuntimeError:  # the loop is closed (the process is exiting): nobody flushes
+                    pass
         return True
 
     def _watch_writable(self) -> None:

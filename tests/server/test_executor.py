@@ -413,6 +413,9 @@ def test_the_forecast_hears_of_each_batch_and_whether_it_prepared_a_scene(scenes
         def started(self, jobs, now):
             calls.append(("started", jobs))
 
+        def unanswered(self, jobs):
+            calls.append(("unanswered", jobs))
+
         def finished(self, jobs, seconds, typical=True):
             calls.append(("finished", jobs, typical))
             assert seconds > 0
@@ -425,4 +428,5 @@ def test_the_forecast_hears_of_each_batch_and_whether_it_prepared_a_scene(scenes
         await ex.submit(ClipJob(a, P2, 2, _far()))
 
     h.run_executor(ex, go)
-    assert calls == [("started", 1), ("finished", 1, False), ("started", 1), ("finished", 1, True)]
+    assert calls == [("started", 1), ("unanswered", 0), ("finished", 1, False),
+                     ("started", 1), ("unanswered", 0), ("finished", 1, True)]

@@ -38,6 +38,17 @@ def test_batches_of_one_size_keep_the_split_and_match_their_mean():
     assert model.fixed_s / model.per_clip_s == pytest.approx(5.0, rel=1e-3)  # the defaults' ratio
 
 
+def test_a_per_clip_cost_lost_to_noise_comes_back_once_batches_are_of_one_size():
+    model = CostModel()
+    for b, t in [(1, 0.020), (2, 0.012)] * 10:  # noise: the larger batch was the faster
+        model.observe(b, t)
+    assert model.per_clip_s == 0.0  # (clamped: a batch never costs less for having more clips)
+    for _ in range(40):
+        model.observe(3, 0.030)
+    assert model.predict(3) == pytest.approx(0.030, rel=0.02)
+    assert model.per_clip_s * 3 >= 0.1 * 0.030 * 0.98  # not stuck at 0 (forecast.SHARE_BOUNDS)
+
+
 def test_noisy_batches_never_give_a_negative_cost():
     rnd = random.Random(3)
     model = CostModel()
@@ -71,6 +82,9 @@ def test_the_expected_wait_is_the_rest_of_the_batch_then_one_batch_of_the_queue(
     assert expected_wait(shared, 0, 6, 100.004, *cost) == pytest.approx(0.012 + 0.008 + 3 * 0.002)
     # 14 ms overdue: expected to run half as long again.
     assert expected_wait(shared, 0, 4, 100.030, *cost) == pytest.approx(0.007 + 0.010)
+    # Two of the four answered: the worker holds 2 of the batch and 2 queued.
+    f.unanswered(2)
+    assert expected_wait(shared, 0, 4, 100.004, *cost) == pytest.approx(0.012 + 0.008 + 3 * 0.002)
     f.finished(4, 0.016)
     assert expected_wait(shared, 0, 0, 100.030, *cost) == pytest.approx(0.010)
     assert shared[1] == 0.0 and shared[0] == 0.0  # (idle again: no end, no running batch)

@@ -543,19 +543,22 @@ def test_a_job_the_worker_cannot_read_is_answered_400_and_the_link_stays(tmp_pat
     path = str(exchange / "link.sock")
     bad = pool.pack({"id": 7, "op": "clip", "scene": "x", "deadline": 1e18, "params": '{"num_views": -3}',
                      "seed": 0, "cache": True, "enc": ClipEncoding().to_wire()})
+    bad += pool.pack({"id": 9, "op": "clip", "scene": "x", "deadline": 1e18, "params": "{}", "seed": 0,
+                      "cache": True, "enc": ["safetensors"]})  # an encoding of the wrong length
 
     async def go():
         listener, arena, reader, writer = await _open_link(worker, path)
         writer.write(bad + job(8, 2))
-        answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(2)]
+        answers = [await asyncio.wait_for(pool.read_doc(reader), 30) for _ in range(3)]
         writer.close()
         arena.close()
         worker.stop_listening(listener)
         await worker.executor.close(10)
         return answers
 
-    refused, made = asyncio.run(go())
+    refused, unreadable, made = asyncio.run(go())
     assert (refused["id"], refused["ok"], refused["status"], refused["code"]) == (7, False, 400, "malformed")
+    assert (unreadable["id"], unreadable["status"], unreadable["code"]) == (9, 400, "malformed")
     assert made["id"] == 8 and made["ok"]
 
 
@@ -589,3 +592,44 @@ def test_idle_workers_take_turns_whatever_costs_they_have_learned(tmp_path):
     Forecast(handles.forecast, 0, CostModel(fixed_s=0.004, per_clip_s=0.001))
     Forecast(handles.forecast, 1, CostModel(fixed_s=0.030, per_clip_s=0.009))  # (2 never published)
     assert {executor._choose().index for _ in range(6)} == {0, 1, 2}
+
+
+def test_an_accept_that_fails_for_want_of_descriptors_pauses_instead_of_spinning(tmp_path, monkeypatch):
+    # The listener stays readable while the connection waits in its backlog: after EMFILE the
+    # worker stops watching it for ACCEPT_RETRY_S, then accepts again.
+    import errno
+    import socket
+    import time
+
+    from puzzles_warp.server import pipeline_worker
+
+    monkeypatch.setattr(pipeline_worker, "ACCEPT_RETRY_S", 0.1)
+    worker, exchange, _ = _direct_worker(tmp_path)
+    ours, theirs = socket.socketpair()
+    calls = []
+
+    class Listener:  # readable (a byte waits on ``ours``), and out of descriptors once
+        def fileno(self):
+            return ours.fileno()
+
+        def accept(self):
+            calls.append(time.monotonic())
+            if len(calls) == 1:
+                raise OSError(errno.EMFILE, "Too many open files")
+            ours.recv(1)  # (nothing readable any more)
+            raise BlockingIOError
+
+    async def go():
+        worker._loop = loop = asyncio.get_running_loop()
+        theirs.send(b"x")
+        listener = Listener()
+        loop.add_reader(ours.fileno(), worker._accept, listener)
+        await asyncio.sleep(0.3)
+        loop.remove_reader(ours.fileno())
+
+    try:
+        asyncio.run(go())
+    finally:
+        ours.close()
+        theirs.close()
+    assert len(calls) == 2 and 0.09 < calls[1] - calls[0] < 0.25, calls
