@@ -99,10 +99,10 @@ case ",$steps," in *,profile-service,*)
 esac
 case ",$steps," in *,loadtest-base,*)
   # The service at BASE (a copy of an earlier commit: git archive C | tar -x -C out/base, carried),
-  # driven by this tree's load generator client.
+  # driven by this tree's load generator (and its LT_WARMUP, read from the environment).
   base=${BASE:-out/base}
   [ -f "$base/server/pool.py" ] || { echo "loadtest-base: no base tree at $base (carry it)" >&2; exit 1; }
-  cp benchmarks/rawhttp.py "$base/benchmarks/rawhttp.py"; ln -sfn "$PWD/.whl" "$base/.whl"
+  cp benchmarks/rawhttp.py benchmarks/loadtest.py benchmarks/common.py "$base/benchmarks/"; ln -sfn "$PWD/.whl" "$base/.whl"
   ( cd "$base" && bash benchmarks/device_run.sh loadtest-mp );;
 esac
 case ",$steps," in *,loadtest-ab,*)

@@ -402,6 +402,11 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         if probe.status_code != 200:
             raise SystemExit(f"clip request failed: {probe.status_code} {probe.text[:300]}")
         seeds = itertools.count(1)
+        if args.warmup > 0:  # unmeasured: the server's first seconds (scenes reaching each worker, models fitted)
+            c = args.levels[0]
+            await run_level(client, path, fields, c, args.warmup, args.max_requests, seeds, procs=min(args.client_procs, c),
+                            url=url, headers=headers, timeout=args.timeout, kind=args.client,
+                            root=getattr(args, "server_pid", None))
         levels = []
         for c in args.levels:
             procs = min(args.client_procs, c)
@@ -413,7 +418,7 @@ async def sweep(url: str, args: argparse.Namespace) -> dict:
         return {"url": url, "device": ready.json().get("device"), "http_workers": args.http_workers,
                 "pipeline_workers": args.pipeline_workers, "client": args.client,
                 "scene": scene, "params": params, **extra,
-                "duration_s": args.duration, "body_bytes": len(probe.content), "levels": levels}
+                "duration_s": args.duration, "warmup_s": args.warmup, "body_bytes": len(probe.content), "levels": levels}
 
 
 def _f2(v) -> str:
@@ -485,6 +490,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--levels", default="1,2,4,8,16,32,64", type=lambda s: [int(x) for x in s.split(",") if x],
                    help="comma-separated concurrency levels")
     p.add_argument("--duration", type=float, default=2.0, help="seconds per level")
+    p.add_argument("--warmup", type=float, default=float(os.environ.get("LT_WARMUP", "0") or 0),
+                   help="seconds of load at the first level before the levels, not measured (default: $LT_WARMUP, "
+                        "else 0; from the environment so that device_run.sh's runs of an older tree take it too)")
     p.add_argument("--max-requests", type=int, default=100_000, help="most requests per level")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
     p.add_argument("--frames", type=int, default=1, help="frames of the sample scene (1: Image-to-Clips)")
@@ -500,6 +508,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("levels must be between 1 and 1024")
     if not 0 < args.duration <= 600:
         p.error("duration must be in (0, 600] seconds")
+    if not 0 <= args.warmup <= 600:
+        p.error("warmup must be in [0, 600] seconds")
     if not 1 <= args.client_procs <= 64:
         p.error("--client-procs must be between 1 and 64")
     if args.http_workers is not None and (args.url or not 1 <= args.http_workers <= 256):
@@ -547,7 +557,8 @@ def main(argv=None) -> int:
                    + f"; clips of {args.views} views of "
                    f"{args.resolution[0]}x{args.resolution[1]} from a cached {args.frame_size[1]}x{args.frame_size[0]} "
                    f"scene, {args.depth_dtype} depth, {result['body_bytes']:,} bytes a body; {args.duration:g} s a "
-                   f"level, {args.client_procs} load process(es), `{args.client}` client; latencies are nearest-rank "
+                   f"level" + (f" after {args.warmup:g} s of unmeasured load at the first" if args.warmup else "")
+                   + f", {args.client_procs} load process(es), `{args.client}` client; latencies are nearest-rank "
                    "percentiles of every answer of the level.",
                    label=args.results_label)
     return 0

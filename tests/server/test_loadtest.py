@@ -90,3 +90,18 @@ def test_loopback_detection_and_percentiles(loadtest):
     xs = sorted(float(i) for i in range(1, 101))
     assert (loadtest.percentile(xs, 50), loadtest.percentile(xs, 95), loadtest.percentile(xs, 99)) == (50.0, 95.0, 99.0)
     assert loadtest.percentile([], 50) is None and loadtest.percentile([3.0], 99) == 3.0
+
+
+def test_a_warm_up_runs_unmeasured_before_the_levels(tmp_path):
+    # The warm-up's answers count in no level. Its length comes from LT_WARMUP here, the default of
+    # --warmup (so that device_run.sh's runs of an older tree, which pass no such flag, take it too).
+    results = tmp_path / "RESULTS.md"
+    out = tmp_path / "result.json"
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--spawn", "--device", "cpu", "--duration", "0.6", "--views", "2",
+                           "--resolution", "32", "32", "--levels", "2", "--json", str(out), "--results", str(results)],
+                          capture_output=True, text=True, timeout=180, env={**os.environ, "LT_WARMUP": "0.8"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    (lvl,) = result["levels"]
+    assert result["warmup_s"] == 0.8 and lvl["concurrency"] == 2 and lvl["ok"] > 0
+    assert "after 0.8 s of unmeasured load at the first" in results.read_text()
