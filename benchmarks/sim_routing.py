@@ -9,10 +9,12 @@ client: ~0.7-1.3x of it), then send the next. Policies:
 
 * ``jobs``: the worker holding the fewest jobs (running or queued), ties at random: join the
   shortest queue, the service's routing up to session 17;
-* ``wait``: the worker expected to answer soonest (the formula of
-  :func:`puzzles_warp.server.forecast.expected_wait`, with exact queue lengths: what is left of its batch, then one batch of its queue and the new job; a batch past its expected
-  end is expected to run ``--overdue`` of its lateness more), from the router's own estimates of the
-  costs (``--est-fixed``, ``--est-per-clip``; default: the mean batch's, tails included).
+* ``wait``: the worker expected to answer soonest, by the service's own
+  :func:`puzzles_warp.server.forecast.expected_wait` over exact queue lengths (what is left of its
+  batch, then one batch of its queue and the new job; a batch past its expected end is expected
+  to run ``--overdue`` of its lateness more, by default ``forecast.OVERDUE_FACTOR``), from the router's own
+  estimates of the costs (``--est-fixed``, ``--est-per-clip``; default: the mean batch's, tails
+  included).
 
     python benchmarks/sim_routing.py [--workers 5] [--levels 24,32,40] [--fixed 7 --per-clip 2.3]
 
@@ -25,14 +27,17 @@ import argparse
 import heapq
 import random
 
+from puzzles_warp.server import forecast
+
 
 def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: float, overhead: float,
              noise: float, est_fixed: float, est_per_clip: float, seconds: float, seed: int,
-             tail_share: float = 0.0, tail_mean: float = 0.0, overdue: float = 0.5) -> tuple[float, float, float]:
+             tail_share: float = 0.0, tail_mean: float = 0.0,
+             overdue: float = forecast.OVERDUE_FACTOR) -> tuple[float, float, float]:
     rnd = random.Random(seed)
     queued: list[list[float]] = [[] for _ in range(workers)]
     running = [0] * workers
-    end_est = [0.0] * workers
+    shared = [0.0] * (workers * forecast.SLOTS)  # what the workers publish (forecast.Forecast's entries)
     events: list[tuple[float, int, int, list[float]]] = []  # (time, order, worker or -1 for a send, jobs)
     order = 0
     warm, horizon = 2000.0, seconds * 1000.0
@@ -42,25 +47,20 @@ def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: fl
         nonlocal order
         batch, queued[w] = queued[w], []
         running[w] = len(batch)
-        end_est[w] = now + est_fixed + est_per_clip * len(batch)
+        shared[w * forecast.SLOTS:w * forecast.SLOTS + 2] = [now + est_fixed + est_per_clip * len(batch), len(batch)]
         cost = (fixed + per_clip * len(batch)) * (1.0 + noise * (2.0 * rnd.random() - 1.0))
         if tail_share and rnd.random() < tail_share:
             cost *= 1.0 + rnd.expovariate(1.0 / tail_mean)
         order += 1
         heapq.heappush(events, (now + cost, order, w, batch))
 
-    def wait(w: int, now: float) -> float:
-        if running[w]:
-            left = end_est[w] - now
-            return (left if left >= 0 else -overdue * left) + est_fixed + est_per_clip * (len(queued[w]) + 1)
-        return est_fixed + est_per_clip * (len(queued[w]) + 1)
-
     def route(now: float) -> int:
         if policy == "jobs":
             held = [len(queued[w]) + running[w] for w in range(workers)]
             least = min(held)
             return rnd.choice([w for w in range(workers) if held[w] == least])
-        scores = [wait(w, now) for w in range(workers)]
+        scores = [forecast.expected_wait(shared, w, len(queued[w]) + running[w], now, est_fixed, est_per_clip,
+                                         overdue=overdue) for w in range(workers)]
         return scores.index(min(scores))
 
     for _ in range(conc):
@@ -82,6 +82,7 @@ def simulate(policy: str, *, workers: int, conc: int, fixed: float, per_clip: fl
             order += 1
             heapq.heappush(events, (now + overhead * (0.7 + 0.6 * rnd.random()), order, -1, []))
         running[w] = 0
+        shared[w * forecast.SLOTS:w * forecast.SLOTS + 2] = [0.0, 0.0]  # (idle: Forecast.finished)
         if queued[w]:
             start(w, now)
     latencies.sort()
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.15)
     ap.add_argument("--tail-share", type=float, default=0.0, help="share of batches with a long tail")
     ap.add_argument("--tail-mean", type=float, default=0.8, help="their mean extra, a fraction of the batch")
-    ap.add_argument("--overdue", type=float, default=0.5, help="forecast.OVERDUE_FACTOR")
+    ap.add_argument("--overdue", type=float, default=forecast.OVERDUE_FACTOR, help="default: forecast.OVERDUE_FACTOR")
     ap.add_argument("--est-fixed", type=float, default=None)
     ap.add_argument("--est-per-clip", type=float, default=None)
     ap.add_argument("--seconds", type=float, default=60.0)

@@ -590,12 +590,12 @@ class ThreadExecutor(Executor):
         worker reaches it behind a long batch (any thread; for :func:`direct_pending` jobs, whose
         owner keeps the deadlines). A job already taken into a batch, answered or cancelled is left
         alone (False)."""
-        with self._cond:
-            if item.taken or item.answered or item.future.cancelled():
+        with self._cond:  # (the lock _take marks jobs taken under)
+            if item.answered:
                 return False
-            item.expired = True
-            item.future.cancel()  # the worker skips it
-        self.metrics.jobs.labels("expired").inc()
+            _expire(item, self.metrics.jobs.labels("expired").inc)  # the worker skips it
+        if not item.expired:
+            return False
         answer(item, None, DeadlineExceeded(time.monotonic() - item.enqueued))
         return True
 

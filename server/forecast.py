@@ -137,16 +137,18 @@ def mean_costs(shared: Any, indices: Any) -> tuple[float, float]:
     return sum(p[0] for p in pairs) / len(pairs), sum(p[1] for p in pairs) / len(pairs)
 
 
-def expected_wait(shared: Any, index: int, held: int, now: float, fixed: float, per_clip: float) -> float:
+def expected_wait(shared: Any, index: int, held: int, now: float, fixed: float, per_clip: float,
+                  overdue: float = OVERDUE_FACTOR) -> float:
     """Seconds until worker ``index`` would answer one more job, given the ``held`` jobs it has
     (running, queued or on their way): what is left of its running batch (by its own forecast),
-    then one batch of its queued jobs and this one (at ``fixed + per_clip * jobs``). (The entries
+    then one batch of its queued jobs and this one (at ``fixed + per_clip * jobs``); a batch past its
+    expected end is taken to run ``overdue`` times its lateness more. (The entries
     are read without a lock: a mix of two updates only makes one routing choice a little worse.)"""
     base = index * SLOTS
     end, running = shared[base + _END], shared[base + _RUNNING]
     if end > 0.0:
         left = end - now
         if left < 0.0:  # overdue: the late batches are the long ones (see OVERDUE_FACTOR)
-            left *= -OVERDUE_FACTOR
+            left *= -overdue
         return left + fixed + per_clip * (max(held - int(running), 0) + 1)
     return fixed + per_clip * (held + 1)

@@ -347,7 +347,7 @@ class PipelineWorker:
             try:
                 encoding = ClipEncoding.from_wire(doc["enc"])
             except (KeyError, TypeError, ValueError) as e:  # one bad job, not a bad link
-                link.send(error_doc(job_id, ApiError(400, f"a job the pipeline worker cannot read: {e!r}", code="malformed")))
+                _refuse_unreadable(link, job_id, e)
                 return
             if encoding.kind != "png":
                 self._queue_clip(link, job_id, doc, encoding)
@@ -366,7 +366,7 @@ class PipelineWorker:
             job = ClipJob(str(doc["scene"]), self._clip_params(text), int(doc["seed"]), float(doc["deadline"]),
                           cache=bool(doc["cache"]), encoding=encoding, params_json=text)
         except (KeyError, TypeError, ValueError) as e:  # (pydantic's ValidationError is a ValueError)
-            link.send(error_doc(job_id, ApiError(400, f"a job the pipeline worker cannot read: {e}", code="malformed")))
+            _refuse_unreadable(link, job_id, e)
             return
         item = direct_pending(job, functools.partial(self._reply, link, job_id))
         link.add_job(job_id, item)  # before it is queued: the worker thread may answer it at once
@@ -626,6 +626,11 @@ class PipelineWorker:
             raise
         finally:
             target.close()
+
+
+def _refuse_unreadable(link: Link, job_id: int, e: Exception) -> None:
+    """Answer 400 a job whose fields the worker cannot read (the link itself stays)."""
+    link.send(error_doc(job_id, ApiError(400, f"a job the pipeline worker cannot read: {e!r}", code="malformed")))
 
 
 def _copy_arrays(pairs: list) -> None:

@@ -526,7 +526,6 @@ class PoolExecutor(Executor):
         received; this process's outstanding jobs also cover those still on their way to it."""
         return max(self.handles.load[link.index], len(link.pending))
 
-
     def _choose(self) -> _Link:
         usable = self._usable()
         if not usable:
