@@ -41,7 +41,7 @@ for run in "${@:-tests head head_mps base multiproc}"; do for r in $run; do case
   p6mps) step 130 p6mps env "${LT[@]}" PIPELINE_WORKERS=6 CLIENT_PROCS=5 SERVER_ARGS=--cuda-mps TAG=_p6mps bash "$RUN" loadtest-mp;;
   p5nocopy) step 130 p5nocopy env "${LT[@]}" PIPELINE_WORKERS=5 CLIENT_PROCS=5 SERVER_ARGS=--no-body-copy-thread TAG=_p5nocopy bash "$RUN" loadtest-mp;;
   # This tree against out/base (carried), alternately on one machine, in session 16's P=5 layout.
-  ab) step 300 ab env "${LT[@]}" PIPELINE_WORKERS=5 CLIENT_PROCS=5 AB_ROUNDS="${AB_ROUNDS:-1 2}" bash "$RUN" loadtest-ab;;
+  ab) step ${AB_LIMIT:-300} ab env "${LT[@]}" PIPELINE_WORKERS=5 CLIENT_PROCS=5 AB_ROUNDS="${AB_ROUNDS:-1 2}" bash "$RUN" loadtest-ab;;
   # The host time of a small batch (profile_host.py's unprofiled ms a call), this tree then out/base.
   hostab) step 150 hostab bash -c 'export HOST_BATCHES=${HOST_BATCHES:-1,3,5} HOST_CALLS=${HOST_CALLS:-60} HOST_TOP=${HOST_TOP:-30}
     TAG=_head bash "$0" host && cd out/base && ln -sfn "$OLDPWD/.whl" .whl && TAG=_base bash benchmarks/device_run.sh host' "$RUN";;

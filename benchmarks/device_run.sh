@@ -16,7 +16,7 @@ steps=${1:-tests,kernels,pipeline}
 label=${TAG:-}; RES=(--results "$OUT/RESULTS.append.md" --results-label "${label#_}")
 case ",$steps," in *,tests,*)
   python3 -m pytest -p no:cacheprovider -q tests/kernels tests/puzzles_warp/test_batch.py tests/puzzles_warp/test_staging.py \
-    tests/puzzles_warp/test_pipeline.py tests/puzzles_warp/test_pipeline_scratch.py \
+    tests/puzzles_warp/test_pipeline.py tests/puzzles_warp/test_pipeline_scratch.py tests/server/test_placement.py \
     -k cuda 2>&1 | tail -15 | tee "$OUT/tests.txt";;
 esac
 case ",$steps," in *,kernels,*)
@@ -106,9 +106,11 @@ case ",$steps," in *,loadtest-base,*)
   ( cd "$base" && bash benchmarks/device_run.sh loadtest-mp );;
 esac
 case ",$steps," in *,loadtest-ab,*)
-  # The service at this tree and at BASE, alternately on one machine.
+  # The service at this tree and at BASE, alternately on one machine; AB_ALT (server arguments):
+  # also this tree with them, a third variant of each round.
   for round in ${AB_ROUNDS:-1}; do
     TAG=_head_r$round bash "$0" loadtest-mp
+    [ -n "${AB_ALT:-}" ] && SERVER_ARGS="${SERVER_ARGS:-} $AB_ALT" TAG=_alt_r$round bash "$0" loadtest-mp
     TAG=_base_r$round bash "$0" loadtest-base || exit 1
   done;;
 esac

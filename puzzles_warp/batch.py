@@ -12,7 +12,7 @@ Convention:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import warp as wp
@@ -144,23 +144,90 @@ class ClipBatch:
         CPU; one copy into pooled page-locked memory per batch from a CUDA device."""
         return self._host()[0]
 
-    def _host(self, extra: list[wp.array] = ()) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
-        """The images on the host, and ``extra`` device arrays with them (one transfer, one sync)."""
-        arrays = [self.rgb, self.depth, self.valid, *extra]
+    def _host(self, extra: list[wp.array] = (), skip: frozenset = frozenset()) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        """The images on the host (but those named in ``skip``), and ``extra`` device arrays with
+        them (one transfer, one sync)."""
+        names = [n for n in _IMAGES if n not in skip]
+        arrays = [getattr(self, n) for n in names] + list(extra)
         # The pool exists on CUDA devices only (Augmentor).
         host = self._pool.to_host(arrays) if self._pool is not None else [a.numpy() for a in arrays]
         V, H, W = self.depth.shape
-        return {"rgb": host[0].reshape(V, H, W, 3), "depth": host[1], "valid": host[2]}, host[3:]
+        images = {n: (h.reshape(V, H, W, 3) if n == "rgb" else h) for n, h in zip(names, host)}
+        return images, host[len(names):]
 
-    def clips(self) -> list[Clip]:
-        """Host clips with their metadata; each clip's arrays are slices of the batch's."""
+    def _place(self, into: Callable[[int, tuple[int, int, int]], dict[str, np.ndarray] | None]) -> list[dict[str, np.ndarray] | None]:
+        """Queue each clip's images into the host arrays ``into`` gives for it (see :meth:`clips`)."""
+        V, H, W = self.depth.shape
+        offsets = self.offsets.tolist()
+        dev = self.device
+        placed: list[dict[str, np.ndarray] | None] = []
+        for c in range(len(self.seeds)):
+            v0, v1 = offsets[c], offsets[c + 1]
+            dest = into(c, (v1 - v0, H, W))
+            if not dest:
+                placed.append(None)
+                continue
+            for name, dst in dest.items():
+                if name not in _IMAGES:
+                    raise ValueError(f"clip {c}: no image {name!r} to place (one of {list(_IMAGES)})")
+                src = getattr(self, name)
+                want = (v1 - v0, H, W, 3) if name == "rgb" else (v1 - v0, H, W)
+                dt = _IMAGES[name]
+                if dst.shape != want or dst.dtype != dt or not dst.flags.c_contiguous or not dst.flags.writeable:
+                    raise ValueError(f"clip {c}'s {name!r} destination must be a writable C-contiguous "
+                                     f"{dt.name} array of shape {want}, got {dst.dtype} {dst.shape}")
+                n = (v1 - v0) * H * W
+                if not n:
+                    continue
+                if dev.is_cuda:
+                    # Straight from the device into the caller's memory: a DMA when it is page-locked.
+                    target = wp.array(ptr=dst.ctypes.data, dtype=src.dtype, shape=(n,), device="cpu")
+                    wp.copy(target, src, 0, v0 * H * W, n)
+                else:
+                    host = src.numpy()
+                    np.copyto(dst, host[v0:v1].reshape(want))
+            placed.append(dest)
+        return placed
+
+    def clips(self, into: Callable[[int, tuple[int, int, int]], dict[str, np.ndarray] | None] | None = None) -> list[Clip]:
+        """Host clips with their metadata; each clip's arrays are slices of the batch's.
+
+        Args:
+            into: ``into(c, (M, H, W))`` may return, for clip ``c`` of ``M`` views, host arrays to put some of its
+                images in, by name: ``rgb`` ``[M, H, W, 3]`` uint8, ``depth`` ``[M, H, W]`` float32,
+                ``valid`` ``[M, H, W]`` bool (writable, C-contiguous); that clip's views are then
+                slices of them. From a CUDA device, page-locked memory (e.g. registered with
+                ``cuMemHostRegister``) takes the copy straight, without the pool's staging copy:
+                the service puts a clip's images where its response body holds them. None (or an
+                empty dict): the batch's pooled arrays.
+        """
         if self._plan is None:
             return []
+        placed = None
+        if into is not None:
+            try:
+                placed = self._place(into)
+            except BaseException:
+                # Copies already queued write into the caller's memory: done before it is reused.
+                if self.device.is_cuda:
+                    wp.synchronize_device(self.device)
+                raise
+        skip = frozenset()
+        if placed and all(p is not None for p in placed):
+            # What every clip has placed stays out of the pool's copy.
+            skip = frozenset.intersection(*(frozenset(p) for p in placed))
         # The passes' agreement statistics leave the device with the images.
         pending = self._out.get("pending", [])
-        images, stats = self._host([st for _, st, _ in pending])
-        out = {**self._out, **images, "pending": [(idx, st, kind) for (idx, _, kind), st in zip(pending, stats)]}
+        images, stats = self._host([st for _, st, _ in pending], skip)
+        if placed is not None and self.device.is_cuda:
+            wp.synchronize_device(self.device)  # (the placed copies; the pool's may have had nothing to copy)
+        out = {**self._out, **images, "pending": [(idx, st, kind) for (idx, _, kind), st in zip(pending, stats)],
+               "placed": placed}
         clips = self._plan.clips(out)
         for c in clips:
             c.meta["mode"] = self.mode
         return clips
+
+
+_IMAGES = {"rgb": np.dtype(np.uint8), "depth": np.dtype(np.float32), "valid": np.dtype(np.bool_)}
+"""The images a batch can place in its caller's memory, and their host dtypes."""

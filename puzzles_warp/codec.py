@@ -11,7 +11,9 @@ Clip body (``application/vnd.puzzles-warp.clip+safetensors``): tensors stacked o
 * ``pts3d`` ``[M, H, W, 3]`` float32 only on request (the client derives it from depth, K, pose);
 
 and header metadata ``format``, ``version``, ``clip`` (JSON of the clip's meta), ``views`` (JSON list
-of the views' meta).
+of the views' meta). The header JSON may be followed by spaces (safetensors allows trailing
+whitespace in the header): to 8-byte alignment, or up to images a writer placed at their offsets
+first (:func:`clip_data_layout`, ``data_at``).
 
 Frames body (``application/vnd.puzzles-warp.frames+safetensors``, scene upload): ``rgb``
 ``[N, H, W, 3]`` uint8, ``depth`` ``[N, H, W]`` (float32/float16 in depth units, or uint16 raw with
@@ -31,6 +33,7 @@ import numpy as np
 import safetensors.numpy as stn
 from safetensors import SafetensorError
 
+from . import _json
 from .errors import InputError
 from .params import MAX_VIEW_PIXELS
 from .types import Clip, Frame, View, check_frames
@@ -54,7 +57,8 @@ poses)."""
 
 def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
                       alloc: Callable[[int], memoryview] | None = None,
-                      copy: Callable[[list[tuple[np.ndarray, np.ndarray]]], None] | None = None) -> memoryview:
+                      copy: Callable[[list[tuple[np.ndarray, np.ndarray]]], None] | None = None,
+                      data_at: int | None = None) -> memoryview | None:
     """safetensors bytes built with one copy of each tensor, straight from the (possibly strided)
     source arrays into one preallocated buffer; keys and metadata in the given order, so equal
     inputs give equal bytes (the safetensors library writes its metadata in hash order).
@@ -67,19 +71,22 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
         copy: given, the tensors of :data:`DEFER_COPY_BYTES` or more are not copied here:
             ``copy(pairs)`` gets their ``(destination, source)`` arrays (``np.copyto`` with unsafe
             casting writes them), and the body is complete once it did.
+        data_at: the data's offset in the body, the header padded with spaces up to it (the
+            safetensors format allows trailing whitespace in the header): for a body whose images
+            were put in their places first (:func:`clip_data_layout`). None when the header does
+            not fit before it (nothing is allocated then); default: the header's own length,
+            8-byte aligned.
+
+    A tensor that already lies where the body holds it (same address, dtype and C-contiguous
+    shape) is not copied.
     """
-    header: dict[str, Any] = {"__metadata__": metadata}
-    items = []
-    offset = 0
-    for name, t in tensors.items():
-        a, dt = (t if isinstance(t, tuple) else (t, t.dtype))
-        dt = np.dtype(dt)
-        nbytes = math.prod(a.shape) * dt.itemsize  # (Python ints: np.prod of a tuple costs ~13 us)
-        header[name] = {"dtype": _ST_DTYPES[dt], "shape": list(a.shape), "data_offsets": [offset, offset + nbytes]}
-        items.append((a, dt, nbytes))
-        offset += nbytes
-    head = json.dumps(header, separators=(",", ":")).encode()
-    head += b" " * ((8 - len(head) % 8) % 8)  # data starts 8-byte aligned, as the reference writer pads
+    head, items, offset = _header_json(tensors, metadata)
+    if data_at is None:
+        head += b" " * ((8 - len(head) % 8) % 8)  # data starts 8-byte aligned, as the reference writer pads
+    elif 8 + len(head) <= data_at:
+        head += b" " * (data_at - 8 - len(head))
+    else:
+        return None
     # np.empty, not bytearray: a bytearray zero-fills the whole body first, with the GIL held
     # (5 % of a serving process's GIL time on an H100 host, py-spy); every byte is written below.
     mv = memoryview(np.empty(8 + len(head) + offset, np.uint8)) if alloc is None else alloc(8 + len(head) + offset)
@@ -90,7 +97,9 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
     for a, dt, nbytes in items:
         if nbytes:
             dst = np.frombuffer(mv[pos:pos + nbytes], dtype=dt).reshape(a.shape)
-            if copy is not None and nbytes >= DEFER_COPY_BYTES:
+            if _in_place(dst, a):
+                pass
+            elif copy is not None and nbytes >= DEFER_COPY_BYTES:
                 deferred.append((dst, a))
             else:
                 dst[...] = a
@@ -100,15 +109,78 @@ def write_safetensors(tensors: dict[str, Any], metadata: dict[str, str],
     return mv
 
 
+def _header_json(tensors: dict[str, Any], metadata: dict[str, str]) -> tuple[bytes, list, int]:
+    """A body's header JSON (unpadded), its tensors as ``(array, wire dtype, nbytes)``, and the
+    data's size."""
+    header: dict[str, Any] = {"__metadata__": metadata}
+    items = []
+    offset = 0
+    for name, t in tensors.items():
+        a, dt = (t if isinstance(t, tuple) else (t, t.dtype))
+        dt = np.dtype(dt)
+        nbytes = math.prod(a.shape) * dt.itemsize  # (Python ints: np.prod of a tuple costs ~13 us)
+        header[name] = {"dtype": _ST_DTYPES[dt], "shape": list(a.shape), "data_offsets": [offset, offset + nbytes]}
+        items.append((a, dt, nbytes))
+        offset += nbytes
+    return _json.dumps(header), items, offset
+
+
+def clip_header_length(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False,
+                       include_pts3d: bool = False) -> int:
+    """Bytes of a clip body's header JSON (before any padding), as :func:`encode_clip_buffer` writes it."""
+    return len(_header_json(*_clip_tensors(clip, depth_dtype, include_valid, include_pts3d))[0])
+
+
+def _in_place(dst: np.ndarray, src: Any) -> bool:
+    """``src`` is the memory ``dst`` names, in its layout (nothing to copy)."""
+    return (isinstance(src, np.ndarray) and src.dtype == dst.dtype and src.flags.c_contiguous
+            and src.__array_interface__["data"][0] == dst.__array_interface__["data"][0])
+
+
+CLIP_TENSORS = ("rgb", "depth", "K", "camera_pose", "valid", "pts3d")
+"""The order of a clip body's tensors (those it has)."""
+
+
+def clip_data_layout(num_views: int, height: int, width: int, *, depth_dtype: str = "float32",
+                     include_valid: bool = False, include_pts3d: bool = False,
+                     ) -> tuple[dict[str, tuple[int, tuple[int, ...], np.dtype]], int]:
+    """Where a clip body's tensors lie in its data (after the header), as
+    :func:`encode_clip_buffer` writes them: name -> ``(offset, shape, wire dtype)``, and the data's
+    size in bytes. A caller that puts a clip's images at these offsets before the clip is encoded
+    (with ``data_at``) saves their copy.
+
+    Raises:
+        InputError: an unknown ``depth_dtype``.
+    """
+    if depth_dtype not in DEPTH_DTYPES:
+        raise InputError(f"depth_dtype must be one of {sorted(DEPTH_DTYPES)}, got {depth_dtype!r}", "depth_dtype")
+    M, H, W = int(num_views), int(height), int(width)
+    shapes = {"rgb": ((M, H, W, 3), np.uint8), "depth": ((M, H, W), DEPTH_DTYPES[depth_dtype]),
+              "K": ((M, 3, 3), np.float32), "camera_pose": ((M, 4, 4), np.float32)}
+    if include_valid:
+        shapes["valid"] = ((M, H, W), np.bool_)
+    if include_pts3d:
+        shapes["pts3d"] = ((M, H, W, 3), np.float32)
+    out, offset = {}, 0
+    for name in CLIP_TENSORS:
+        if name in shapes:
+            shape, dt = shapes[name]
+            dt = np.dtype(dt)
+            out[name] = (offset, shape, dt)
+            offset += math.prod(shape) * dt.itemsize
+    return out, offset
+
+
 def encode_clip_buffer(
     clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False,
     alloc: Callable[[int], memoryview] | None = None,
     copy: Callable[[list[tuple[np.ndarray, np.ndarray]]], None] | None = None,
-) -> memoryview:
-    """Serialise a clip into a buffer with one copy of its arrays (the service's hot path);
-    ``alloc`` and ``copy`` as in :func:`write_safetensors`."""
+    data_at: int | None = None,
+) -> memoryview | None:
+    """Serialise a clip into a buffer with at most one copy of its arrays (the service's hot
+    path); ``alloc``, ``copy`` and ``data_at`` as in :func:`write_safetensors`."""
     tensors, metadata = _clip_tensors(clip, depth_dtype, include_valid, include_pts3d)
-    return write_safetensors(tensors, metadata, alloc, copy)
+    return write_safetensors(tensors, metadata, alloc, copy, data_at)
 
 
 def encode_clip(clip: Clip, *, depth_dtype: str = "float32", include_valid: bool = False, include_pts3d: bool = False) -> bytes:
@@ -143,8 +215,8 @@ def _clip_tensors(clip: Clip, depth_dtype: str, include_valid: bool, include_pts
     metadata = {
         "format": "puzzles-warp.clip",
         "version": WIRE_VERSION,
-        "clip": json.dumps(clip.meta, separators=(",", ":")),
-        "views": json.dumps([v.meta for v in clip.views], separators=(",", ":")),
+        "clip": _json.dumps(clip.meta).decode(),
+        "views": _json.dumps([v.meta for v in clip.views]).decode(),
     }
     return tensors, metadata
 

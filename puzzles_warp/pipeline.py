@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import warp as wp
@@ -189,10 +189,12 @@ class Augmentor:
             return self.image_to_clip(frames if isinstance(frames, Scene) else frames[0], params, seed)
         return self.clips_to_clips(frames, params, seed)
 
-    def scene_clips(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> list[Clip]:
+    def scene_clips(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int],
+                    into: Callable[[int, tuple[int, int, int]], dict[str, np.ndarray] | None] | None = None) -> list[Clip]:
         """Clips of a prepared scene, one per seed, batched: Image-to-Clips for a single-frame
-        scene, Clips-to-Clips otherwise (what the service calls on its hot path)."""
-        return self.render_batch(scene, params, seeds).clips()
+        scene, Clips-to-Clips otherwise (what the service calls on its hot path). ``into``: where
+        each clip's images go on the host (:meth:`ClipBatch.clips`)."""
+        return self.render_batch(scene, params, seeds).clips(into)
 
     def render_batch(self, scene: Scene, params: ClipParams | dict | None, seeds: Sequence[int]) -> ClipBatch:
         """Like :meth:`scene_clips`, with the images left on the device: a :class:`ClipBatch`
@@ -825,8 +827,17 @@ class _Plan:
 
     # --- output ---------------------------------------------------------------------------------
     def clips(self, out: dict) -> list[Clip]:
-        """Host clips from ``out`` with ``rgb`` ``[V,H,W,3]``, ``depth``, ``valid`` as NumPy arrays."""
+        """Host clips from ``out`` with ``rgb`` ``[V,H,W,3]``, ``depth``, ``valid`` as NumPy arrays,
+        or (``out["placed"][c]``) clip ``c``'s own ``[M, ...]`` arrays of some of them."""
         self._settle(out)
+        # Per clip, where its views' images are: its placed arrays, else slices of the batch's.
+        offsets = self.offsets.tolist()
+        placed = out.get("placed") or [None] * len(self.specs)
+        blocks = []
+        for c in range(len(self.specs)):
+            s0, s1 = offsets[c], offsets[c + 1]
+            own = placed[c] or {}
+            blocks.append({n: own[n] if n in own else out[n][s0:s1] for n in ("rgb", "depth", "valid")})
         params_json = self.params.model_dump(mode="json")
         clips = [Clip(views=[], meta={}) for _ in self.specs]
         # Each view's K and pose its own rows of one copy (pose_out is made afresh), not the plan's.
@@ -887,22 +898,22 @@ class _Plan:
                     "masked_pixels": L["masked"][v],
                 },
             }
-            clips[L["clip"][v]].views.append(
+            c = L["clip"][v]
+            i, b = v - offsets[c], blocks[c]
+            clips[c].views.append(
                 View(
-                    rgb=out["rgb"][v],
-                    depth=out["depth"][v],
-                    valid=out["valid"][v],
+                    rgb=b["rgb"][i],
+                    depth=b["depth"][i],
+                    valid=b["valid"][i],
                     K=K_out[v],
                     camera_pose=pose_out[v],
                     meta=meta,
                 )
             )
         # Views of a clip are consecutive in the batch: their stacks are slices, no copy.
-        offsets = self.offsets.tolist()
         for c in range(len(self.specs)):
-            s0, s1 = offsets[c], offsets[c + 1]
             if len(clips[c].views):
-                clips[c]._blocks = {"rgb": out["rgb"][s0:s1], "depth": out["depth"][s0:s1], "valid": out["valid"][s0:s1]}
+                clips[c]._blocks = blocks[c]
                 clips[c]._block_views = [(v.rgb, v.depth, v.valid) for v in clips[c].views]
         list_params = [k for k, v in params_json.items() if isinstance(v, list)]
         device = str(self.scene.device)

@@ -13,17 +13,22 @@ behind. A body that does not fit in the free spans goes to a file as before.
 
 from __future__ import annotations
 
+import ctypes
+import logging
 import mmap
 import os
 import socket
 import struct
 import threading
 
+log = logging.getLogger("puzzles_warp.server")
+
 PAGE = mmap.PAGESIZE
 HELLO = struct.Struct("<8sQ")
 """The first bytes a worker sends on a new link: magic and the arena's size (0: no arena); the
 arena's descriptor travels with them."""
 _MAGIC = b"pwarena1"
+_CU_MEMHOSTREGISTER_PORTABLE = 0x01
 
 
 class BodyArena:
@@ -53,6 +58,47 @@ class BodyArena:
         self._live: dict[int, int] = {}  # offset -> length of every span given out
         self._lock = threading.Lock()
         self.used = 0
+        c = ctypes.c_char.from_buffer(self.map)
+        self.address = ctypes.addressof(c)
+        """Where the arena is mapped in this process."""
+        del c  # (a live export would keep the map from closing)
+        self._registered: tuple[ctypes.CDLL, int] | None = None
+
+    @property
+    def page_locked(self) -> bool:
+        """Registered with a CUDA context (:meth:`register_cuda`)."""
+        return self._registered is not None
+
+    def register_cuda(self, context: int) -> bool:
+        """Page-lock the arena for CUDA copies (``cuMemHostRegister``, portable to every context),
+        so that a device's images can be copied straight into bodies (a DMA, no staging copy).
+
+        Args:
+            context: a CUDA context (``warp.get_device(...).context``) made current for the call.
+
+        Returns:
+            Whether it is registered now (False: no CUDA driver, or the driver refused; the
+            caller copies through its own staging then).
+        """
+        if self._registered is not None:
+            return True
+        try:
+            cuda = ctypes.CDLL("libcuda.so.1")
+        except OSError:
+            return False
+        ctx = ctypes.c_void_p(int(context))
+        if cuda.cuCtxPushCurrent_v2(ctx) != 0:
+            return False
+        try:
+            err = cuda.cuMemHostRegister_v2(ctypes.c_void_p(self.address), ctypes.c_size_t(self.size),
+                                            ctypes.c_uint(_CU_MEMHOSTREGISTER_PORTABLE))
+        finally:
+            cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
+        if err != 0:
+            log.warning("the body arena (%d MiB) could not be page-locked (CUDA error %d): bodies are copied", self.size >> 20, err)
+            return False
+        self._registered = (cuda, int(context))
+        return True
 
     def alloc(self, nbytes: int) -> tuple[int, int] | None:
         """A span of at least ``nbytes`` as ``(offset, length)``, or None when no free span fits."""
@@ -106,6 +152,14 @@ class BodyArena:
         socket.send_fds(sock, [HELLO.pack(_MAGIC, self.size)], [self.fd])
 
     def close(self) -> None:
+        if self._registered is not None:
+            cuda, context = self._registered
+            self._registered = None
+            if cuda.cuCtxPushCurrent_v2(ctypes.c_void_p(context)) == 0:
+                try:
+                    cuda.cuMemHostUnregister(ctypes.c_void_p(self.address))
+                finally:
+                    cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
         try:
             self.map.close()
         except BufferError:  # a view is still alive: the map goes when it is collected

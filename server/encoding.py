@@ -45,9 +45,10 @@ class ClipEncoding:
 
 def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
                 alloc: Callable[[int], memoryview] | None = None,
-                copy: Callable[[list], None] | None = None) -> bytes | memoryview:
+                copy: Callable[[list], None] | None = None, data_at: int | None = None) -> bytes | memoryview | None:
     """The response body (blocking: run it off the event loop). ``alloc`` gives the buffer a
-    safetensors body is built in, ``copy`` takes over the copies of its images (see
+    safetensors body is built in, ``copy`` takes over the copies of its images, ``data_at`` fixes
+    where its data starts (None returned when the header does not fit before it; see
     :func:`puzzles_warp.codec.write_safetensors`).
 
     Raises:
@@ -56,7 +57,7 @@ def encode_body(clip: Clip, sources: Sequence[Frame], enc: ClipEncoding,
     if enc.kind == "png":
         return encode_png(contact_sheet(clip, list(sources) if len(sources) <= MAX_SHEET_SOURCES else None))
     return codec.encode_clip_buffer(clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
-                                    include_pts3d=enc.include_pts3d, alloc=alloc, copy=copy)
+                                    include_pts3d=enc.include_pts3d, alloc=alloc, copy=copy, data_at=data_at)
 
 
 def encode_on_worker(encode_metric=None, write: Callable | None = None) -> Callable:

@@ -437,6 +437,12 @@ class ThreadExecutor(Executor):
             scene or computed nothing;
             a :class:`~puzzles_warp.server.forecast.Forecast`, which a pipeline worker publishes
             to route by).
+        place_clip: ``place_clip(job, (M, H, W))``, on the worker thread once a batch is rendered:
+            host arrays to put the job's clip's images in (``into`` of
+            :meth:`puzzles_warp.batch.ClipBatch.clips`; a pipeline worker's body span), or None.
+        release_clip: ``release_clip(job)``, on the worker thread after each batch for each of its
+            jobs: frees what ``place_clip`` kept for a job that ``finish_clip`` did not take over
+            (failed, cancelled).
     """
 
     def __init__(self, device: Any = None, *, metrics: Metrics | WorkerMetrics | None = None,
@@ -449,8 +455,12 @@ class ThreadExecutor(Executor):
                  still_stored: Callable[[str], bool] | None = None,
                  is_stored: Callable[[str], bool] | None = None,
                  finish_clip: Callable[[ClipJob, ClipResult], ClipResult] | None = None,
-                 drop_result: Callable[[ClipResult], None] | None = None, forecast: Any = None):
+                 drop_result: Callable[[ClipResult], None] | None = None, forecast: Any = None,
+                 place_clip: Callable[[ClipJob, tuple[int, int, int]], dict | None] | None = None,
+                 release_clip: Callable[[ClipJob], None] | None = None):
         self._device_arg = device
+        self._place_clip = place_clip
+        self._release_clip = release_clip
         self._forecast = forecast
         self._prepared_in_batch = False
         self._drop_result = drop_result
@@ -954,6 +964,26 @@ class ThreadExecutor(Executor):
         self._resolve(it, _info(job.scene_id, scene))
 
     def _clips(self, items: list[_Pending], picked: float) -> None:
+        try:
+            self._clips_of(items, picked)
+        finally:
+            if self._release_clip is not None:
+                for it in items:
+                    self._release_clip(it.job)
+
+    def _into(self, items: list[_Pending]):
+        """``into`` for the batch's clips (see ``place_clip``), or None."""
+        place = self._place_clip
+        if place is None:
+            return None
+
+        def into(c: int, shape: tuple[int, int, int]):
+            it = items[c]
+            return None if it.future.cancelled() else place(it.job, shape)
+
+        return into
+
+    def _clips_of(self, items: list[_Pending], picked: float) -> None:
         self._mark_step(time.monotonic())  # (a step: also each job of a failed group run again alone)
         job0: ClipJob = items[0].job
         frames = next((it.job.frames for it in items if it.job.frames is not None), None)
@@ -971,7 +1001,9 @@ class ThreadExecutor(Executor):
             return
         t0 = time.perf_counter()
         try:
-            clips = self.aug.scene_clips(scene, job0.params, [it.job.seed for it in items])
+            seeds, into = [it.job.seed for it in items], self._into(items)
+            clips = (self.aug.scene_clips(scene, job0.params, seeds) if into is None
+                     else self.aug.scene_clips(scene, job0.params, seeds, into))
         except InputError as e:
             if len(items) > 1:
                 # A seed's own draw can make its cameras degenerate (extreme params): only its

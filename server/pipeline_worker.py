@@ -36,6 +36,7 @@ from puzzles_warp.types import MAX_SIDE
 
 from . import heap
 from .arena import BodyArena, send_no_arena
+from .placement import BodyPlacement
 from .encoding import ClipEncoding, encode_body, encode_on_worker
 from .errors import ApiError, SceneNotFound, StoreUnavailable, from_input_error
 from .executor import ClipJob, PrepareJob, ThreadExecutor, direct_pending
@@ -120,7 +121,7 @@ class PipelineWorker:
             cache_bytes=settings.cache_bytes, retry_after_s=settings.retry_after_s, warm=settings.warmup,
             delay_s=settings.worker_delay_ms / 1000.0, pinned_idle_bytes=settings.pinned_idle_bytes, index=index,
             finish_clip=encode_on_worker(self.metrics.encode, write=self._write_body), drop_result=self._drop_body,
-            forecast=Forecast(handles.forecast, index))
+            forecast=Forecast(handles.forecast, index), place_clip=self._place_clip, release_clip=self._release_clip)
         self.metrics.bind_executor(self.executor.queue_depth, self.executor.resident, lambda: self.executor.ready)
         if self.metrics.per_device:
             self.metrics.bind_worker(index, self.executor.queue_depth, self.executor.resident,
@@ -138,6 +139,10 @@ class PipelineWorker:
         self._arena_full_warned = -ARENA_FULL_WARN_S
         if self.arena is not None:
             self.metrics.bind_arena(lambda: self.arena.used)
+        self.placement: BodyPlacement | None = None
+        """Bodies' spans reserved before their images leave the device (``--body-placement``);
+        made on the worker thread's first batch, once the arena is page-locked for a CUDA device."""
+        self._placement_tried = not (self.arena is not None and settings.body_placement)
         self._copier = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="puzzles-warp-copy")
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
@@ -241,6 +246,22 @@ class PipelineWorker:
                     self._discard(where)
                 except ValueError:  # a span already back: never worth stopping the reports for
                     log.exception("pipeline worker %d: sweeping %s", self.index, where)
+
+    def _place_clip(self, job, shape: tuple[int, int, int]):
+        """The executor's ``place_clip`` (worker thread): a body span for the clip's images."""
+        if not self._placement_tried:
+            self._placement_tried = True
+            device = self.executor.aug.device
+            if not device.is_cuda or self.arena.register_cuda(device.context):
+                self.placement = BodyPlacement(self.arena)
+            else:
+                log.warning("pipeline worker %d: the body arena is not page-locked; images are staged and copied",
+                            self.index)
+        return self.placement.reserve(job, shape) if self.placement is not None else None
+
+    def _release_clip(self, job) -> None:
+        if self.placement is not None:
+            self.placement.release(job)
 
     def _drop_body(self, result) -> None:
         """The executor's ``drop_result``: a finished clip whose job was cancelled meanwhile."""
@@ -562,19 +583,30 @@ class PipelineWorker:
     def _write_body(self, job, result, enc: ClipEncoding) -> None:
         """Where the worker thread puts a safetensors body: a span of the arena
         (``result.body_span``), else a new file of the exchange directory (``result.body_path``),
-        built in place either way (see :func:`encode_on_worker` for why this thread)."""
-        if self.arena is not None and self._write_span(result, enc):
-            return
-        path = self._body_path("body")
+        built in place either way (see :func:`encode_on_worker` for why this thread). A body whose
+        images were placed in a reserved span (:mod:`.placement`) is finished there."""
+        res = self.placement.take(job) if self.placement is not None else None
         try:
-            self._encode_to(result, enc, path)
-        except OSError as e:  # ENOSPC: the exchange directory (tmpfs) is full
-            raise no_room(e, "the clip body", self.settings.retry_after_s) from None
-        self._unclaimed[path] = time.monotonic()
-        result.body_path = path
+            if res is not None and self._write_placed(result, enc, res):
+                res = None  # (the body's span now)
+                return
+            # The clip's arrays may be views of the reservation: it is freed once they are copied.
+            if self.arena is not None and self._write_span(result, enc, defer=res is None):
+                return
+            path = self._body_path("body")
+            try:
+                self._encode_to(result, enc, path)
+            except OSError as e:  # ENOSPC: the exchange directory (tmpfs) is full
+                raise no_room(e, "the clip body", self.settings.retry_after_s) from None
+            self._unclaimed[path] = time.monotonic()
+            result.body_path = path
+        finally:
+            if res is not None:
+                self.arena.free(res.offset, res.length)
 
-    def _write_span(self, result, enc: ClipEncoding) -> bool:
-        """Build the body in a span of the arena; False (nothing kept) when no free span fits."""
+    def _write_span(self, result, enc: ClipEncoding, defer: bool = True) -> bool:
+        """Build the body in a span of the arena; False (nothing kept) when no free span fits.
+        ``defer``: the copy thread may copy the images (``--body-copy-thread``)."""
         taken: list[tuple[int, int]] = []
 
         def alloc(nbytes: int) -> memoryview:
@@ -590,7 +622,7 @@ class PipelineWorker:
         try:
             # (With the copy thread, a body's 2.8 MB of images are not in encode_s.)
             body = encode_body(result.clip, result.sources, enc, alloc=alloc,
-                               copy=copy if self.settings.body_copy_thread else None)
+                               copy=copy if defer and self.settings.body_copy_thread else None)
         except _NoRoom:
             now = time.monotonic()
             if now - self._arena_full_warned >= ARENA_FULL_WARN_S:
@@ -609,6 +641,33 @@ class PipelineWorker:
         (span,) = taken
         # Claimed by its job (_job) or, when that was cancelled meanwhile, freed by _drop_body.
         result.body_span = (span[0], span[1], nbytes)
+        self.metrics.arena_bodies.inc()
+        return True
+
+    def _write_placed(self, result, enc: ClipEncoding, res) -> bool:
+        """Finish a body whose images were placed in its reservation: header and small tensors
+        (False: the header does not fit the room in front of the images; nothing written)."""
+        def alloc(nbytes: int) -> memoryview:
+            if nbytes > res.length:
+                raise ValueError(f"a clip body of {nbytes} bytes in a reservation of {res.length}")
+            return self.arena.view(res.offset, nbytes)
+
+        body = encode_body(result.clip, result.sources, enc, alloc=alloc, data_at=res.data_at)
+        if body is None:
+            self.placement.missed += 1
+            # What its header needs, for the next clips of its size (encoding it again costs less
+            # than a miss a clip).
+            self.placement.learn(res.num_views, codec.clip_header_length(
+                result.clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
+                include_pts3d=enc.include_pts3d))
+            return False
+        try:
+            self.placement.learn(res.num_views, len(bytes(body[8:res.data_at]).rstrip(b" ")))
+            nbytes = body.nbytes
+        finally:
+            body.release()
+        self.placement.placed += 1
+        result.body_span = (res.offset, res.length, nbytes)
         self.metrics.arena_bodies.inc()
         return True
 

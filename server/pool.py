@@ -38,7 +38,6 @@ each owning one device's Warp pipeline, and the N HTTP processes only parse, rou
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import mmap
 import os
@@ -50,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from puzzles_warp import codec
+from puzzles_warp import _json, codec
 
 from . import forecast
 from .arena import receive_arena
@@ -156,7 +155,7 @@ class ProtocolError(ConnectionError):
 
 
 def pack(doc: dict) -> bytes:
-    data = json.dumps(doc, separators=(",", ":")).encode()
+    data = _json.dumps(doc)
     return _LEN.pack(len(data)) + data
 
 
@@ -165,7 +164,7 @@ async def read_doc(reader: asyncio.StreamReader) -> dict:
     (n,) = _LEN.unpack(await reader.readexactly(_LEN.size))
     if n > MAX_FRAME_BYTES:
         raise ProtocolError(f"a link frame of {n} bytes")
-    return json.loads(await reader.readexactly(n))
+    return _json.loads(await reader.readexactly(n))
 
 
 def write_file(path: str, data: bytes | memoryview) -> None:

@@ -93,6 +93,13 @@ class Settings(BaseSettings):
     measured as fast or faster on two GPU hosts, with ~2.5 ms less of a clip's round trip: each
     hand-over to the copy thread waits for the GIL (benchmarks/RESULTS.md, session 17)."""
 
+    body_placement: bool = True
+    """With --pipeline-workers: each worker reserves a clip's body span before its batch's images
+    leave the device and has them copied straight into it (on CUDA a DMA into the arena, which the
+    worker page-locks), so that encoding writes only the header and the small tensors; off: the
+    images go to page-locked staging first and encoding copies them into the span (2.8 MB a clip
+    of 8 views of 224x224). Where the arena cannot be page-locked, the worker copies as when off."""
+
     http_reuse_port: bool = True
     """With several HTTP workers: the supervisor binds one listening socket per child on the port
     (SO_REUSEPORT), so that the kernel spreads new connections evenly over the children. Off (or

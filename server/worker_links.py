@@ -12,10 +12,11 @@ socket does not take at once waits in an outbox that the loop flushes when the s
 from __future__ import annotations
 
 import asyncio
-import json
 import socket
 import threading
 from typing import Any
+
+from puzzles_warp import _json
 
 from .pool import _LEN, MAX_FRAME_BYTES, ProtocolError, pack
 
@@ -76,7 +77,7 @@ class Link:
                 raise ProtocolError(f"a link frame of {n} bytes")
             if len(inbox) - start - head < n:
                 break
-            doc = json.loads(inbox[start + head:start + head + n])
+            doc = _json.loads(inbox[start + head:start + head + n])
             if not isinstance(doc, dict):
                 raise ProtocolError(f"a link frame that is a {type(doc).__name__}, not an object")
             docs.append(doc)

@@ -103,3 +103,69 @@ def test_staging_pool_only_on_cuda(device):
         assert Augmentor(device, pinned=False).pool is None
     else:
         assert aug.pool is None  # CPU outputs are never copied
+
+
+def test_clips_placed_into_the_callers_arrays_equal_the_pooled_ones(device, frames):
+    """``clips(into=...)``: the clips whose images were copied into the caller's arrays are the
+    clips of ``clips()``, their views slices of those arrays; clips with no destination, and images
+    not asked for, come from the batch's own copy."""
+    import warp as wp
+
+    aug = Augmentor(device)
+    scene = aug.scene(frames[:1])
+    seeds = [3, 4, 5]
+    want = aug.render_batch(scene, PARAMS, seeds).clips()
+    held = []  # (pinned blocks must outlive the arrays made from them)
+
+    def dest(shape, dtype):
+        if device == "cpu":
+            return np.full(shape, 7, dtype)
+        n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        block = wp.empty(n, dtype=wp.uint8, device="cpu", pinned=True)
+        held.append(block)
+        out = block.numpy().view(dtype).reshape(shape)
+        out[...] = 7
+        return out
+
+    given = {}
+
+    def into(c, shape):
+        M, H, W = shape
+        assert (H, W) == PARAMS.resolution and M == PARAMS.num_views
+        if c == 1:
+            return None
+        d = {"rgb": dest((M, H, W, 3), np.uint8), "depth": dest((M, H, W), np.float32)}
+        if c == 2:
+            d["valid"] = dest((M, H, W), np.bool_)
+        given[c] = d
+        return d
+
+    got = aug.render_batch(scene, PARAMS, seeds).clips(into)
+    assert sorted(given) == [0, 2]
+    for c, (g, w) in enumerate(zip(got, want)):
+        assert g.meta == w.meta
+        for i, (gv, wv) in enumerate(zip(g.views, w.views)):
+            for name in ("rgb", "depth", "valid", "K", "camera_pose"):
+                np.testing.assert_array_equal(getattr(gv, name), getattr(wv, name))
+            assert gv.meta == wv.meta
+            for name, arr in given.get(c, {}).items():
+                assert np.shares_memory(getattr(gv, name), arr[i]), (c, name)
+        stacked = g.stacked()  # (still slices: no copy when encoded)
+        for name, arr in given.get(c, {}).items():
+            assert stacked[name] is arr
+
+
+def test_a_placement_that_does_not_fit_is_refused_before_anything_is_copied(frames):
+    aug = Augmentor("cpu")
+    batch = aug.render_batch(aug.scene(frames[:1]), PARAMS, [1])
+    M, (H, W) = PARAMS.num_views, PARAMS.resolution
+    for bad in ({"rgb": np.zeros((M, H, W), np.uint8)}, {"depth": np.zeros((M, H, W), np.float64)},
+                {"depth": np.zeros((M, W, H), np.float32)}, {"pts3d": np.zeros((M, H, W, 3), np.float32)},
+                {"rgb": np.zeros((M, H, W, 3, 2), np.uint8)[..., 0]}):
+        with pytest.raises(ValueError):
+            batch.clips(lambda c, shape: bad)
+    ro = np.zeros((M, H, W), np.float32)
+    ro.setflags(write=False)
+    with pytest.raises(ValueError):
+        batch.clips(lambda c, shape: {"depth": ro})
+    assert len(batch.clips(lambda c, shape: {})) == 1

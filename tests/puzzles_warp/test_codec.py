@@ -502,3 +502,60 @@ def test_decode_clip_refuses_views_without_pixels_or_beyond_the_limit(rng):
     with pytest.raises(InputError) as e:
         decode_clip(data, max_pixels=H * W - 1)
     assert e.value.field == "depth" and str(H * W - 1) in e.value.message
+
+
+@pytest.mark.parametrize("opts", [{}, {"include_valid": True}, {"depth_dtype": "float16", "include_pts3d": True}])
+def test_clip_data_layout_is_where_encode_clip_writes_each_tensor(rng, opts):
+    clip = make_clip(rng, M=3)
+    data = encode_clip(clip, **opts)
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    layout, size = codec.clip_data_layout(3, H, W, **opts)
+    assert list(layout) == [k for k in header if k != "__metadata__"]
+    for name, (off, shape, dt) in layout.items():
+        entry = header[name]
+        assert entry["data_offsets"] == [off, off + int(np.prod(shape)) * dt.itemsize], name
+        assert tuple(entry["shape"]) == shape
+    assert size == len(data) - 8 - n
+    with pytest.raises(InputError):
+        codec.clip_data_layout(3, H, W, depth_dtype="int8")
+
+
+def test_a_body_with_its_images_placed_first_is_finished_without_copying_them(rng):
+    """``data_at``: the header is padded with spaces up to the images, which the caller put at
+    :func:`clip_data_layout`'s offsets; they are not copied (same address), and the body is the
+    clip (also to the safetensors library, which allows the header's trailing spaces)."""
+    clip = make_clip(rng, M=3)
+    layout, size = codec.clip_data_layout(3, H, W)
+    data_at = 4096
+    buf = np.zeros(data_at + size, np.uint8)
+    for name in ("rgb", "depth"):
+        off, shape, dt = layout[name]
+        dst = np.frombuffer(buf, dt, int(np.prod(shape)), data_at + off).reshape(shape)
+        dst[...] = np.stack([getattr(v, name) for v in clip.views])
+        for i, v in enumerate(clip.views):  # the clip's views are now slices of the body
+            setattr(v, name, dst[i])
+    clip._blocks = None
+    before = buf.copy()
+    copied = []
+    body = codec.encode_clip_buffer(clip, alloc=lambda n: memoryview(buf)[:n], data_at=data_at,
+                                    copy=lambda pairs: copied.extend(pairs))
+    assert body is not None and body.nbytes == data_at + size
+    assert copied == []  # (the images were in place: nothing deferred either)
+    data = bytes(body)
+    (n,) = struct.unpack("<Q", data[:8])
+    assert n == data_at - 8 and data[8:data_at].rstrip(b" ").endswith(b"}")
+    assert data[data_at:data_at + layout["K"][0]] == before[data_at:data_at + layout["K"][0]].tobytes()
+    got = decode_clip(data)
+    ref = decode_clip(encode_clip(clip))
+    assert got.meta == ref.meta
+    for a, b in zip(got.views, ref.views):
+        assert a.meta == b.meta
+        for k in ("rgb", "depth", "valid", "K", "camera_pose"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    lib = stn.load(data)
+    np.testing.assert_array_equal(lib["depth"], np.stack([v.depth for v in clip.views]))
+    # A header longer than the room: nothing allocated, None.
+    asked = []
+    assert codec.encode_clip_buffer(clip, alloc=lambda n: asked.append(n), data_at=64) is None and asked == []
+    assert codec.clip_header_length(clip) == len(data[8:data_at].rstrip(b" "))

@@ -108,3 +108,15 @@ def test_a_worker_without_an_arena_says_so_and_a_bad_hello_breaks_the_link():
         worker.close()
         with pytest.raises(ConnectionError):
             receive_arena(http)
+
+
+def test_page_locking_without_a_cuda_driver_says_no():
+    import warp as wp
+
+    if wp.is_cuda_available():
+        pytest.skip("a CUDA driver is present (tests/server/test_placement.py locks an arena on it)")
+    arena = BodyArena(1 << 20)
+    try:
+        assert arena.register_cuda(0) is False and not arena.page_locked
+    finally:
+        arena.close()

@@ -351,7 +351,7 @@ def test_http_processes_start_their_turns_among_idle_workers_at_different_worker
 
 
 @pytest.mark.parametrize("inline", [True, False], ids=["inline copy", "copy in a thread"])
-def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_path, monkeypatch, inline):
+def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_path, monkeypatch, inline, h):
     # Bodies above INLINE_COPY_BYTES are copied out in a thread (the loop keeps serving); either way
     # the HTTP process's executor returns the worker's exact body and every span comes back.
     import time
@@ -397,9 +397,12 @@ def test_an_http_process_copies_arena_bodies_out_and_gives_the_spans_back(tmp_pa
     want = aug.scene_clips(aug.scene(frames), params, list(range(4)))
     for r, w in zip(results, want):
         w.meta["scene_id"] = sid
-        assert isinstance(r.body, (memoryview, bytes)) and bytes(r.body) == codec.encode_clip(w)
+        # (the same clip; the header is padded up to the images that were placed in the span)
+        assert isinstance(r.body, (memoryview, bytes)) and h.same_clip(bytes(r.body), codec.encode_clip(w))
         assert isinstance(r.body, memoryview) != inline
     assert used == 0
+    # Their images went straight into their spans (the CPU device: no page-locking needed).
+    assert worker.placement is not None and worker.placement.placed == 4 and worker.placement.held == 0
 
 
 def _read_frame(sock) -> dict:
@@ -452,6 +455,7 @@ def test_the_worker_thread_answers_a_clip_on_its_link_while_the_event_loop_is_bl
     def client():
         sock, arena = pool._connect(path)
         sock.settimeout(30)
+        got["sent"] = time.monotonic()
         sock.sendall(job(1, 5))
         answer = _read_frame(sock)
         got["at"] = time.monotonic()
@@ -475,7 +479,8 @@ def test_the_worker_thread_answers_a_clip_on_its_link_while_the_event_loop_is_bl
         # Meanwhile the worker thread publishes its running batch for the HTTP processes' routing.
         while not worker.handles.forecast[1]:
             time.sleep(0.005)
-        got["forecast"] = (worker.handles.forecast[0] - held, worker.handles.forecast[1])
+        # (from the job's sending: the loop may see the job only after its batch started)
+        got["forecast"] = (worker.handles.forecast[0] - got["sent"], worker.handles.forecast[1])
         time.sleep(1.5)  # the event loop is blocked: no callback of it runs
         released = time.monotonic()
         await asyncio.to_thread(thread.join, 30)
