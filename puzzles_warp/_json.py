@@ -2,14 +2,14 @@
 
 orjson writes a clip's metadata (a few hundred floats) about ten times faster than the standard
 library (8 views of 224x224: 0.03 against 0.29 ms on the dev box), and the pipeline workers write
-one such header for every clip they answer. Values it does not take (integers beyond 64 bits,
-non-string keys) fall back to :func:`json.dumps`, so every document the standard library writes
-is still written.
+one such header for every clip they answer. Documents it does not take (integers beyond 64 bits,
+non-string keys, lone surrogates) fall back to :func:`json.dumps`, so every document the standard
+library writes is still written (:func:`loads` reads such integers back as floats).
 
 Convention:
     Compact (no spaces), keys in insertion order, floats as their shortest round-trip repr; a NaN
     or an infinity is ``null`` (valid JSON, which the standard library's ``NaN`` token is not), on
-    both paths.
+    both paths: what must survive the trip has to be finite (the service's settings are).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def dumps(doc: Any) -> bytes:
     try:
         return orjson.dumps(doc, option=_OPTIONS)
     except TypeError:
-        return json.dumps(_finite(doc), separators=(",", ":"), ensure_ascii=False).encode()
+        return json.dumps(_finite(doc), separators=(",", ":")).encode()
 
 
 def loads(data: bytes | bytearray | memoryview | str) -> Any:

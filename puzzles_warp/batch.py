@@ -204,23 +204,21 @@ class ClipBatch:
         if self._plan is None:
             return []
         placed = None
-        if into is not None:
-            try:
-                placed = self._place(into)
-            except BaseException:
-                # Copies already queued write into the caller's memory: done before it is reused.
-                if self.device.is_cuda:
-                    wp.synchronize_device(self.device)
-                raise
-        skip = frozenset()
-        if placed and all(p is not None for p in placed):
-            # What every clip has placed stays out of the pool's copy.
-            skip = frozenset.intersection(*(frozenset(p) for p in placed))
-        # The passes' agreement statistics leave the device with the images.
         pending = self._out.get("pending", [])
-        images, stats = self._host([st for _, st, _ in pending], skip)
-        if placed is not None and self.device.is_cuda:
-            wp.synchronize_device(self.device)  # (the placed copies; the pool's may have had nothing to copy)
+        try:
+            if into is not None:
+                placed = self._place(into)
+            skip = frozenset()
+            if placed and all(p is not None for p in placed):
+                # What every clip has placed stays out of the pool's copy.
+                skip = frozenset.intersection(*(frozenset(p) for p in placed))
+            # The passes' agreement statistics leave the device with the images.
+            images, stats = self._host([st for _, st, _ in pending], skip)
+        finally:
+            # Placed copies write into the caller's memory: done before it is read or reused, also
+            # when a later step failed (the pool's copy may also have had nothing to copy).
+            if into is not None and self.device.is_cuda:
+                wp.synchronize_device(self.device)
         out = {**self._out, **images, "pending": [(idx, st, kind) for (idx, _, kind), st in zip(pending, stats)],
                "placed": placed}
         clips = self._plan.clips(out)

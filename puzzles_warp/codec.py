@@ -11,7 +11,7 @@ Clip body (``application/vnd.puzzles-warp.clip+safetensors``): tensors stacked o
 * ``pts3d`` ``[M, H, W, 3]`` float32 only on request (the client derives it from depth, K, pose);
 
 and header metadata ``format``, ``version``, ``clip`` (JSON of the clip's meta), ``views`` (JSON list
-of the views' meta). The header JSON may be followed by spaces (safetensors allows trailing
+of the views' meta; a non-finite number in them is written as ``null``). The header JSON may be followed by spaces (safetensors allows trailing
 whitespace in the header): to 8-byte alignment, or up to images a writer placed at their offsets
 first (:func:`clip_data_layout`, ``data_at``).
 

@@ -164,7 +164,9 @@ class BodyArena:
             self.map.close()
         except BufferError:  # a view is still alive: the map goes when it is collected
             pass
-        os.close(self.fd)
+        if self.fd >= 0:  # (closing twice is harmless)
+            os.close(self.fd)
+            self.fd = -1
 
 
 def send_no_arena(sock: socket.socket) -> None:

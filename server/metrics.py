@@ -84,6 +84,10 @@ class Metrics:
                                  registry=r, multiprocess_mode="livesum")
         self.arena_bodies = Counter("puzzles_warp_body_arena_bodies",
                                     "Clip bodies a pipeline worker built in its body arena", registry=r)
+        self.bodies_placed = Counter("puzzles_warp_bodies_placed",
+                                     "Clip bodies whose images the device copied into their arena span before they "
+                                     "were encoded, by outcome (placed: encoded there; missed: the header needed "
+                                     "more room, copied into a new span)", ["outcome"], registry=r)
         self.body_files = Counter("puzzles_warp_body_files",
                                   "Clip bodies a pipeline worker sent through a file because its arena had no room",
                                   registry=r)

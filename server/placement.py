@@ -88,16 +88,15 @@ class BodyPlacement:
         M, H, W = shape
         layout, data_bytes = codec.clip_data_layout(M, H, W, depth_dtype=enc.depth_dtype,
                                                     include_valid=enc.include_valid, include_pts3d=enc.include_pts3d)
+        # A job placed again (a batch that failed, rerun one by one) gives its first span back first.
+        self.release(job)
         room = self.room(M)
         span = self.arena.alloc(room + data_bytes)
         if span is None:
             return None
         res = Reservation(span[0], span[1], room, M)
         with self._lock:
-            old = self._held.pop(id(job), None)
             self._held[id(job)] = (job, res)
-        if old is not None:  # (a job placed again: a batch that failed, rerun one by one)
-            self.arena.free(old[1].offset, old[1].length)
         base = span[0] + room
         out = {}
         for name in ("rgb", "depth", "valid"):

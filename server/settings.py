@@ -24,7 +24,10 @@ class Settings(BaseSettings):
     """Service settings. Field docstrings are the ``--help`` text."""
 
     model_config = SettingsConfigDict(
-        env_prefix="PUZZLES_WARP_", extra="forbid", frozen=True, use_attribute_docstrings=True
+        # Finite numbers only: deadlines and sizes travel to the pipeline workers as JSON, which
+        # has no infinity (a 1e9-second timeout is "never").
+        env_prefix="PUZZLES_WARP_", extra="forbid", frozen=True, use_attribute_docstrings=True,
+        allow_inf_nan=False,
     )
 
     # --- network ------------------------------------------------------------------------------

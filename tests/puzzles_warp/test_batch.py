@@ -169,3 +169,24 @@ def test_a_placement_that_does_not_fit_is_refused_before_anything_is_copied(fram
     with pytest.raises(ValueError):
         batch.clips(lambda c, shape: {"depth": ro})
     assert len(batch.clips(lambda c, shape: {})) == 1
+
+
+def test_a_failure_after_placing_waits_for_the_placed_copies(device, frames, monkeypatch):
+    """Copies already queued into the caller's memory finish before the error leaves ``clips``
+    (the caller then frees or reuses that memory)."""
+    import warp as wp
+
+    aug = Augmentor(device)
+    batch = aug.render_batch(aug.scene(frames[:1]), PARAMS, [1, 2])
+    M, (H, W) = PARAMS.num_views, PARAMS.resolution
+    synced = []
+    real = wp.synchronize_device
+    monkeypatch.setattr(wp, "synchronize_device", lambda d=None: (synced.append(d), real(d)))
+
+    def broken(*a, **k):
+        raise RuntimeError("the staging copy failed")
+
+    monkeypatch.setattr(batch, "_host", broken)
+    with pytest.raises(RuntimeError, match="staging copy"):
+        batch.clips(lambda c, shape: {"depth": np.zeros((M, H, W), np.float32)})
+    assert len(synced) == (1 if batch.device.is_cuda else 0)

@@ -3,8 +3,8 @@
 
 from __future__ import annotations
 
+import asyncio
 from concurrent.futures import ThreadPoolExecutor
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,7 +13,9 @@ from puzzles_warp import Augmentor, ClipParams, codec
 from puzzles_warp.samples import sample_frames
 from puzzles_warp.server.arena import BodyArena
 from puzzles_warp.server.encoding import ClipEncoding
-from puzzles_warp.server.executor import ClipJob, ClipResult
+from puzzles_warp.server.errors import ApiError
+from puzzles_warp.server.executor import ClipJob, ClipResult, PrepareJob, ThreadExecutor
+from puzzles_warp.server.metrics import Metrics
 from puzzles_warp.server.pipeline_worker import PipelineWorker
 from puzzles_warp.server.placement import BodyPlacement
 from puzzles_warp.server.settings import Settings
@@ -88,8 +90,10 @@ def _worker(arena) -> PipelineWorker:
     worker.placement = BodyPlacement(arena)
     worker._copier = ThreadPoolExecutor(1)
     worker.settings = Settings(body_copy_thread=True)
-    worker.metrics = SimpleNamespace(arena_bodies=SimpleNamespace(inc=lambda: None))
+    worker.metrics = Metrics()
     worker._unclaimed = {}
+    worker._arena_full_warned = float("-inf")
+    worker.index = 0
     return worker
 
 
@@ -118,6 +122,8 @@ def test_placed_bodies_are_the_clips_and_a_miss_is_copied_out_of_its_reservation
         assert worker.placement.held == 0
         # (reserved before any was encoded: every one of the batch misses, and teaches the room)
         assert (worker.placement.placed, worker.placement.missed) == ((3, 0) if fits else (0, 3))
+        reg = worker.metrics.registry
+        assert reg.get_sample_value("puzzles_warp_bodies_placed_total", {"outcome": "placed" if fits else "missed"}) == 3
         assert worker.placement.room(PARAMS.num_views) >= 8 + max(codec.clip_header_length(w) for w in want)
         assert arena.used == sum(length for _, length in spans)  # (no reservation left behind)
         for off, length in spans:
@@ -176,3 +182,114 @@ def test_a_batch_places_its_images_in_the_arena_on_every_device(device, arena, h
     finally:
         worker._copier.shutdown(wait=True)
         wp.synchronize()
+
+
+def test_a_header_that_misses_with_the_arena_full_goes_to_a_file_after_its_reservation_is_copied(arena, h, tmp_path):
+    aug = Augmentor("cpu")
+    frames = sample_frames(1, 48, 64, seed=2)
+    scene = aug.scene(frames)
+    worker = _worker(arena)
+    worker.settings = Settings()
+    worker._body_path = lambda suffix: str(tmp_path / f"body.{suffix}")
+    worker.placement._room[PARAMS.num_views] = 64
+    job = _job(0)
+    (clip,) = aug.scene_clips(scene, PARAMS, [0], lambda c, shape: worker.placement.reserve(job, shape))
+    filler = arena.alloc(arena.size - arena.used)  # (no room left for a new span)
+    try:
+        r = ClipResult(clip=clip, sources=frames, queue_wait_s=0.0, compute_s=0.0, batch_size=1)
+        worker._write_body(job, r, job.encoding)
+        assert r.body_span is None and r.body_path == str(tmp_path / "body.body")
+        assert h.same_clip((tmp_path / "body.body").read_bytes(), codec.encode_clip(aug.scene_clips(scene, PARAMS, [0])[0]))
+        arena.free(*filler)
+        assert arena.used == 0 and worker.placement.held == 0 and worker.placement.missed == 1
+    finally:
+        worker._copier.shutdown(wait=True)
+
+
+def test_the_executor_releases_what_a_failed_or_refused_job_kept(arena, h):
+    """A batch that fails after placing its clips is rerun one by one (each job placed again, its
+    first span given back first); a job whose finisher refuses it without taking its reservation
+    has it released after the batch: no span is left, none is freed twice."""
+    place = BodyPlacement(arena)
+    sid = "d" * 32
+    frames = sample_frames(1, 48, 64, seed=5)
+    taken = []
+
+    def finish(job, result):
+        if job.seed == 13:
+            raise ApiError(503, "refused without taking its span", code="unavailable")
+        res = place.take(job)
+        assert res is not None  # (placed: the clip's images are views of its span)
+        assert np.shares_memory(result.clip.views[0].rgb, np.frombuffer(arena.map, np.uint8))
+        taken.append(res)
+        arena.free(res.offset, res.length)
+        return result
+
+    ex = ThreadExecutor("cpu", warm=False, delay_s=0.3, batch_window_s=0.0, place_clip=place.reserve,
+                        release_clip=place.release, finish_clip=finish)
+    failed = []
+
+    async def go():
+        await ex.submit(PrepareJob(sid, frames, 1e18))
+        real = ex.aug.scene_clips
+
+        def flaky(scene, params, seeds, into=None):
+            clips = real(scene, params, seeds, into)
+            if len(seeds) > 1:
+                failed.append(arena.used)
+                raise RuntimeError("a batch that fails after its images were placed")
+            return clips
+
+        ex.aug.scene_clips = flaky
+        first = asyncio.ensure_future(ex.submit(ClipJob(sid, PARAMS, 1, 1e18)))
+        await asyncio.sleep(0.1)
+        jobs = [ClipJob(sid, PARAMS, s, 1e18) for s in (11, 12, 13, 14)]
+        results = await asyncio.gather(*(ex.submit(j) for j in jobs), return_exceptions=True)
+        return await first, results
+
+    first, results = h.run_executor(ex, go)
+    assert failed and failed[0] > 0  # (the failing batch held its four spans)
+    assert first.clip.meta["seed"] == 1
+    assert [getattr(r, "status", None) for r in results] == [None, None, 503, None]
+    assert [r.clip.meta["seed"] for i, r in enumerate(results) if i != 2] == [11, 12, 14]
+    assert len(taken) == 4 and place.held == 0 and arena.used == 0
+
+
+def test_registering_reports_a_driver_that_refuses(monkeypatch, arena):
+    """register_cuda's ctypes calls: a failed context push or registration is False (the worker
+    then stages and copies), a success is kept, and closing unregisters."""
+    import ctypes
+
+    calls = []
+
+    class FakeCuda:
+        def __init__(self, push=0, register=0):
+            self.push, self.register = push, register
+
+        def cuCtxPushCurrent_v2(self, ctx):
+            calls.append(("push", ctx.value))
+            return self.push
+
+        def cuCtxPopCurrent_v2(self, out):
+            calls.append(("pop",))
+            return 0
+
+        def cuMemHostRegister_v2(self, ptr, size, flags):
+            calls.append(("register", ptr.value, size.value, flags.value))
+            return self.register
+
+        def cuMemHostUnregister(self, ptr):
+            calls.append(("unregister", ptr.value))
+            return 0
+
+    for fake, ok in ((FakeCuda(push=201), False), (FakeCuda(register=2), False), (FakeCuda(), True)):
+        calls.clear()
+        monkeypatch.setattr(ctypes, "CDLL", lambda name, fake=fake: fake)
+        assert arena.register_cuda(0x1234) is ok and arena.page_locked is ok
+        if fake.push:
+            assert calls == [("push", 0x1234)]
+        else:
+            assert calls == [("push", 0x1234), ("register", arena.address, arena.size, 1), ("pop",)]
+    calls.clear()
+    arena.close()
+    assert calls == [("push", 0x1234), ("unregister", arena.address), ("pop",)] and not arena.page_locked

@@ -139,3 +139,16 @@ def test_planning_knobs_are_capped_by_their_settings(name, default):
     assert e.value.status == 422 and e.value.field == f"params.{name}" and str(default) in e.value.message
     s, _ = run.load_settings(["--device", "cpu", f"--max-{name.replace('_', '-')}", str(default + 8)])
     parse_clip_request({"seed": 0, "params": {**base, name: default + 8}}, s)  # configurable
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf"])
+def test_non_finite_numbers_are_refused(monkeypatch, value):
+    """Deadlines travel to the pipeline workers as JSON, which has no infinity: a setting that
+    would arrive there as null is refused at startup instead."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="finite"):
+        Settings(request_timeout_s=float(value))
+    monkeypatch.setenv("PUZZLES_WARP_REQUEST_TIMEOUT_S", value)
+    with pytest.raises(ValidationError, match="finite"):
+        Settings()
