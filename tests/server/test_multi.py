@@ -374,23 +374,35 @@ def test_server_with_no_healthy_worker_is_not_ready(frames1, frames3, h):
 
 
 def test_sigterm_drains_every_worker(frames1, frames3, h):
-    args = TWO + ["--worker-delay-ms", "600", "--replicate-load", "0", "--drain-timeout-s", "20"]
+    args = TWO + ["--worker-delay-ms", "1500", "--replicate-load", "0", "--drain-timeout-s", "20"]
     proc = ServerProcess(args, env={"PUZZLES_WARP_TOKEN": h.TOKEN}).start()
     try:
         with httpx.Client(base_url=proc.url, headers=h.AUTH, timeout=60) as c:
             ids = [h.upload(c, frames1).json()["id"], h.upload(c, frames3).json()["id"]]
-        results: dict[tuple, httpx.Response] = {}
+            results: dict[tuple, httpx.Response] = {}
 
-        def send(key, sid, seed):
-            results[key] = _clip(proc.url, h, sid, seed)
+            def send(key, sid, seed):
+                results[key] = _clip(proc.url, h, sid, seed)
 
-        threads = []
-        for step in ("in_flight", "queued"):
-            for k, sid in enumerate(ids):
-                t = threading.Thread(target=send, args=((step, k), sid, len(threads)))
-                t.start()
-                threads.append(t)
-            time.sleep(0.25)
+            threads = []
+            for step in ("in_flight", "queued"):
+                for k, sid in enumerate(ids):
+                    t = threading.Thread(target=send, args=((step, k), sid, len(threads)))
+                    t.start()
+                    threads.append(t)
+                time.sleep(0.25)
+            # SIGTERM only once all four are in the server (a request still connecting when it
+            # comes is refused, rightly): each worker computes one and holds one queued.
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                text = c.get("/metrics").text
+                depth = sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+                            if line.startswith("puzzles_warp_queue_depth{"))
+                if depth >= 2:
+                    break
+                time.sleep(0.02)
+            else:
+                raise AssertionError("the four requests did not all reach the server within 10 s")
         t_term = time.monotonic()
         proc.signal()
         for t in threads:
