@@ -86,14 +86,10 @@ class BodyArena:
             cuda = ctypes.CDLL("libcuda.so.1")
         except OSError:
             return False
-        ctx = ctypes.c_void_p(int(context))
-        if cuda.cuCtxPushCurrent_v2(ctx) != 0:
+        err = _in_context(cuda, context, lambda: cuda.cuMemHostRegister_v2(
+            ctypes.c_void_p(self.address), ctypes.c_size_t(self.size), ctypes.c_uint(_CU_MEMHOSTREGISTER_PORTABLE)))
+        if err is None:
             return False
-        try:
-            err = cuda.cuMemHostRegister_v2(ctypes.c_void_p(self.address), ctypes.c_size_t(self.size),
-                                            ctypes.c_uint(_CU_MEMHOSTREGISTER_PORTABLE))
-        finally:
-            cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
         if err != 0:
             log.warning("the body arena (%d MiB) could not be page-locked (CUDA error %d): bodies are copied", self.size >> 20, err)
             return False
@@ -155,11 +151,7 @@ class BodyArena:
         if self._registered is not None:
             cuda, context = self._registered
             self._registered = None
-            if cuda.cuCtxPushCurrent_v2(ctypes.c_void_p(context)) == 0:
-                try:
-                    cuda.cuMemHostUnregister(ctypes.c_void_p(self.address))
-                finally:
-                    cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
+            _in_context(cuda, context, lambda: cuda.cuMemHostUnregister(ctypes.c_void_p(self.address)))
         try:
             self.map.close()
         except BufferError:  # a view is still alive: the map goes when it is collected
@@ -167,6 +159,16 @@ class BodyArena:
         if self.fd >= 0:  # (closing twice is harmless)
             os.close(self.fd)
             self.fd = -1
+
+
+def _in_context(cuda: ctypes.CDLL, context: int, call):
+    """``call()``'s CUDA result with ``context`` current on this thread; None when it cannot be made current."""
+    if cuda.cuCtxPushCurrent_v2(ctypes.c_void_p(int(context))) != 0:
+        return None
+    try:
+        return call()
+    finally:
+        cuda.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
 
 
 def send_no_arena(sock: socket.socket) -> None:

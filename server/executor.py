@@ -1001,9 +1001,7 @@ class ThreadExecutor(Executor):
             return
         t0 = time.perf_counter()
         try:
-            seeds, into = [it.job.seed for it in items], self._into(items)
-            clips = (self.aug.scene_clips(scene, job0.params, seeds) if into is None
-                     else self.aug.scene_clips(scene, job0.params, seeds, into))
+            clips = self.aug.scene_clips(scene, job0.params, [it.job.seed for it in items], self._into(items))
         except InputError as e:
             if len(items) > 1:
                 # A seed's own draw can make its cameras degenerate (extreme params): only its

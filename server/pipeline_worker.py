@@ -143,7 +143,6 @@ class PipelineWorker:
         """Bodies' spans reserved before their images leave the device (``--body-placement``);
         made once the executor has its device (and the arena is page-locked for a CUDA one)."""
         self._placement_tried = not (self.arena is not None and settings.body_placement)
-        self._placement_lock = threading.Lock()
         self._copier = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="puzzles-warp-copy")
         self._bodies = itertools.count(1)  # next() is atomic: the worker thread and the loop both name files
         self._stop: asyncio.Event | None = None
@@ -176,7 +175,8 @@ class PipelineWorker:
             log.error("pipeline worker %d cannot use its device: %s", self.index, e)
             return 3
         self.handles.set_device(self.index, self.executor.device)
-        # Page-locking the arena pins its pages (tens of ms for 256 MiB): here, not in a batch.
+        # Page-locking the arena pins its pages (tens of ms for 256 MiB): here, not in a batch, and
+        # before the links open (no clip job can reach the worker thread meanwhile).
         await asyncio.to_thread(self._setup_placement)
         self._remove_leftovers()
         path = self.handles.socket_path(self.index)
@@ -252,19 +252,19 @@ class PipelineWorker:
 
     def _setup_placement(self) -> None:
         """Make :attr:`placement` (once; the executor must have started)."""
-        with self._placement_lock:
-            if self._placement_tried:
-                return
-            self._placement_tried = True
-            device = self.executor.aug.device
-            if not device.is_cuda or self.arena.register_cuda(device.context):
-                self.placement = BodyPlacement(self.arena)
-            else:
-                log.warning("pipeline worker %d: the body arena is not page-locked; images are staged and copied",
-                            self.index)
+        if self._placement_tried:
+            return
+        self._placement_tried = True
+        device = self.executor.aug.device
+        if not device.is_cuda or self.arena.register_cuda(device.context):
+            self.placement = BodyPlacement(self.arena, self.metrics.bodies_placed)
+        else:
+            log.warning("pipeline worker %d: the body arena is not page-locked; images are staged and copied",
+                        self.index)
 
     def _place_clip(self, job, shape: tuple[int, int, int]):
-        """The executor's ``place_clip`` (worker thread): a body span for the clip's images."""
+        """The executor's ``place_clip`` (worker thread): a body span for the clip's images (the
+        placement is made here for a worker whose executor was started without :meth:`serve`)."""
         if not self._placement_tried:
             self._setup_placement()
         return self.placement.reserve(job, shape) if self.placement is not None else None
@@ -664,21 +664,17 @@ class PipelineWorker:
 
         body = encode_body(result.clip, result.sources, enc, alloc=alloc, data_at=res.data_at)
         if body is None:
-            self.placement.missed += 1
-            self.metrics.bodies_placed.labels("missed").inc()
             # What its header needs, for the next clips of its size (encoding it again costs less
             # than a miss a clip).
-            self.placement.learn(res.num_views, codec.clip_header_length(
+            self.placement.finished(res, codec.clip_header_length(
                 result.clip, depth_dtype=enc.depth_dtype, include_valid=enc.include_valid,
-                include_pts3d=enc.include_pts3d))
+                include_pts3d=enc.include_pts3d), placed=False)
             return False
         try:
-            self.placement.learn(res.num_views, len(bytes(body[8:res.data_at]).rstrip(b" ")))
+            self.placement.finished(res, len(bytes(body[8:res.data_at]).rstrip(b" ")), placed=True)
             nbytes = body.nbytes
         finally:
             body.release()
-        self.placement.placed += 1
-        self.metrics.bodies_placed.labels("placed").inc()
         result.body_span = (res.offset, res.length, nbytes)
         self.metrics.arena_bodies.inc()
         return True

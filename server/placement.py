@@ -55,10 +55,13 @@ class BodyPlacement:
     Args:
         arena: the worker's body arena (page-locked for a CUDA device, or any arena for the CPU
             device, whose copies are plain ones either way).
+        counter: a Prometheus counter labelled by outcome (``placed``, ``missed``), counted with
+            :attr:`placed` and :attr:`missed` (``Metrics.bodies_placed``), if any.
     """
 
-    def __init__(self, arena: BodyArena):
+    def __init__(self, arena: BodyArena, counter: Any = None):
         self.arena = arena
+        self._counter = counter
         self._held: dict[int, tuple[Any, Reservation]] = {}
         self._room: dict[int, int] = {}
         self._lock = threading.Lock()
@@ -78,6 +81,17 @@ class BodyPlacement:
         have = self._room.get(num_views)
         if have is None or want > have:
             self._room[num_views] = min(want, MAX_ROOM)
+
+    def finished(self, res: Reservation, header_bytes: int, placed: bool) -> None:
+        """A reservation's body was encoded in place (``placed``), or missed its room: count it and
+        learn its header's ``header_bytes`` (its JSON) for the next clips of its view count."""
+        self.learn(res.num_views, header_bytes)
+        if placed:
+            self.placed += 1
+        else:
+            self.missed += 1
+        if self._counter is not None:
+            self._counter.labels("placed" if placed else "missed").inc()
 
     def reserve(self, job: Any, shape: tuple[int, int, int]) -> dict[str, np.ndarray] | None:
         """The arrays to place ``job``'s clip's images in (views of a new span), or None: the job

@@ -202,10 +202,10 @@ def test_a_job_that_fails_on_a_working_device_is_answered_500_and_the_worker_sta
         w0 = ex.worker(0)
         real = w0.aug.scene_clips
 
-        def flaky(scene, params, seeds):
+        def flaky(scene, params, seeds, into=None):
             if 13 in seeds:
                 raise RuntimeError("a bug that only seed 13 triggers")
-            return real(scene, params, seeds)
+            return real(scene, params, seeds, into)
 
         w0.aug.scene_clips = flaky
         results = await asyncio.gather(*(ex.submit(ClipJob(A, P2, s, _far())) for s in (12, 13, 14)),

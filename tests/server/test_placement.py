@@ -87,10 +87,10 @@ def test_header_room_is_learnt_and_only_grows(arena):
 def _worker(arena) -> PipelineWorker:
     worker = object.__new__(PipelineWorker)  # (only what _write_body uses)
     worker.arena = arena
-    worker.placement = BodyPlacement(arena)
+    worker.metrics = Metrics()
+    worker.placement = BodyPlacement(arena, worker.metrics.bodies_placed)
     worker._copier = ThreadPoolExecutor(1)
     worker.settings = Settings(body_copy_thread=True)
-    worker.metrics = Metrics()
     worker._unclaimed = {}
     worker._arena_full_warned = float("-inf")
     worker.index = 0
